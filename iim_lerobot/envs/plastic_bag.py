@@ -1,0 +1,194 @@
+"""Gymnasium envs of the bag world. One step executes one whole primitive (see ``iim_lerobot.actions``).
+
+Tasks: ``full`` (drop -> standing pose -> insert-and-lift -> knot), ``adjust`` (drop -> standing pose, ends
+with the insert-and-lift that decides success: the paper's ASR) and ``knot`` (from the in-air initial
+stage: the paper's KSR). At most ``MAX_GRASPS`` pick-and-place steps, as in the paper.
+"""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from iim_lerobot import actions as A
+from iim_lerobot.envs.state import (
+    STAGE_ADJUST,
+    STAGE_DONE,
+    STAGE_KNOT1,
+    STAGE_KNOT2,
+    STATE_DIM,
+    EnvState,
+    encode_state,
+)
+from iim_lerobot.sim import cameras as rig
+from iim_lerobot.sim.variants import BagParams, resolve_bag
+from iim_lerobot.sim.world import ARMS, BagWorld
+
+MAX_GRASPS = 10
+TASKS = ("full", "adjust", "knot")
+MAX_STEPS = {"full": MAX_GRASPS + 3, "adjust": MAX_GRASPS + 1, "knot": 2}
+AGENT_POS_DIM = 8  # right gripper xyz, left gripper xyz, right held, left held
+
+
+class PlasticBagEnv(gym.Env):
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 1}
+
+    def __init__(
+        self,
+        task: str = "full",
+        bag: str | BagParams | dict = "white",
+        render_mode: str | None = "rgb_array",
+        side_views: int = rig.NUM_SIDE_VIEWS,
+        top_size: tuple[int, int] = rig.TOP_SIZE,
+        side_size: tuple[int, int] = rig.SIDE_SIZE,
+        wrist_size: tuple[int, int] = rig.WRIST_SIZE,
+    ):
+        if task not in TASKS:
+            raise ValueError(f"unknown task {task!r}; tasks: {TASKS}")
+        if render_mode not in (None, "rgb_array"):
+            raise ValueError(f"render_mode={render_mode!r} must be 'rgb_array' or None")
+        self.task = task
+        self.render_mode = render_mode
+        self.params = resolve_bag(bag)
+        self.world = BagWorld(self.params, side_views, tuple(top_size), tuple(side_size), tuple(wrist_size))
+        cams = {}
+        for name in self.world.camera_names():
+            h, w = self.world.camera_size(name)
+            cams[name] = spaces.Box(0, 255, (h, w, 3), dtype=np.uint8)
+        self.observation_space = spaces.Dict(
+            {
+                "pixels": spaces.Dict(cams),
+                "agent_pos": spaces.Box(-np.inf, np.inf, (AGENT_POS_DIM,), dtype=np.float32),
+                "environment_state": spaces.Box(-np.inf, np.inf, (STATE_DIM,), dtype=np.float32),
+            }
+        )
+        self.action_space = spaces.Box(-10.0, 10.0, (A.ACTION_DIM,), dtype=np.float32)
+        self.stage = STAGE_ADJUST
+        self.grasps = 0
+        self._seed = 0
+
+    # ------------------------------------------------------------------ observations
+    def _state(self) -> EnvState:
+        w = self.world
+        return EnvState(
+            stage=self.stage,
+            grasps=self.grasps,
+            gripper_right=w.gripper_pos("right"),
+            gripper_left=w.gripper_pos("left"),
+            filler_pose=w.filler_pose(),
+            keypoints=w.keypoints_3d(),
+            vertices=w.vertices,
+        )
+
+    def _obs(self) -> dict:
+        w = self.world
+        held = [float(len(w.held[a]) > 0) for a in ARMS]
+        agent = np.concatenate([w.gripper_pos("right"), w.gripper_pos("left"), held]).astype(np.float32)
+        pixels = {name: w.render(name) for name in w.camera_names()}
+        state = encode_state(self._state())
+        if not np.all(np.isfinite(state)):
+            raise FloatingPointError("environment_state holds non-finite values after the health check")
+        return {"pixels": pixels, "agent_pos": agent, "environment_state": state}
+
+    def _info(self, success: bool, **extra) -> dict:
+        h = self.world.health
+        standing, why = self.world.standing_pose()
+        return {
+            "is_success": bool(success),
+            "stage": self.stage,
+            "grasps": self.grasps,
+            "standing": standing,
+            "standing_reason": why,
+            "unstable": h.unstable,
+            "filler_out": h.filler_out,
+            "off_table": h.off_table,
+            "health_notes": list(h.notes),
+            **extra,
+        }
+
+    # ------------------------------------------------------------------ gym API
+    def reset(self, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        self._seed = int(self.np_random.integers(2**31 - 1)) if seed is None else int(seed)
+        self.grasps = 0
+        if self.task == "knot":
+            self._reset_in_air(self._seed)
+        else:
+            self.world.reset(self._seed, pose="drop")
+            self.stage = STAGE_ADJUST
+        return self._obs(), self._info(False)
+
+    def _reset_in_air(self, seed: int) -> None:
+        """The knot task starts from the in-air initial stage: a bag set upright, lifted by the paper's
+        insert-and-lift using the ground-truth rings. Sub-seeds are tried until one lifts cleanly."""
+        w = self.world
+        for k in range(20):
+            w.reset(seed * 31 + k, pose="upright")
+            ok, _ = w.standing_pose()
+            if not ok:
+                continue
+            rings = w.ring_geometry()
+            res = w.insert_and_lift({a: (rings[a]["centre"], -rings[a]["normal"]) for a in ARMS})
+            if res["success"]:
+                self.stage = STAGE_KNOT1
+                return
+        raise RuntimeError(f"knot reset: no sub-seed of seed {seed} reached the in-air initial stage")
+
+    def step(self, action):
+        if self.stage == STAGE_DONE:
+            raise RuntimeError("step() called after the episode ended; call reset()")
+        a = A.decode(action)
+        extra: dict = {"primitive": a.kind.name}
+        success, terminated = False, False
+        w = self.world
+        if self.stage == STAGE_ADJUST:
+            if a.kind in (A.Primitive.P1, A.Primitive.P2):
+                grasps = {"right": (a.R, a.theta_R)}
+                if a.kind is A.Primitive.P2:
+                    if np.linalg.norm(a.L[:2] - a.R[:2]) < 0.03:
+                        raise ValueError(
+                            f"p2 grasp points L={a.L.round(3).tolist()} and R={a.R.round(3).tolist()} are closer "
+                            "than the 3 cm the two grippers need"
+                        )
+                    grasps["left"] = (a.L, a.theta_L)
+                extra.update(w.pick_and_place(grasps, int(a.place)))
+                self.grasps += 1
+                if self.grasps >= MAX_GRASPS:
+                    terminated = True
+            elif a.kind is A.Primitive.END:
+                res = w.insert_and_lift({"right": (a.R, a.n_R), "left": (a.L, a.n_L)})
+                extra["insert_and_lift"] = res
+                if self.task == "adjust" or not res["success"]:
+                    success, terminated = res["success"], True
+                else:
+                    self.stage = STAGE_KNOT1
+            else:
+                raise ValueError(f"action kind {a.kind.name} is not allowed while adjusting (p1, p2 or end)")
+        elif self.stage in (STAGE_KNOT1, STAGE_KNOT2):
+            want = A.Primitive.KNOT1 if self.stage == STAGE_KNOT1 else A.Primitive.KNOT2
+            if a.kind is not want:
+                raise ValueError(f"action kind {a.kind.name} given where the knot needs {want.name}")
+            res = w.knot_action(1 if want is A.Primitive.KNOT1 else 2, a.goal)
+            extra["knot"] = res
+            if not res["success"]:
+                terminated = True
+            elif want is A.Primitive.KNOT1:
+                self.stage = STAGE_KNOT2
+            else:
+                success, terminated = True, True
+        if not w.health.ok:
+            terminated = True
+            success = False
+        if terminated:
+            self.stage = STAGE_DONE
+        obs = self._obs()
+        return obs, float(success), terminated, False, self._info(success, **extra)
+
+    def render(self):
+        if self.render_mode != "rgb_array":
+            return None
+        return self.world.render("top")
+
+    def close(self):
+        self.world.close()

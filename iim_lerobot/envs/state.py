@@ -1,0 +1,62 @@
+"""Layout of ``environment_state``: the privileged ground truth the oracle reads (never the learned policies).
+
+=========  ======  ===========================================================
+slice      size    content
+=========  ======  ===========================================================
+0          1       stage: 0 adjusting, 1 knot action 1 next, 2 knot action 2 next, 3 done
+1          1       grasps used so far
+2:5        3       right gripper position (m, table frame)
+5:8        3       left gripper position
+8:15       7       filler pose (position, quaternion w x y z)
+15:72      57      the 19 skeleton keypoints in 3-D, row-major (19, 3)
+72:        3 V     every film vertex (V = NUM_VERTICES), row-major (V, 3)
+=========  ======  ===========================================================
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from iim_lerobot.sim.bag import build_bag_mesh
+from iim_lerobot.sim.variants import BagParams
+from iim_lerobot.skeleton import NUM_KEYPOINTS
+
+# The mesh topology (vertex count and index sets) is the same for every bag size.
+NUM_VERTICES = build_bag_mesh(BagParams()).points.shape[0]
+STATE_DIM = 15 + 3 * NUM_KEYPOINTS + 3 * NUM_VERTICES
+
+STAGE_ADJUST, STAGE_KNOT1, STAGE_KNOT2, STAGE_DONE = 0, 1, 2, 3
+
+
+@dataclass
+class EnvState:
+    stage: int
+    grasps: int
+    gripper_right: np.ndarray
+    gripper_left: np.ndarray
+    filler_pose: np.ndarray
+    keypoints: np.ndarray
+    vertices: np.ndarray
+
+
+def encode_state(s: EnvState) -> np.ndarray:
+    return np.concatenate(
+        [[s.stage, s.grasps], s.gripper_right, s.gripper_left, s.filler_pose, s.keypoints.ravel(), s.vertices.ravel()]
+    ).astype(np.float32)
+
+
+def decode_state(vec: np.ndarray) -> EnvState:
+    v = np.asarray(vec, dtype=np.float64).reshape(-1)
+    if v.shape != (STATE_DIM,):
+        raise ValueError(f"environment_state must have length {STATE_DIM}, got shape {np.shape(vec)}")
+    return EnvState(
+        stage=int(round(v[0])),
+        grasps=int(round(v[1])),
+        gripper_right=v[2:5],
+        gripper_left=v[5:8],
+        filler_pose=v[8:15],
+        keypoints=v[15:72].reshape(NUM_KEYPOINTS, 3),
+        vertices=v[72:].reshape(NUM_VERTICES, 3),
+    )

@@ -1,0 +1,1 @@
+"""Geometry: camera calibrations (the project's one calibration file format), projection, back-projection."""

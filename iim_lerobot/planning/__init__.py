@@ -1,0 +1,1 @@
+"""Decision rules shared by the expert and the learned policies."""

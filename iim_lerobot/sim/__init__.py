@@ -1,0 +1,1 @@
+"""The simulated plastic-bag world (MuJoCo 4 flex shells with elasto-plasticity)."""

@@ -1,0 +1,112 @@
+"""The bag variants: one table of data. Sizes lie inside the paper's range (33.7-42.5 cm wide,
+40.2-42.3 cm long laid flat, handles included). ``white``, ``red`` and ``black`` are the demonstrated
+kinds, ``grey`` is held out. Any other bag is a ``BagParams`` passed through the env config.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field, fields, replace
+
+
+@dataclass(frozen=True)
+class Filler:
+    """A rigid object put in the bottom of the bag: ``box`` (half sizes) or ``bottle`` (radius, half height)."""
+
+    kind: str = "box"
+    size: tuple[float, ...] = (0.07, 0.025, 0.06)
+    mass: float = 0.3
+
+
+@dataclass(frozen=True)
+class BagParams:
+    width: float = 0.38  # m, laid flat
+    length: float = 0.41  # m, bottom seam to handle top, laid flat
+    handle_length: float = 0.14  # m, from the mouth to the handle top
+    handle_width: float = 0.08  # m, each handle strip
+    young: float = 2e8  # Pa; with the thickness this sets stretch (E t) and bending (E t^3 / 12) stiffness
+    thickness: float = 1.5e-4  # m
+    yield_strain: tuple[float, float] = (0.02, 0.02)  # stretching, bending yield strain: creases stay
+    mass: float = 0.02  # kg, film only
+    friction: float = 0.6
+    rgba: tuple[float, float, float, float] = (0.95, 0.95, 0.95, 0.8)  # translucent
+    pattern_rgb: tuple[float, float, float] = (0.6, 0.6, 0.65)  # the printed pattern SfM matches on
+    fillers: tuple[Filler, ...] = field(default_factory=lambda: (Filler(),))
+
+    def validate(self) -> BagParams:
+        limits = {
+            "width": (0.25, 0.55),
+            "length": (0.30, 0.55),
+            "handle_length": (0.06, 0.22),
+            "young": (1e6, 1e10),
+            "thickness": (1e-5, 5e-4),
+            "mass": (0.002, 0.2),
+            "friction": (0.05, 2.0),
+        }
+        for name, (lo, hi) in limits.items():
+            v = getattr(self, name)
+            if not lo <= v <= hi:
+                raise ValueError(f"bag parameter {name}={v} is outside [{lo}, {hi}]")
+        if not 0.03 <= self.handle_width <= 0.3 * self.width:
+            raise ValueError(f"bag parameter handle_width={self.handle_width} must lie in [0.03, 0.3*width]")
+        if self.handle_length > 0.6 * self.length:
+            raise ValueError(f"bag parameter handle_length={self.handle_length} exceeds 0.6*length")
+        if not 0.0 < self.rgba[3] <= 1.0:
+            raise ValueError(f"bag parameter rgba alpha={self.rgba[3]} must lie in (0, 1]")
+        if not self.fillers:
+            raise ValueError("bag parameter fillers is empty: a bag needs a filler to stand")
+        for f in self.fillers:
+            if f.kind not in ("box", "bottle"):
+                raise ValueError(f"filler kind={f.kind!r} must be 'box' or 'bottle'")
+            if not 0.01 <= f.mass <= 2.0:
+                raise ValueError(f"filler mass={f.mass} is outside [0.01, 2.0] kg")
+        return self
+
+    @property
+    def body_length(self) -> float:
+        return self.length - self.handle_length
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+_BOX = Filler("box", (0.07, 0.025, 0.06), 0.3)
+_BOTTLE = Filler("bottle", (0.035, 0.07), 0.35)
+_FLAT_BOX = Filler("box", (0.08, 0.03, 0.04), 0.4)
+
+VARIANTS: dict[str, BagParams] = {
+    "white": BagParams(width=0.38, length=0.41, handle_length=0.14, rgba=(0.95, 0.95, 0.95, 0.8),
+                       pattern_rgb=(0.55, 0.6, 0.7), fillers=(_BOX, _BOTTLE)),
+    "red": BagParams(width=0.35, length=0.402, handle_length=0.13, rgba=(0.85, 0.12, 0.1, 0.8),
+                     pattern_rgb=(0.95, 0.8, 0.3), mass=0.018, fillers=(_BOX, _FLAT_BOX)),
+    "black": BagParams(width=0.42, length=0.423, handle_length=0.15, rgba=(0.12, 0.12, 0.12, 0.85),
+                       pattern_rgb=(0.7, 0.7, 0.7), mass=0.024, fillers=(_BOTTLE, _FLAT_BOX)),
+    "grey": BagParams(width=0.40, length=0.415, handle_length=0.14, handle_width=0.085,
+                      rgba=(0.55, 0.56, 0.58, 0.8), pattern_rgb=(0.2, 0.25, 0.3), mass=0.022,
+                      young=1.6e8, fillers=(_BOX, _BOTTLE, _FLAT_BOX)),
+}  # fmt: skip
+DEMONSTRATED = ("white", "red", "black")
+HELD_OUT = ("grey",)
+
+
+def resolve_bag(bag: str | BagParams | dict) -> BagParams:
+    """A variant name, a ``BagParams`` or a dict of overrides (``{"variant": "red", "width": 0.4}``)."""
+    if isinstance(bag, BagParams):
+        return bag.validate()
+    if isinstance(bag, str):
+        if bag not in VARIANTS:
+            raise ValueError(f"unknown bag variant {bag!r}; known: {sorted(VARIANTS)}")
+        return VARIANTS[bag]
+    if isinstance(bag, dict):
+        over = dict(bag)
+        base = resolve_bag(over.pop("variant", "white"))
+        known = {f.name for f in fields(BagParams)}
+        unknown = sorted(set(over) - known)
+        if unknown:
+            raise ValueError(f"unknown bag parameters {unknown}; known: {sorted(known)}")
+        if "fillers" in over:
+            over["fillers"] = tuple(f if isinstance(f, Filler) else Filler(**f) for f in over["fillers"])
+        for k in ("yield_strain", "rgba", "pattern_rgb"):
+            if k in over:
+                over[k] = tuple(over[k])
+        return replace(base, **over).validate()
+    raise TypeError(f"bag must be a variant name, BagParams or dict, got {type(bag).__name__}")

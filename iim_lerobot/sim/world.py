@@ -1,0 +1,609 @@
+"""The bag world: a MuJoCo scene with a table, an elasto-plastic flex bag holding a rigid filler, two mocap
+grippers and the camera rig. It owns the physics of every primitive and the ground truth read from it.
+
+Physical versus modelled, stated plainly:
+- The film, its folds, the handles, the filler and every fall are simulated (flex shell, MuJoCo 4 yield).
+- Top-down grasps (p1, p2, knot goals) are a capture rule, not simulated finger contacts: when a gripper
+  closes at (x, y, z) with yaw theta, the film it holds is what lies inside its jaw box (8 cm along the
+  closing axis, 2.2 cm pad width, from 0.5 cm below the fingertips to 3.5 cm above). Closing above the film
+  holds nothing (a miss); closing too deep holds every layer inside the box, the body under a handle included.
+  The held film is tied to the gripper by equality constraints and everything after that is physics.
+- Insert-and-lift is physical: each closed gripper is a capsule that collides with the film; it travels along
+  the ring normal through the ring and lifts. Success is read off the result (see ``insert_and_lift``).
+- The knot is a proxy (see ``knot_action``): each action succeeds when its goal closes on the right layer of
+  the right handle in the simulated hanging state, within ``KNOT_TOLERANCE``.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import mujoco  # noqa: E402
+import numpy as np  # noqa: E402
+from scipy.spatial.transform import Rotation  # noqa: E402
+
+from iim_lerobot.geometry.camera import CameraCalibration, from_mujoco_camera  # noqa: E402
+from iim_lerobot.sim import cameras as rig  # noqa: E402
+from iim_lerobot.sim.bag import BagMesh, build_bag_mesh  # noqa: E402
+from iim_lerobot.sim.variants import BagParams, Filler  # noqa: E402
+from iim_lerobot.skeleton import BODY, RINGS  # noqa: E402
+
+TIMESTEP = 0.004
+LIFT_HEIGHT = 0.55  # p1 / p2 lift height (paper)
+RELEASE_HEIGHT = 0.45  # gripper height at the place point before opening: the bag bottom just above the table
+RELEASE_HEIGHT_P2 = 0.38  # held by both handles the bag hangs lower: set it down on its filler
+PLACE_OFFSET = 0.15  # m, the left / right place points sit this far from the grasp along x
+INSERT_APPROACH = 0.10  # m, start of the insertion before the ring centre (paper)
+INSERT_DEPTH = 0.05  # m, how far past the ring centre the gripper goes
+INSERT_SPACING = 0.25  # m, gripper distance while lifting (paper)
+INSERT_LIFT_HEIGHT = 0.50  # m (paper); a parameter of insert_and_lift
+JAW_HALF = np.array([0.04, 0.011])  # closing axis, pad width (m)
+JAW_BELOW, JAW_ABOVE = 0.005, 0.035
+KNOT_TOLERANCE = 0.025  # m
+FINGER_RADIUS = 0.008
+FINGER_LENGTH = 0.09
+POOL = 24  # equality constraints per gripper
+HOME = {"right": np.array([0.45, -0.45, 0.65]), "left": np.array([-0.45, -0.45, 0.65])}
+TABLE_HALF = (0.60, 0.45)
+ARMS = ("right", "left")
+
+
+@dataclass
+class Health:
+    """Numerical and physical failures, reported in the env's ``info`` (never a silent NaN)."""
+
+    unstable: bool = False  # NaN or runaway velocities
+    filler_out: bool = False  # the filler left the bag
+    off_table: bool = False  # the bag left the table
+    notes: list[str] = field(default_factory=list)
+
+    @property
+    def ok(self) -> bool:
+        return not (self.unstable or self.filler_out or self.off_table)
+
+
+def _fmt(a) -> str:
+    return " ".join(f"{v:.6g}" for v in np.ravel(a))
+
+
+def build_scene_xml(p: BagParams, mesh: BagMesh, filler: Filler, side_views: int) -> str:
+    rgba, pat = p.rgba, p.pattern_rgb
+    side = []
+    for name, pos in zip(rig.side_view_names(side_views), rig.side_view_positions(side_views), strict=True):
+        xy = rig.look_at_xyaxes(pos, rig.SIDE_TARGET)
+        side.append(f'<camera name="{name}" pos="{_fmt(pos)}" xyaxes="{_fmt(xy)}" fovy="{rig.SIDE_FOVY_DEG}"/>')
+    if filler.kind == "box":
+        fgeom = f'<geom name="filler" type="box" size="{_fmt(filler.size)}" mass="{filler.mass}"'
+    else:
+        fgeom = f'<geom name="filler" type="cylinder" size="{_fmt(filler.size)}" mass="{filler.mass}"'
+    fgeom += ' rgba=".25 .45 .8 1" friction="0.8"/>'
+    grippers = []
+    for arm in ARMS:
+        grippers.append(
+            f'<body name="grip_{arm}" mocap="true" pos="{_fmt(HOME[arm])}">'
+            f'<geom name="palm_{arm}" type="box" pos="0 0 {FINGER_LENGTH + 0.02}" size="0.02 0.045 0.02" '
+            f'contype="0" conaffinity="0" rgba=".15 .15 .15 1"/>'
+            f'<geom name="finger_{arm}" type="capsule" fromto="0 0 0 0 0 {FINGER_LENGTH}" '
+            f'size="{FINGER_RADIUS}" contype="1" conaffinity="1" rgba=".3 .3 .3 1" friction="1.0"/>'
+            f'<camera name="wrist_{arm}" pos="0 -0.12 {FINGER_LENGTH + 0.1}" mode="targetbody" target="filler" '
+            f'fovy="{rig.WRIST_FOVY_DEG}"/></body>'
+        )
+    eqs = [
+        f'<connect name="hold_{arm}_{k}" body1="grip_{arm}" body2="bag_0" anchor="0 0 0" active="false" '
+        f'solref="0.004 1"/>'
+        for arm in ARMS
+        for k in range(POOL)
+    ]
+    ys, yb = p.yield_strain
+    return f"""<mujoco model="iim_bag_world">
+<compiler autolimits="true"/>
+<option timestep="{TIMESTEP}" integrator="discrete" solver="Newton" iterations="50" tolerance="1e-6"/>
+<visual><quality shadowsize="0"/><global offwidth="640" offheight="480"/>
+<headlight ambient=".45 .45 .45" diffuse=".55 .55 .55" specular=".1 .1 .1"/></visual>
+<asset>
+<texture name="film" type="2d" builtin="checker" width="256" height="256" rgb1="{_fmt(rgba[:3])}"
+ rgb2="{_fmt(np.clip(np.array(rgba[:3]) * 0.8 + 0.2 * np.array(pat), 0, 1))}" mark="random" random="0.08"
+ markrgb="{_fmt(pat)}"/>
+<material name="film" texture="film" texrepeat="3 3" rgba="1 1 1 {rgba[3]}" specular="0.3"/>
+<texture name="table" type="2d" builtin="flat" width="512" height="512" rgb1=".62 .55 .46" mark="random"
+ random="0.03" markrgb=".35 .3 .25"/>
+<material name="table" texture="table" texrepeat="2 2"/>
+</asset>
+<worldbody>
+<light pos="0.3 -0.3 1.6" dir="-0.2 0.2 -1" castshadow="false" diffuse=".35 .35 .35"/>
+<geom name="table" type="box" size="{TABLE_HALF[0]} {TABLE_HALF[1]} 0.02" pos="0 0 -0.02" material="table"
+ friction="0.8"/>
+<camera name="top" pos="0 0 {rig.TOP_HEIGHT}" xyaxes="1 0 0 0 1 0" fovy="{rig.TOP_FOVY_DEG:.6f}"/>
+{"".join(side)}
+<body name="filler" pos="0 0 0.1"><freejoint/>{fgeom}</body>
+{"".join(grippers)}
+<flexcomp name="bag" type="direct" dim="2" point="{_fmt(mesh.points)}" element="{_fmt(mesh.triangles)}"
+ texcoord="{_fmt(mesh.texcoord)}" radius="0.003" mass="{p.mass}" material="film">
+<contact selfcollide="auto" priority="1" condim="3" friction="{p.friction}" solref="0.005 1"/>
+<elasticity young="{p.young}" poisson="0.3" thickness="{p.thickness}" damping="0.001" elastic2d="both"
+ yield="{ys} {yb}"/>
+</flexcomp>
+</worldbody>
+<equality>{"".join(eqs)}</equality>
+</mujoco>"""
+
+
+class BagWorld:
+    """One bag in one scene. ``reset(seed)`` drops it; the primitives act on it; ground truth reads it."""
+
+    def __init__(
+        self,
+        params: BagParams,
+        side_views: int = rig.NUM_SIDE_VIEWS,
+        top_size: tuple[int, int] = rig.TOP_SIZE,
+        side_size: tuple[int, int] = rig.SIDE_SIZE,
+        wrist_size: tuple[int, int] = rig.WRIST_SIZE,
+    ):
+        self.params = params.validate()
+        self.mesh = build_bag_mesh(self.params)
+        self.side_views = side_views
+        self.sizes = {"top": top_size, "side": side_size, "wrist": wrist_size}
+        self._models: dict[int, tuple[mujoco.MjModel, mujoco.MjData]] = {}
+        self._renderers: dict[tuple[int, tuple[int, int]], mujoco.Renderer] = {}
+        self.filler_index = 0
+        self.health = Health()
+        self.held: dict[str, np.ndarray] = {a: np.zeros(0, dtype=int) for a in ARMS}
+        self._use(0)
+
+    # ----------------------------------------------------------------- model plumbing
+    def _use(self, filler_index: int) -> None:
+        if filler_index not in self._models:
+            xml = build_scene_xml(self.params, self.mesh, self.params.fillers[filler_index], self.side_views)
+            m = mujoco.MjModel.from_xml_string(xml)
+            self._models[filler_index] = (m, mujoco.MjData(m))
+        self.filler_index = filler_index
+        self.model, self.data = self._models[filler_index]
+        m = self.model
+        self.vert_body = m.flex_vertbodyid[m.flex_vertadr[0] : m.flex_vertadr[0] + m.flex_vertnum[0]].copy()
+        self.vert_qadr = m.jnt_qposadr[m.body_jntadr[self.vert_body]]
+        self.vert_dadr = m.jnt_dofadr[m.body_jntadr[self.vert_body]]
+        self.vert_pos0 = m.body_pos[self.vert_body].copy()
+        fb = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "filler")
+        self.filler_qadr = m.jnt_qposadr[m.body_jntadr[fb]]
+        self.filler_dadr = m.jnt_dofadr[m.body_jntadr[fb]]
+        self.mocap = {a: m.body_mocapid[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, f"grip_{a}")] for a in ARMS}
+        self.finger = {a: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, f"finger_{a}") for a in ARMS}
+        self.eq0 = {a: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_EQUALITY, f"hold_{a}_0") for a in ARMS}
+        self.flex_id = 0
+
+    def renderer(self, size: tuple[int, int]) -> mujoco.Renderer:
+        key = (self.filler_index, size)
+        if key not in self._renderers:
+            self._renderers[key] = mujoco.Renderer(self.model, size[0], size[1])
+        return self._renderers[key]
+
+    def close(self) -> None:
+        for r in self._renderers.values():
+            r.close()
+        self._renderers.clear()
+
+    # ----------------------------------------------------------------- state access
+    @property
+    def vertices(self) -> np.ndarray:
+        return self.data.flexvert_xpos[: self.mesh.points.shape[0]].copy()
+
+    def keypoints_3d(self) -> np.ndarray:
+        return self.vertices[self.mesh.keypoint_vertex]
+
+    def filler_pose(self) -> np.ndarray:
+        return self.data.qpos[self.filler_qadr : self.filler_qadr + 7].copy()
+
+    def gripper_pos(self, arm: str) -> np.ndarray:
+        return self.data.mocap_pos[self.mocap[arm]].copy()
+
+    def _set_vertices(self, world_pos: np.ndarray) -> None:
+        for k in range(3):
+            self.data.qpos[self.vert_qadr + k] = world_pos[:, k] - self.vert_pos0[:, k]
+
+    # ----------------------------------------------------------------- reset
+    def reset(self, seed: int, pose: str = "drop") -> None:
+        """``drop``: the paper's random drop from the air. ``upright``: set down standing on its filler
+        (used to build the knot task's in-air initial stage)."""
+        rng = np.random.default_rng(seed)
+        self._use(int(rng.integers(len(self.params.fillers))))
+        m, d = self.model, self.data
+        mujoco.mj_resetData(m, d)
+        self.health = Health()
+        self.held = {a: np.zeros(0, dtype=int) for a in ARMS}
+        d.eq_active[:] = 0
+        for a in ARMS:
+            m.geom_contype[self.finger[a]] = m.geom_conaffinity[self.finger[a]] = 0
+            d.mocap_pos[self.mocap[a]] = HOME[a]
+            d.mocap_quat[self.mocap[a]] = (1, 0, 0, 0)
+        f = self.params.fillers[self.filler_index]
+        f_half_h = f.size[2] if f.kind == "box" else f.size[1]
+        centre = np.array([0.0, 0.0, 0.15])
+        f_local = np.array([0.0, 0.0, f_half_h + 0.004])
+        if pose == "drop":
+            # Dropped from a hand, not tipped out: the mouth never points more than ~70 degrees below the
+            # horizon, otherwise the filler simply falls out of the open mouth.
+            while True:
+                R = Rotation.random(random_state=rng)
+                if R.as_matrix()[2, 2] > -0.35:
+                    break
+            offset = np.array([*rng.uniform(-0.04, 0.04, 2), rng.uniform(0.38, 0.48)])
+        elif pose == "upright":
+            R = Rotation.from_euler("z", rng.uniform(-0.15, 0.15))
+            offset = np.array([*rng.uniform(-0.02, 0.02, 2), 0.15 + 0.004])
+        else:
+            raise ValueError(f"reset pose={pose!r} must be 'drop' or 'upright'")
+        Rm = R.as_matrix()
+        self._set_vertices((self.mesh.points - centre) @ Rm.T + offset)
+        d.qpos[self.filler_qadr : self.filler_qadr + 3] = (f_local - centre) @ Rm.T + offset
+        d.qpos[self.filler_qadr + 3 : self.filler_qadr + 7] = R.as_quat(scalar_first=True)
+        if pose == "drop":
+            d.qvel[self.filler_dadr + 3 : self.filler_dadr + 6] = rng.normal(0, 1.0, 3)
+        mujoco.mj_forward(m, d)
+        self.settle(max_time=3.0 if pose == "drop" else 1.5)
+
+    # ----------------------------------------------------------------- stepping
+    def step_time(self, duration: float, controller=None) -> None:
+        m, d = self.model, self.data
+        t_end = d.time + duration
+        while d.time < t_end - 1e-9:
+            if controller is not None:
+                controller(d.time)
+            mujoco.mj_step(m, d)
+            if not np.isfinite(d.qacc[0]) or np.abs(d.qvel).max() > 50.0:
+                self._blowup()
+                return
+
+    def _blowup(self) -> None:
+        self.health.unstable = True
+        self.health.notes.append(f"numerical blow-up at t={self.data.time:.3f}s; state reset to rest")
+        mujoco.mj_resetData(self.model, self.data)
+        mujoco.mj_forward(self.model, self.data)
+
+    def settle(self, max_time: float = 2.0, speed: float = 0.05) -> float:
+        """Simulate until the film and filler are nearly still (or ``max_time``); returns the time used."""
+        d = self.data
+        t0 = d.time
+        dofs = np.concatenate([self.vert_dadr + k for k in range(3)])
+        while d.time - t0 < max_time and not self.health.unstable:
+            self.step_time(0.1)
+            if np.abs(d.qvel[dofs]).max() < speed and np.abs(d.qvel[self.filler_dadr : self.filler_dadr + 6]).max() < 4 * speed:
+                break
+        self.check_health()
+        return d.time - t0
+
+    def check_health(self) -> Health:
+        v = self.vertices
+        if not np.all(np.isfinite(v)):
+            self.health.unstable = True
+            self.health.notes.append("non-finite vertex positions")
+            return self.health
+        fp = self.filler_pose()[:3]
+        centroid = v.mean(axis=0)
+        if np.linalg.norm(fp - centroid) > 0.8 * self.params.length:
+            self.health.filler_out = True
+        if (np.abs(centroid[0]) > TABLE_HALF[0] or np.abs(centroid[1]) > TABLE_HALF[1]) or v[:, 2].min() < -0.1:
+            self.health.off_table = True
+        return self.health
+
+    def _move(self, targets: dict[str, np.ndarray], speed: float, min_time: float = 0.15) -> None:
+        d = self.data
+        start = {a: d.mocap_pos[self.mocap[a]].copy() for a in targets}
+        dist = max(np.linalg.norm(targets[a] - start[a]) for a in targets)
+        T = max(min_time, dist / speed)
+        t0 = d.time
+
+        def ctrl(t):
+            s = np.clip((t - t0) / T, 0, 1)
+            s = s * s * (3 - 2 * s)
+            for a in targets:
+                d.mocap_pos[self.mocap[a]] = start[a] + (targets[a] - start[a]) * s
+
+        self.step_time(T, ctrl)
+
+    # ----------------------------------------------------------------- grasping (capture rule)
+    def jaw_capture(self, point: np.ndarray, yaw: float) -> np.ndarray:
+        """Vertices of every film triangle that has a sample point inside the closed jaw box."""
+        v = self.vertices
+        tri = self.mesh.triangles
+        a, b, c = v[tri[:, 0]], v[tri[:, 1]], v[tri[:, 2]]
+        samples = np.stack([a, b, c, (a + b) / 2, (b + c) / 2, (c + a) / 2, (a + b + c) / 3], axis=1)
+        rel = samples - point
+        u = np.array([np.cos(yaw), np.sin(yaw)])
+        w = np.array([-u[1], u[0]])
+        along, across = rel[..., :2] @ u, rel[..., :2] @ w
+        inside = (
+            (np.abs(along) <= JAW_HALF[0])
+            & (np.abs(across) <= JAW_HALF[1])
+            & (rel[..., 2] >= -JAW_BELOW)
+            & (rel[..., 2] <= JAW_ABOVE)
+        )
+        return np.unique(tri[inside.any(axis=1)])
+
+    def _hold(self, arm: str, verts: np.ndarray) -> None:
+        m, d = self.model, self.data
+        verts = np.asarray(verts, dtype=int)
+        if len(verts) > POOL:  # keep those nearest the fingertips: the jaw squeezes them first
+            gp = d.mocap_pos[self.mocap[arm]]
+            verts = verts[np.argsort(np.linalg.norm(self.vertices[verts] - gp, axis=1))[:POOL]]
+        q = d.mocap_quat[self.mocap[arm]]
+        Rg = np.zeros(9)
+        mujoco.mju_quat2Mat(Rg, q)
+        Rg = Rg.reshape(3, 3)
+        gp = d.mocap_pos[self.mocap[arm]]
+        vp = self.vertices
+        for k in range(POOL):
+            e = self.eq0[arm] + k
+            if k < len(verts):
+                m.eq_obj2id[e] = self.vert_body[verts[k]]
+                m.eq_data[e, 0:3] = Rg.T @ (vp[verts[k]] - gp)  # anchor in the gripper frame
+                m.eq_data[e, 3:6] = 0.0  # at the vertex itself
+                d.eq_active[e] = 1
+            else:
+                d.eq_active[e] = 0
+        self.held[arm] = verts
+
+    def _release(self, arm: str) -> None:
+        e0 = self.eq0[arm]
+        self.data.eq_active[e0 : e0 + POOL] = 0
+        self.held[arm] = np.zeros(0, dtype=int)
+
+    def _park(self, arms=ARMS) -> None:
+        for a in arms:
+            self._release(a)
+            self.model.geom_contype[self.finger[a]] = self.model.geom_conaffinity[self.finger[a]] = 0
+            self.data.mocap_pos[self.mocap[a]] = HOME[a]
+            self.data.mocap_quat[self.mocap[a]] = (1, 0, 0, 0)
+
+    def pick_and_place(self, grasps: dict[str, tuple[np.ndarray, float]], place: int) -> dict:
+        """p1 (one entry, ``right``) or p2 (``right`` and ``left``): top-down grasp at each (point, yaw),
+        lift to 0.55 m, go to the left / stay / right place point, lower to the release height, open."""
+        d = self.data
+        held = {}
+        for arm, (pt, yaw) in grasps.items():
+            pt = np.asarray(pt, dtype=float)
+            d.mocap_pos[self.mocap[arm]] = pt
+            d.mocap_quat[self.mocap[arm]] = Rotation.from_euler("z", yaw).as_quat(scalar_first=True)
+            verts = self.jaw_capture(pt, yaw)
+            held[arm] = verts
+            self._hold(arm, verts)
+        mujoco.mj_forward(self.model, d)
+        up = {a: np.array([*d.mocap_pos[self.mocap[a]][:2], LIFT_HEIGHT]) for a in grasps}
+        self._move(up, speed=1.0)
+        shift = np.array([PLACE_OFFSET * place, 0.0, 0.0])
+        self._move({a: up[a] + shift for a in grasps}, speed=0.8)
+        self.step_time(0.2)
+        z_rel = RELEASE_HEIGHT_P2 if len(grasps) == 2 else RELEASE_HEIGHT
+        self._move({a: np.array([*(up[a] + shift)[:2], z_rel]) for a in grasps}, speed=0.6)
+        self._park(tuple(grasps))
+        settle = self.settle(max_time=2.0)
+        handle = set(np.concatenate([self.mesh.handle_vertices["left"], self.mesh.handle_vertices["right"]]))
+        return {
+            "held_vertices": {a: int(len(v)) for a, v in held.items()},
+            "missed": {a: bool(len(v) == 0) for a, v in held.items()},
+            "held_handle": {a: bool(len(set(v) & handle) > 0) for a, v in held.items()},
+            "held_body": {a: bool(len(set(v) - handle) > 2) for a, v in held.items()},
+            "settle_time": settle,
+        }
+
+    # ----------------------------------------------------------------- insert and lift (physical)
+    def insert_and_lift(
+        self, rings: dict[str, tuple[np.ndarray, np.ndarray]], lift_height: float = INSERT_LIFT_HEIGHT
+    ) -> dict:
+        """Each arm maps to (ring centre c, insertion direction n). The closed gripper starts 0.1 m before c
+        (at c - 0.1 n) and travels along n to c + INSERT_DEPTH n. It is on the ring when its path crosses the
+        plane of the six simulated ring points inside the ring polygon, at least a finger radius from its
+        rim (a closed ring, or a path that misses it, fails here); the ring's top film is then tied to the
+        finger. Both grippers then go 0.25 m apart and lift to ``lift_height`` in simulation, and the result
+        is read off: success when the whole bag and its filler hang clear of the table on both grippers.
+        The paper's 0.5 m lifts every variant here clear of the table, so it is the default."""
+        from iim_lerobot.geometry.planes import fit_ring_plane, point_in_polygon
+
+        d = self.data
+        info: dict = {"success": False, "reason": ""}
+        kp = self.keypoints_3d()
+        for arm, (c, n) in rings.items():
+            n = np.asarray(n, float) / np.linalg.norm(n)
+            c = np.asarray(c, float)
+            start, end = c - INSERT_APPROACH * n, c + INSERT_DEPTH * n
+            for name, p in (("start", start), ("end", end)):
+                if p[2] < FINGER_RADIUS + 0.003:
+                    info["reason"] = f"{arm} insertion {name} point z={p[2]:.3f} m is inside the table"
+                    return info
+            ring = kp[list(RINGS[arm])]
+            plane = fit_ring_plane(ring)
+            denom = float(np.dot(end - start, plane["normal"]))
+            if abs(denom) < 1e-9:
+                info["reason"] = f"{arm} insertion runs parallel to the ring plane"
+                return info
+            t = float(np.dot(plane["centre"] - start, plane["normal"]) / denom)
+            if not 0.0 <= t <= 1.0:
+                info["reason"] = f"{arm} insertion path does not reach the ring plane"
+                return info
+            crossing = start + t * (end - start)
+            margin = point_in_polygon(crossing, ring, plane)
+            if margin < FINGER_RADIUS:
+                info["reason"] = f"{arm} gripper misses the ring opening (clearance {margin * 1000:.0f} mm)"
+                return info
+            d.mocap_quat[self.mocap[arm]] = _quat_from_minus_z(n)
+            d.mocap_pos[self.mocap[arm]] = end
+            top = np.concatenate([self.mesh.apex[arm], kp_vertices(self.mesh, arm, ("front_top", "back_top"))])
+            self._hold(arm, top)
+        mujoco.mj_forward(self.model, d)
+        mid = np.mean([self.gripper_pos(a) for a in rings], axis=0)
+        side = {"right": 1.0, "left": -1.0}
+        rise = {a: self.gripper_pos(a) + np.array([0, 0, 0.05]) for a in rings}
+        self._move(rise, speed=0.3)
+        top_pos = {a: np.array([mid[0] + side[a] * INSERT_SPACING / 2, mid[1], lift_height]) for a in rings}
+        self._move(top_pos, speed=0.4)
+        self.step_time(0.6)
+        self.check_health()
+        v = self.vertices
+        fz = float(self.filler_pose()[2])
+        clear = float(v[:, 2].min())
+        info.update(bag_min_z=clear, filler_z=fz)
+        if self.health.unstable:
+            info["reason"] = "simulation unstable"
+        elif clear < 0.02:
+            info["reason"] = f"bag still touches the table (lowest film point {clear:.3f} m)"
+        elif self.health.filler_out or fz < 0.03:
+            info["reason"] = "filler fell out"
+        else:
+            info["success"] = True
+        return info
+
+    def _finger_touches_film(self, arm: str) -> bool:
+        """True if the finger capsule already overlaps film at its start pose (it would have to pass through)."""
+        m, d = self.model, self.data
+        gp = d.mocap_pos[self.mocap[arm]]
+        Rg = np.zeros(9)
+        mujoco.mju_quat2Mat(Rg, d.mocap_quat[self.mocap[arm]])
+        axis = Rg.reshape(3, 3)[:, 2]
+        rel = self.vertices - gp
+        t = np.clip(rel @ axis, 0, FINGER_LENGTH)
+        dist = np.linalg.norm(rel - t[:, None] * axis, axis=1)
+        return bool(dist.min() < FINGER_RADIUS + 0.004)
+
+    # ----------------------------------------------------------------- knot (proxy)
+    def knot_layers(self, handle: str, layer: str) -> np.ndarray:
+        return (self.mesh.handle_back if layer == "back" else self.mesh.handle_front)[handle]
+
+    def knot_action(self, action: int, goal: np.ndarray) -> dict:
+        """Ian knot from the in-air initial stage, as a proxy of the two motion primitives.
+        Action 1: the right gripper closes at ``goal``; it succeeds when the goal lies within KNOT_TOLERANCE of
+        the rear (back) layer of the left handle and nearer to it than to the front layer; the right gripper
+        then holds that film and draws it to the right, and the left arm backs off.
+        Action 2: the right gripper turns 90 degrees and the left gripper closes at ``goal``: it succeeds
+        when the goal lies within KNOT_TOLERANCE of the front layer of the right handle in the state that
+        action 1 left; both grippers then pull apart. The knot counts as tied when both actions succeeded
+        and the bag is still held clear of the table after the pull. Where the handles dangle is physical."""
+        goal = np.asarray(goal, float)
+        arm, handle, want, other = (
+            ("right", "left", "back", "front") if action == 1 else ("left", "right", "front", "back")
+        )
+        v = self.vertices
+        d_want = float(np.linalg.norm(v[self.knot_layers(handle, want)] - goal, axis=1).min())
+        d_other = float(np.linalg.norm(v[self.knot_layers(handle, other)] - goal, axis=1).min())
+        ok = d_want <= KNOT_TOLERANCE and d_want <= d_other
+        info = {"success": bool(ok), "goal_distance": d_want}
+        d = self.data
+        if ok:
+            near = np.linalg.norm(v - goal, axis=1) < 0.04
+            verts = np.flatnonzero(near)
+            d.mocap_pos[self.mocap[arm]] = goal
+            self._hold(arm, verts)
+            if action == 1:
+                self.model.geom_contype[self.finger["left"]] = 0  # the left arm backs off
+                gl = self.gripper_pos("left")
+                self._move({"right": goal + np.array([0.06, 0.0, 0.02])}, speed=0.2)
+                self._move({"left": gl + np.array([-0.06, -0.08, 0.0])}, speed=0.3)
+            else:
+                pr, pl = self.gripper_pos("right"), self.gripper_pos("left")
+                self._move({"right": pr + [0.08, 0, 0], "left": pl + [-0.08, 0, 0]}, speed=0.2)
+            self.step_time(0.5)
+            self.check_health()
+            info["bag_min_z"] = float(self.vertices[:, 2].min())
+            if action == 2:
+                info["success"] = bool(info["bag_min_z"] > 0.02)
+        return info
+
+    # ----------------------------------------------------------------- cameras and ground truth
+    def camera_names(self) -> list[str]:
+        return ["top", *rig.side_view_names(self.side_views), "wrist_right", "wrist_left"]
+
+    def camera_size(self, name: str) -> tuple[int, int]:
+        return self.sizes["top" if name == "top" else "wrist" if name.startswith("wrist") else "side"]
+
+    def calibration(self, name: str) -> CameraCalibration:
+        m, d = self.model, self.data
+        cid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, name)
+        if cid < 0:
+            raise KeyError(f"unknown camera {name!r}; cameras: {self.camera_names()}")
+        h, w = self.camera_size(name)
+        return from_mujoco_camera(name, w, h, float(m.cam_fovy[cid]), d.cam_xpos[cid], d.cam_xmat[cid])
+
+    def calibrations(self) -> dict[str, CameraCalibration]:
+        return {n: self.calibration(n) for n in self.camera_names()}
+
+    def render(self, name: str, kind: str = "rgb") -> np.ndarray:
+        r = self.renderer(self.camera_size(name))
+        if kind == "depth":
+            r.enable_depth_rendering()
+        elif kind == "segmentation":
+            r.enable_segmentation_rendering()
+        try:
+            r.update_scene(self.data, camera=name)
+            return r.render().copy()
+        finally:
+            r.disable_depth_rendering()
+            r.disable_segmentation_rendering()
+
+    def bag_mask(self, name: str) -> np.ndarray:
+        seg = self.render(name, "segmentation")
+        return (seg[..., 1] == int(mujoco.mjtObj.mjOBJ_FLEX)) & (seg[..., 0] == self.flex_id)
+
+    def keypoints_2d(self, name: str, tolerance: float = 0.015) -> np.ndarray:
+        """(19, 3): pixel u, v and visibility (1 visible, 0 occluded or outside the image), by a depth test."""
+        cal = self.calibration(name)
+        uv, z = cal.project(self.keypoints_3d())
+        depth = self.render(name, "depth")
+        out = np.zeros((len(z), 3), dtype=np.float32)
+        out[:, :2] = uv
+        inside = cal.in_image(uv) & (z > 0)
+        for i in np.flatnonzero(inside):
+            u, v = int(uv[i, 0]), int(uv[i, 1])
+            out[i, 2] = float(z[i] <= depth[v, u] + tolerance)
+        return out
+
+    # ----------------------------------------------------------------- pose predicates
+    def ring_geometry(self) -> dict[str, dict]:
+        return ring_geometry(self.vertices, self.mesh)
+
+    def standing_pose(self) -> tuple[bool, str]:
+        return standing_pose(self.vertices, self.mesh)
+
+
+def ring_geometry(vertices: np.ndarray, mesh: BagMesh) -> dict[str, dict]:
+    """Per ring: centre, TLS normal (pointing away from the bag body), open area on its plane."""
+    from iim_lerobot.geometry.planes import fit_ring_plane
+
+    kp = vertices[mesh.keypoint_vertex]
+    body = kp[list(BODY)].mean(axis=0)
+    return {k: fit_ring_plane(kp[list(idx)], away_from=body) for k, idx in RINGS.items()}
+
+
+def standing_pose(vertices: np.ndarray, mesh: BagMesh) -> tuple[bool, str]:
+    """The standing pose, geometrically: the bottom seam on the table (mean z <= 6 cm), the mouth at least
+    8 cm above it, both handle rings raised (centre z >= 0.10 m), open (area on their TLS plane >= 25 cm^2)
+    and apart (centres >= 0.10 m apart). Whether insert-and-lift then works is decided by executing it."""
+    kp = vertices[mesh.keypoint_vertex]
+    bottom_z = vertices[mesh.bottom, 2].mean()
+    mouth_z = kp[12, 2]
+    if bottom_z > 0.06:
+        return False, f"bottom seam not on the table (mean z {bottom_z:.3f})"
+    if mouth_z - bottom_z < 0.08:
+        return False, f"mouth not above the bottom (dz {mouth_z - bottom_z:.3f})"
+    rings = ring_geometry(vertices, mesh)
+    for k, r in rings.items():
+        if r["centre"][2] < 0.10:
+            return False, f"{k} ring low (z {r['centre'][2]:.3f})"
+        if r["area"] < 25e-4:
+            return False, f"{k} ring closed (area {r['area'] * 1e4:.1f} cm^2)"
+    if np.linalg.norm(rings["left"]["centre"] - rings["right"]["centre"]) < 0.10:
+        return False, "rings interleaved or too close"
+    return True, "standing"
+
+
+def kp_vertices(mesh: BagMesh, ring: str, points: tuple[str, ...]) -> np.ndarray:
+    from iim_lerobot.skeleton import KEYPOINT_INDEX
+
+    return mesh.keypoint_vertex[[KEYPOINT_INDEX[f"{ring}_ring_{p}"] for p in points]]
+
+
+def _quat_from_minus_z(n: np.ndarray) -> np.ndarray:
+    """Quaternion (w, x, y, z) that maps the body's -z axis onto the unit vector n."""
+    n = np.asarray(n, float) / np.linalg.norm(n)
+    rot, _ = Rotation.align_vectors([n], [[0.0, 0.0, -1.0]])
+    return rot.as_quat(scalar_first=True)

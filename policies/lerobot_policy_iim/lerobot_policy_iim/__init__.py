@@ -1,0 +1,31 @@
+"""LeRobot plugin of iim-lerobot.
+
+Importing this package (LeRobot does it for every installed ``lerobot_policy_*`` distribution) registers:
+
+- ``EnvConfig`` ``plastic_bag`` (``env_config.PlasticBagEnv``): the simulated bag world;
+- ``PreTrainedConfig`` ``iim_oracle`` (``IIMOracleConfig``): the privileged simulation expert.
+
+LeRobot finds the policy class and processor factory of a type by module name
+(``configuration_x`` -> ``modeling_x`` / ``processor_x``), so those modules are imported lazily.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from .configuration_iim_oracle import IIMOracleConfig
+from .env_config import PlasticBagEnv
+
+__all__ = ["IIMOracleConfig", "IIMOraclePolicy", "PlasticBagEnv", "make_iim_oracle_pre_post_processors"]
+
+
+def __getattr__(name: str) -> Any:
+    if name == "IIMOraclePolicy":
+        from .modeling_iim_oracle import IIMOraclePolicy
+
+        return IIMOraclePolicy
+    if name == "make_iim_oracle_pre_post_processors":
+        from .processor_iim_oracle import make_iim_oracle_pre_post_processors
+
+        return make_iim_oracle_pre_post_processors
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
