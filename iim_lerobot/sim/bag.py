@@ -16,7 +16,7 @@ from iim_lerobot.sim.variants import BagParams
 BODY_ROWS = 7  # rows of quads from the bottom seam to the mouth
 HANDLE_ROWS = 4  # rows of quads from the mouth to the sealed handle top
 MOUTH_COLS = 6  # columns of quads across the mouth between the two handles
-BULGE = 0.03  # m, half opening of the rest shape: the film is modelled inflated, not doubled flat
+BULGE = 0.05  # m, half opening of the rest shape: the film is modelled inflated round the filler, not flat
 
 
 @dataclass(frozen=True)
@@ -61,7 +61,7 @@ def build_bag_mesh(p: BagParams) -> BagMesh:
         return BULGE * np.sin(np.pi * (x + W / 2) / W)
 
     for j, z in enumerate(zs):
-        ramp = min(1.0, z / (0.25 * Lb))
+        ramp = min(1.0, z / (0.12 * Lb))
         for i, x in enumerate(xs):
             if j == 0 or i in (0, nx):
                 add(("F", i, j), (x, 0.0, z), shared=True)

@@ -221,7 +221,7 @@ class BagWorld:
         f = self.params.fillers[self.filler_index]
         f_half_h = f.size[2] if f.kind == "box" else f.size[1]
         centre = np.array([0.0, 0.0, 0.15])
-        f_local = np.array([0.0, 0.0, f_half_h + 0.004])
+        f_local = np.array([0.0, 0.0, f_half_h + 0.035])  # clear of the narrow bottom seam
         if pose == "drop":
             # Dropped from a hand, not tipped out: the mouth never points more than ~70 degrees below the
             # horizon, otherwise the filler simply falls out of the open mouth.

@@ -53,9 +53,10 @@ AGENT_POS_DIM = 8  # fallback only: the env's ``agent_pos`` length when iim_lero
 
 def _state_dims() -> tuple[int, int]:
     """(environment_state, agent_pos) lengths, imported lazily from the env package."""
-    from iim_lerobot.envs import state  # lazy: the env package imports MuJoCo
+    from iim_lerobot.envs import plastic_bag, state  # lazy: the env package imports MuJoCo
 
-    return int(state.STATE_DIM), int(getattr(state, "AGENT_POS_DIM", AGENT_POS_DIM))
+    agent = getattr(state, "AGENT_POS_DIM", getattr(plastic_bag, "AGENT_POS_DIM", AGENT_POS_DIM))
+    return int(state.STATE_DIM), int(agent)
 
 
 def parse_bag(bag: str) -> str | dict[str, Any]:
