@@ -100,9 +100,10 @@ def test_bag_json_is_parsed_and_bad_json_is_refused() -> None:
 
 @needs_env
 def test_env_config_features_and_gym_kwargs() -> None:
-    from iim_lerobot.envs.state import STATE_DIM
     from lerobot.envs.utils import env_to_policy_features
     from lerobot_policy_iim.env_config import PlasticBagEnv
+
+    from iim_lerobot.envs.state import STATE_DIM
 
     for task, gym_id in [
         ("full", "iim/PlasticBag-v0"),
@@ -178,11 +179,11 @@ def test_oracle_save_and_reload_with_processors(tmp_path: Path) -> None:
 def test_oracle_select_action_matches_expert() -> None:
     import gymnasium as gym
     import numpy as np
-    from iim_lerobot.envs.state import STATE_DIM
-    from iim_lerobot.sim.expert import expert_action_from_state
     from lerobot_policy_iim.modeling_iim_oracle import IIMOraclePolicy
 
     import iim_lerobot.envs  # noqa: F401
+    from iim_lerobot.envs.state import STATE_DIM
+    from iim_lerobot.sim.expert import expert_action_from_state
 
     env = gym.make("iim/PlasticBag-v0", bag="white")
     try:

@@ -67,7 +67,10 @@ def main(argv: list[str] | None = None) -> None:
     print(f"{'bag':8s} {'ASR':>16s} {'KSR':>16s} {'FSR':>16s} {'grasps/ep':>10s}")
     for v, r in results.items():
         g = sum(r["grasps"]) / max(len(r["grasps"]), 1)
-        print(f"{v:8s} {pct(r['asr'], r['n']):>16s} {pct(r['ksr'], r['nk']):>16s} {pct(r['fsr'], r['n']):>16s} {g:10.1f}")
+        print(
+            f"{v:8s} {pct(r['asr'], r['n']):>16s} {pct(r['ksr'], r['nk']):>16s} "
+            f"{pct(r['fsr'], r['n']):>16s} {g:10.1f}"
+        )
 
 
 if __name__ == "__main__":

@@ -40,7 +40,9 @@ def snapshot(env, side: str = "side_00") -> np.ndarray:
     w = env.unwrapped.world
     s = draw_keypoints(w.render(side), w.keypoints_2d(side))
     t = draw_keypoints(w.render("top"), w.keypoints_2d("top"))
-    t = cv2.resize(t, (int(t.shape[1] * s.shape[0] / t.shape[0]), s.shape[0]), interpolation=cv2.INTER_NEAREST)
+    t = cv2.resize(
+        t, (int(t.shape[1] * s.shape[0] / t.shape[0]), s.shape[0]), interpolation=cv2.INTER_NEAREST
+    )
     return np.concatenate([t, s], axis=1)
 
 

@@ -148,7 +148,8 @@ class PlasticBagEnv(gym.Env):
                 if a.kind is A.Primitive.P2:
                     if np.linalg.norm(a.L[:2] - a.R[:2]) < 0.03:
                         raise ValueError(
-                            f"p2 grasp points L={a.L.round(3).tolist()} and R={a.R.round(3).tolist()} are closer "
+                            f"p2 grasp points L={a.L.round(3).tolist()} and R={a.R.round(3).tolist()} "
+                            "are closer "
                             "than the 3 cm the two grippers need"
                         )
                     grasps["left"] = (a.L, a.theta_L)

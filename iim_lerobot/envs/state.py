@@ -43,7 +43,14 @@ class EnvState:
 
 def encode_state(s: EnvState) -> np.ndarray:
     return np.concatenate(
-        [[s.stage, s.grasps], s.gripper_right, s.gripper_left, s.filler_pose, s.keypoints.ravel(), s.vertices.ravel()]
+        [
+            [s.stage, s.grasps],
+            s.gripper_right,
+            s.gripper_left,
+            s.filler_pose,
+            s.keypoints.ravel(),
+            s.vertices.ravel(),
+        ]
     ).astype(np.float32)
 
 

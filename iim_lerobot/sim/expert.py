@@ -9,7 +9,17 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from iim_lerobot.actions import GOAL, WORKSPACE_HIGH, WORKSPACE_LOW, MacroAction, PlaceSide, Primitive, R, L, encode
+from iim_lerobot.actions import (
+    GOAL,
+    WORKSPACE_HIGH,
+    WORKSPACE_LOW,
+    L,
+    MacroAction,
+    PlaceSide,
+    Primitive,
+    R,
+    encode,
+)
 from iim_lerobot.envs.state import STAGE_ADJUST, STAGE_KNOT1, STAGE_KNOT2, decode_state
 from iim_lerobot.planning.placement import placement_side
 from iim_lerobot.sim import cameras as rig

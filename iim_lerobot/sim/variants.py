@@ -10,7 +10,7 @@ from dataclasses import asdict, dataclass, field, fields, replace
 
 @dataclass(frozen=True)
 class Filler:
-    """A rigid object put in the bottom of the bag: ``box`` (half sizes) or ``bottle`` (radius, half height)."""
+    """A rigid object in the bottom of the bag: ``box`` (half sizes) or ``bottle`` (radius, half height)."""
 
     kind: str = "box"
     size: tuple[float, ...] = (0.07, 0.025, 0.06)

@@ -74,7 +74,9 @@ def build_scene_xml(p: BagParams, mesh: BagMesh, filler: Filler, side_views: int
     side = []
     for name, pos in zip(rig.side_view_names(side_views), rig.side_view_positions(side_views), strict=True):
         xy = rig.look_at_xyaxes(pos, rig.SIDE_TARGET)
-        side.append(f'<camera name="{name}" pos="{_fmt(pos)}" xyaxes="{_fmt(xy)}" fovy="{rig.SIDE_FOVY_DEG}"/>')
+        side.append(
+            f'<camera name="{name}" pos="{_fmt(pos)}" xyaxes="{_fmt(xy)}" fovy="{rig.SIDE_FOVY_DEG}"/>'
+        )
     if filler.kind == "box":
         fgeom = f'<geom name="filler" type="box" size="{_fmt(filler.size)}" mass="{filler.mass}"'
     else:
@@ -88,7 +90,8 @@ def build_scene_xml(p: BagParams, mesh: BagMesh, filler: Filler, side_views: int
             f'contype="0" conaffinity="0" rgba=".15 .15 .15 1"/>'
             f'<geom name="finger_{arm}" type="capsule" fromto="0 0 0 0 0 {FINGER_LENGTH}" '
             f'size="{FINGER_RADIUS}" contype="1" conaffinity="1" rgba=".3 .3 .3 1" friction="1.0"/>'
-            f'<camera name="wrist_{arm}" pos="0 -0.12 {FINGER_LENGTH + 0.1}" mode="targetbody" target="filler" '
+            f'<camera name="wrist_{arm}" pos="0 -0.12 {FINGER_LENGTH + 0.1}" mode="targetbody" '
+            f'target="filler" '
             f'fovy="{rig.WRIST_FOVY_DEG}"/></body>'
         )
     eqs = [
@@ -169,7 +172,9 @@ class BagWorld:
         fb = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "filler")
         self.filler_qadr = m.jnt_qposadr[m.body_jntadr[fb]]
         self.filler_dadr = m.jnt_dofadr[m.body_jntadr[fb]]
-        self.mocap = {a: m.body_mocapid[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, f"grip_{a}")] for a in ARMS}
+        self.mocap = {
+            a: m.body_mocapid[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, f"grip_{a}")] for a in ARMS
+        }
         self.finger = {a: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, f"finger_{a}") for a in ARMS}
         self.eq0 = {a: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_EQUALITY, f"hold_{a}_0") for a in ARMS}
         self.flex_id = 0
@@ -269,7 +274,10 @@ class BagWorld:
         dofs = np.concatenate([self.vert_dadr + k for k in range(3)])
         while d.time - t0 < max_time and not self.health.unstable:
             self.step_time(0.1)
-            if np.abs(d.qvel[dofs]).max() < speed and np.abs(d.qvel[self.filler_dadr : self.filler_dadr + 6]).max() < 4 * speed:
+            if (
+                np.abs(d.qvel[dofs]).max() < speed
+                and np.abs(d.qvel[self.filler_dadr : self.filler_dadr + 6]).max() < 4 * speed
+            ):
                 break
         self.check_health()
         return d.time - t0
@@ -284,7 +292,9 @@ class BagWorld:
         centroid = v.mean(axis=0)
         if np.linalg.norm(fp - centroid) > 0.8 * self.params.length:
             self.health.filler_out = True
-        if (np.abs(centroid[0]) > TABLE_HALF[0] or np.abs(centroid[1]) > TABLE_HALF[1]) or v[:, 2].min() < -0.1:
+        if (np.abs(centroid[0]) > TABLE_HALF[0] or np.abs(centroid[1]) > TABLE_HALF[1]) or v[
+            :, 2
+        ].min() < -0.1:
             self.health.off_table = True
         return self.health
 
@@ -429,7 +439,9 @@ class BagWorld:
                 return info
             d.mocap_quat[self.mocap[arm]] = _quat_from_minus_z(n)
             d.mocap_pos[self.mocap[arm]] = end
-            top = np.concatenate([self.mesh.apex[arm], kp_vertices(self.mesh, arm, ("front_top", "back_top"))])
+            top = np.concatenate(
+                [self.mesh.apex[arm], kp_vertices(self.mesh, arm, ("front_top", "back_top"))]
+            )
             self._hold(arm, top)
         mujoco.mj_forward(self.model, d)
         mid = np.mean([self.gripper_pos(a) for a in rings], axis=0)
@@ -454,25 +466,13 @@ class BagWorld:
             info["success"] = True
         return info
 
-    def _finger_touches_film(self, arm: str) -> bool:
-        """True if the finger capsule already overlaps film at its start pose (it would have to pass through)."""
-        m, d = self.model, self.data
-        gp = d.mocap_pos[self.mocap[arm]]
-        Rg = np.zeros(9)
-        mujoco.mju_quat2Mat(Rg, d.mocap_quat[self.mocap[arm]])
-        axis = Rg.reshape(3, 3)[:, 2]
-        rel = self.vertices - gp
-        t = np.clip(rel @ axis, 0, FINGER_LENGTH)
-        dist = np.linalg.norm(rel - t[:, None] * axis, axis=1)
-        return bool(dist.min() < FINGER_RADIUS + 0.004)
-
     # ----------------------------------------------------------------- knot (proxy)
     def knot_layers(self, handle: str, layer: str) -> np.ndarray:
         return (self.mesh.handle_back if layer == "back" else self.mesh.handle_front)[handle]
 
     def knot_action(self, action: int, goal: np.ndarray) -> dict:
         """Ian knot from the in-air initial stage, as a proxy of the two motion primitives.
-        Action 1: the right gripper closes at ``goal``; it succeeds when the goal lies within KNOT_TOLERANCE of
+        Action 1: the right gripper closes at ``goal``; it succeeds when the goal is within KNOT_TOLERANCE of
         the rear (back) layer of the left handle and nearer to it than to the front layer; the right gripper
         then holds that film and draws it to the right, and the left arm backs off.
         Action 2: the right gripper turns 90 degrees and the left gripper closes at ``goal``: it succeeds
@@ -545,7 +545,7 @@ class BagWorld:
         return (seg[..., 1] == int(mujoco.mjtObj.mjOBJ_FLEX)) & (seg[..., 0] == self.flex_id)
 
     def keypoints_2d(self, name: str, tolerance: float = 0.015) -> np.ndarray:
-        """(19, 3): pixel u, v and visibility (1 visible, 0 occluded or outside the image), by a depth test."""
+        """(19, 3): pixel u, v and visibility (1 visible, 0 occluded or off the image), by a depth test."""
         cal = self.calibration(name)
         uv, z = cal.project(self.keypoints_3d())
         depth = self.render(name, "depth")

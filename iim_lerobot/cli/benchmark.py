@@ -1,0 +1,84 @@
+"""iim-benchmark (simulation figures for now): wall seconds per primitive and per episode on one core,
+steps per second, render ms per image, the DI rate (a direct insert-and-lift right after the drop, with the
+ground-truth rings) and the expert's ASR per variant. The paper's Table 1 rows come with the policy issue."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import mujoco  # noqa: E402
+import numpy as np  # noqa: E402
+from tqdm import tqdm  # noqa: E402
+
+from iim_lerobot.sim.variants import VARIANTS  # noqa: E402
+from iim_lerobot.sim.world import ARMS, BagWorld  # noqa: E402
+
+PROTOTYPE_PICK_PLACE_S = 6.0  # DESIGN.md section 6: the ~240-vertex prototype, one pick-and-place
+
+
+def di_rate(variant: str, drops: int, seed0: int = 1000) -> tuple[int, int]:
+    w = BagWorld(VARIANTS[variant])
+    ok = 0
+    for s in tqdm(range(seed0, seed0 + drops), desc=f"DI {variant}", leave=False):
+        w.reset(s, pose="drop")
+        rings = w.ring_geometry()
+        ok += bool(w.insert_and_lift({a: (rings[a]["centre"], -rings[a]["normal"]) for a in ARMS})["success"])
+    return ok, drops
+
+
+def speed(variant: str = "white", n: int = 3) -> dict:
+    from iim_lerobot.envs.state import EnvState, encode_state
+    from iim_lerobot.sim.expert import expert_action
+
+    w = BagWorld(VARIANTS[variant])
+    out = {"pick_place_s": [], "steps_per_s": [], "render_top_ms": [], "render_side_ms": []}
+    for s in range(n):
+        w.reset(s, pose="drop")
+        st = EnvState(
+            0, 0, w.gripper_pos("right"), w.gripper_pos("left"), w.filler_pose(), w.keypoints_3d(), w.vertices
+        )
+        a = expert_action(encode_state(st))
+        grasps = {"right": (a.R, a.theta_R)}
+        t, t_sim = time.perf_counter(), w.data.time
+        w.pick_and_place(grasps, int(a.place))
+        dt = time.perf_counter() - t
+        out["pick_place_s"].append(dt)
+        out["steps_per_s"].append((w.data.time - t_sim) / 0.004 / dt)
+        for cam, key in (("top", "render_top_ms"), ("side_00", "render_side_ms")):
+            t = time.perf_counter()
+            for _ in range(10):
+                w.render(cam)
+            out[key].append((time.perf_counter() - t) * 100)
+    return {k: float(np.mean(v)) for k, v in out.items()}
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--drops", type=int, default=100, help="seeded drops per variant for the DI rate")
+    ap.add_argument("--variants", nargs="+", default=list(VARIANTS))
+    ap.add_argument("--skip-di", action="store_true")
+    args = ap.parse_args(argv)
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    print(f"mujoco {mujoco.__version__}, one thread")
+    sp = speed()
+    print(
+        f"pick-and-place (p1, with settling): {sp['pick_place_s']:.2f} s wall "
+        f"(prototype {PROTOTYPE_PICK_PLACE_S:.0f} s: ratio {sp['pick_place_s'] / PROTOTYPE_PICK_PLACE_S:.2f})"
+    )
+    print(
+        f"physics: {sp['steps_per_s']:.0f} steps/s; render top 160x120: {sp['render_top_ms']:.1f} ms, "
+        f"side 320x240: {sp['render_side_ms']:.1f} ms"
+    )
+    if not args.skip_di:
+        for v in args.variants:
+            k, n = di_rate(v, args.drops)
+            flag = "  <- world too easy (> 20%)" if k / n > 0.2 else ""
+            print(f"DI rate {v:6s}: {100 * k / n:5.1f}% ({k}/{n}); paper 4%{flag}")
+
+
+if __name__ == "__main__":
+    main()
