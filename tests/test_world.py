@@ -1,0 +1,125 @@
+"""The bag mesh and the bag world: rest geometry, deterministic drops, health, cameras, jaw capture."""
+
+import cv2
+import numpy as np
+import pytest
+
+from iim_lerobot.sim.bag import build_bag_mesh
+from iim_lerobot.sim.variants import VARIANTS
+
+# ------------------------------------------------------------------------------------------- mesh
+
+
+def test_keypoint_vertices_are_distinct():
+    mesh = build_bag_mesh(VARIANTS["white"])
+    kv = mesh.keypoint_vertex
+    assert kv.shape == (19,)
+    assert len(set(kv.tolist())) == 19
+    assert kv.min() >= 0 and kv.max() < len(mesh.points)
+
+
+def test_rest_mesh_matches_white_params():
+    p = VARIANTS["white"]
+    mesh = build_bag_mesh(p)
+    x, z = mesh.points[:, 0], mesh.points[:, 2]
+    assert abs((x.max() - x.min()) - p.width) < 1e-9
+    assert abs(z.max() - p.length) < 1e-9
+    assert abs(z.min()) < 1e-9  # the bottom seam is at z = 0
+
+
+def test_triangles_are_non_degenerate():
+    mesh = build_bag_mesh(VARIANTS["white"])
+    tri = mesh.triangles
+    assert tri.ndim == 2 and tri.shape[1] == 3 and len(tri) > 0
+    assert tri.min() >= 0 and tri.max() < len(mesh.points)
+    distinct = (tri[:, 0] != tri[:, 1]) & (tri[:, 1] != tri[:, 2]) & (tri[:, 0] != tri[:, 2])
+    assert distinct.all(), f"{int((~distinct).sum())} triangles repeat a vertex"
+
+
+# ------------------------------------------------------------------------------------------- world
+
+
+def test_drop_is_deterministic_per_seed(white_world):
+    w = white_world
+    w.reset(3)
+    a = w.vertices
+    w.reset(3)
+    b = w.vertices
+    assert np.all(np.isfinite(a))
+    assert np.array_equal(a, b), f"max difference {np.abs(a - b).max():.3g} m for the same seed"
+    w.reset(4)
+    c = w.vertices
+    assert not np.array_equal(a, c)
+    assert np.abs(a - c).max() > 1e-3
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_drop_is_healthy(white_world, seed):
+    w = white_world
+    w.reset(seed)
+    h = w.health
+    assert h.ok, f"seed {seed}: unstable={h.unstable} filler_out={h.filler_out} off_table={h.off_table} {h.notes}"
+    v = w.vertices
+    assert np.all(np.isfinite(v))
+    assert v[:, 2].min() > -0.01, "film below the table surface"
+    assert v[:, 2].max() < 0.5, "film still in the air after the drop settled"
+
+
+@pytest.mark.parametrize("seed", [0, 2])
+def test_visible_keypoints_land_on_the_bag_mask(white_world, seed):
+    w = white_world
+    w.reset(seed)
+    kp = w.keypoints_2d("top")
+    mask = w.bag_mask("top")
+    h, wd = w.camera_size("top")
+    assert kp.shape == (19, 3)
+    assert mask.shape == (h, wd) and mask.dtype == bool
+    assert mask.any(), "the bag is not in the top view"
+    dil = cv2.dilate(mask.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+    vis = kp[:, 2] > 0.5
+    assert vis.sum() >= 3, f"only {int(vis.sum())} keypoints visible from the top"
+    u = kp[vis, 0].astype(int)
+    v = kp[vis, 1].astype(int)
+    hit = dil[v, u]
+    assert hit.mean() >= 0.9, f"{int((~hit).sum())} of {len(hit)} visible keypoints fall off the bag mask"
+
+
+def test_side_calibration_round_trip(white_world):
+    w = white_world
+    w.reset(0)
+    cal = w.calibration("side_03")
+    X = w.keypoints_3d()
+    uv, depth = cal.project(X)
+    assert np.all(depth > 0)
+    np.testing.assert_allclose(cal.backproject(uv, depth), X, rtol=0, atol=1e-6)
+
+
+def test_top_camera_field_of_view_at_table_height(white_world):
+    cal = white_world.calibration("top")
+    height = cal.camera_center[2]
+    assert height > 0.3
+    corners = np.array([[0.0, 0.0], [cal.width, 0.0], [0.0, cal.height], [cal.width, cal.height]])
+    P = cal.backproject(corners, np.full(4, height))
+    np.testing.assert_allclose(P[:, 2], 0.0, atol=1e-9)  # depth = camera height lands on the table
+    np.testing.assert_allclose(np.abs(P[:, 0]), 0.377, atol=2e-3)
+    np.testing.assert_allclose(np.abs(P[:, 1]), 0.283, atol=2e-3)
+    assert P[:, 0].max() - P[:, 0].min() == pytest.approx(0.754, abs=2e-3)
+    assert P[:, 1].max() - P[:, 1].min() == pytest.approx(0.566, abs=2e-3)
+
+
+# ------------------------------------------------------------------------------------------- capture
+
+
+def test_jaw_capture_misses_above_film_and_catches_below_a_vertex(white_world):
+    w = white_world
+    w.reset(1)
+    v = w.vertices
+    top = int(np.argmax(v[:, 2]))
+    above = v[top] + np.array([0.0, 0.0, 0.05])
+    for yaw in (0.0, 0.7, np.pi / 2):
+        assert len(w.jaw_capture(above, yaw)) == 0, f"closing 5 cm above the film captured film (yaw {yaw})"
+    for k in (top, int(np.argmin(v[:, 2])), int(w.mesh.keypoint_vertex[12])):
+        got = w.jaw_capture(v[k] - np.array([0.0, 0.0, 0.01]), 0.3)
+        assert k in set(got.tolist()), f"closing 1 cm below vertex {k} did not capture it"
+        # everything captured lies near the jaw box, not across the bag
+        assert np.linalg.norm(v[got, :2] - v[k, :2], axis=1).max() < 0.15
