@@ -58,7 +58,9 @@ def test_drop_is_healthy(white_world, seed):
     w = white_world
     w.reset(seed)
     h = w.health
-    assert h.ok, f"seed {seed}: unstable={h.unstable} filler_out={h.filler_out} off_table={h.off_table} {h.notes}"
+    assert h.ok, (
+        f"seed {seed}: unstable={h.unstable} filler_out={h.filler_out} off_table={h.off_table} {h.notes}"
+    )
     v = w.vertices
     assert np.all(np.isfinite(v))
     assert v[:, 2].min() > -0.01, "film below the table surface"
