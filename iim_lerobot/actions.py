@@ -20,6 +20,11 @@ idx   name       meaning
 
 The table frame: origin at the table centre on its surface, x to the robot's right, y away from the
 robot, z up. Unused fields are ignored (set them to 0).
+
+``ACTION_LOW`` / ``ACTION_HIGH`` bound every field (the gymnasium action space is built from them): points
+lie in the workspace box, angles in [-pi, pi], directions in [-1, 1]^3 (normalised on decode), and the two
+rounded fields stop short of the half-integers so that every vector in the box rounds to a valid value.
+A vector inside the box is well formed; whether its primitive fits the episode's stage is the env's call.
 """
 
 from __future__ import annotations
@@ -68,6 +73,43 @@ ACTION_NAMES: tuple[str, ...] = (
 # Where the arms may act (table frame, metres): the C_right field of view and the reachable heights.
 WORKSPACE_LOW = np.array([-0.377, -0.283, 0.0])
 WORKSPACE_HIGH = np.array([0.377, 0.283, 0.70])
+
+_PI = float(np.float32(np.pi))  # float32-representable, so a sampled float32 angle never exceeds it
+_ROUND_MARGIN = 0.49
+
+
+def _bounds() -> tuple[np.ndarray, np.ndarray]:
+    low = np.zeros(ACTION_DIM, dtype=np.float32)
+    high = np.zeros(ACTION_DIM, dtype=np.float32)
+    low[KIND], high[KIND] = min(Primitive) - _ROUND_MARGIN, max(Primitive) + _ROUND_MARGIN
+    for pt in (R, L, GOAL):
+        low[pt], high[pt] = WORKSPACE_LOW, WORKSPACE_HIGH
+    for th in (THETA_R, THETA_L):
+        low[th], high[th] = -_PI, _PI
+    low[PLACE], high[PLACE] = min(PlaceSide) - _ROUND_MARGIN, max(PlaceSide) + _ROUND_MARGIN
+    for n in (N_R, N_L):
+        low[n], high[n] = -1.0, 1.0
+    return low, high
+
+
+ACTION_LOW, ACTION_HIGH = _bounds()
+
+
+def _idx(*fields: int | slice) -> tuple[int, ...]:
+    out: list[int] = []
+    for f in fields:
+        out.extend(range(f.start, f.stop) if isinstance(f, slice) else [f])
+    return tuple(out)
+
+
+# The fields each primitive reads; the others are ignored, so a policy's leftovers there do no harm.
+USED_FIELDS: dict[Primitive, tuple[int, ...]] = {
+    Primitive.P1: _idx(KIND, R, THETA_R, PLACE),
+    Primitive.P2: _idx(KIND, R, THETA_R, L, THETA_L, PLACE),
+    Primitive.END: _idx(KIND, R, L, N_R, N_L),
+    Primitive.KNOT1: _idx(KIND, GOAL),
+    Primitive.KNOT2: _idx(KIND, GOAL),
+}
 
 
 @dataclass(frozen=True)
@@ -120,10 +162,17 @@ def decode(vec: np.ndarray) -> MacroAction:
     k = int(round(v[KIND]))
     if k not in {p.value for p in Primitive}:
         raise ValueError(f"action field kind={v[KIND]} is not one of {[p.value for p in Primitive]}")
+    tol = 1e-5
+    for i in USED_FIELDS[Primitive(k)]:
+        if ACTION_NAMES[i][:2] in ("R_", "L_", "go"):
+            continue  # points get the workspace message below, which names the whole point
+        if not ACTION_LOW[i] - tol <= v[i] <= ACTION_HIGH[i] + tol:
+            raise ValueError(
+                f"action field {ACTION_NAMES[i]}={v[i]:.4g} is outside its range "
+                f"[{ACTION_LOW[i]:.4g}, {ACTION_HIGH[i]:.4g}]"
+            )
     kind = Primitive(k)
-    place = int(round(v[PLACE]))
-    if place not in (-1, 0, 1):
-        raise ValueError(f"action field place={v[PLACE]} must be -1, 0 or 1")
+    place = int(round(v[PLACE])) if PLACE in USED_FIELDS[kind] else int(PlaceSide.STAY)
     a = MacroAction(
         kind=kind,
         R=v[R].copy(),
@@ -142,7 +191,14 @@ def decode(vec: np.ndarray) -> MacroAction:
     if kind in (Primitive.KNOT1, Primitive.KNOT2):
         _check_point("goal", a.goal)
     if kind is Primitive.END:
+        normals = {}
         for name, n in (("n_R", a.n_R), ("n_L", a.n_L)):
-            if not 0.5 < np.linalg.norm(n) < 1.5:
-                raise ValueError(f"action field {name}={np.round(n, 3).tolist()} must be a unit direction")
+            norm = float(np.linalg.norm(n))
+            # Only the direction matters; a vector this short has no reliable direction.
+            if norm < 1e-3:
+                raise ValueError(
+                    f"action field {name}={np.round(n, 4).tolist()} has no direction (norm {norm:.2g})"
+                )
+            normals[name] = n / norm
+        a = MacroAction(**{**a.__dict__, **normals})
     return a

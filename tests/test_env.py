@@ -13,9 +13,9 @@ from iim_lerobot.sim.variants import resolve_bag
 
 SMALL = {"side_views": 3, "top_size": (48, 64), "side_size": (48, 64), "wrist_size": (48, 64)}
 
-# Seed of the full-task expert episode, found by trying seeds 0..5 once each (white bag, side_views=3):
-# 0, 2, 4 and 5 succeeded, 1 and 3 did not (an earlier version of the lead's code solved none of them and
-# had its p2 rejected by the env on seeds 1 and 2). A random-pick policy does not reach standing on seed 4.
+# Seed of the full-task expert episode (white bag, side_views=3). With the current world the expert's
+# adjust-task ASR on white seeds 0..9 was 9/10 (seed 6 failed); seed 4 needs one p2 and is quick. A
+# random-pick policy does not reach standing on it (it did on seed 3: the relaxed ring rule lets luck in).
 EXPERT_SEED = 4
 
 
@@ -75,17 +75,42 @@ def test_random_picks_do_not_reach_standing():
         env.close()
 
 
-@pytest.mark.xfail(
-    reason="known defect: the action Box admits primitives invalid for the stage (KNOT while adjusting), "
-    "which step() refuses with a ValueError, so check_env's sampled actions fail; see the issue note",
-    strict=False,
-)
 def test_adjust_env_passes_the_gymnasium_checker():
     from gymnasium.utils.env_checker import check_env
 
     env = gym.make("iim/PlasticBagAdjust-v0", bag="white", **SMALL)
     try:
         check_env(env.unwrapped, skip_render_check=True)
+    finally:
+        env.close()
+
+
+def test_every_vector_in_the_action_box_decodes():
+    """The space is built from the per-field bounds, so a sampled vector is always well formed."""
+    space = gym.spaces.Box(A.ACTION_LOW, A.ACTION_HIGH, dtype=np.float32)
+    space.seed(0)
+    kinds = set()
+    for _ in range(2000):
+        a = A.decode(space.sample())
+        kinds.add(a.kind)
+        if a.kind is A.Primitive.END:
+            assert abs(np.linalg.norm(a.n_R) - 1) < 1e-9
+    assert kinds == set(A.Primitive)
+    # the extreme corners round to valid values too
+    A.decode(A.ACTION_LOW)
+    A.decode(A.ACTION_HIGH)
+
+
+def test_stage_invalid_primitive_fails_the_episode_and_moves_nothing():
+    env = PlasticBagEnv(task="adjust", bag="white", **SMALL)
+    try:
+        env.reset(seed=1)
+        before = env.world.vertices.copy()
+        a = A.encode(A.MacroAction(A.Primitive.KNOT1, R=np.zeros(3), goal=np.array([0.0, 0.0, 0.3])))
+        _, reward, terminated, _, info = env.step(a)
+        assert terminated and reward == 0.0 and not info["is_success"]
+        assert "KNOT1" in info["invalid_action"] and "adjusting" in info["invalid_action"]
+        np.testing.assert_array_equal(env.world.vertices, before)
     finally:
         env.close()
 

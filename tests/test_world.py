@@ -109,6 +109,26 @@ def test_top_camera_field_of_view_at_table_height(white_world):
     assert P[:, 1].max() - P[:, 1].min() == pytest.approx(0.566, abs=2e-3)
 
 
+def test_world_free_top_calibration_matches_the_scene_camera(white_world):
+    from iim_lerobot.sim.cameras import top_calibration
+
+    scene = white_world.calibration("top")
+    free = top_calibration((scene.height, scene.width))
+    np.testing.assert_allclose(free.K, scene.K, atol=1e-9)
+    np.testing.assert_allclose(free.T_world_camera, scene.T_world_camera, atol=1e-9)
+
+
+def test_expert_top_mask_matches_the_rendered_mask(white_world):
+    """The expert's rasterised silhouette (placement rule input) against MuJoCo's segmentation render."""
+    from iim_lerobot.sim.expert import top_mask
+
+    white_world.reset(0, pose="drop")
+    rendered = white_world.bag_mask("top")
+    raster = top_mask(white_world.vertices, rendered.shape)
+    iou = (rendered & raster).sum() / (rendered | raster).sum()
+    assert iou > 0.9, f"IoU {iou:.3f}"
+
+
 # ------------------------------------------------------------------------------------------- capture
 
 

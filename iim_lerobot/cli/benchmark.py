@@ -14,6 +14,7 @@ import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
+from iim_lerobot.envs.plastic_bag import MAX_GRASPS  # noqa: E402
 from iim_lerobot.sim.variants import VARIANTS  # noqa: E402
 from iim_lerobot.sim.world import ARMS, BagWorld  # noqa: E402
 
@@ -30,29 +31,54 @@ def di_rate(variant: str, drops: int, seed0: int = 1000) -> tuple[int, int]:
     return ok, drops
 
 
+def expert_asr(variant: str, episodes: int, seed0: int = 0) -> dict:
+    """The expert on the adjust task (drop -> standing -> insert-and-lift): ASR, grasps, wall s/episode."""
+    from iim_lerobot.cli.rollout import run_expert_episode
+    from iim_lerobot.envs.plastic_bag import PlasticBagEnv
+
+    tiny = (24, 32)  # the expert reads the ground truth; images are not needed for this figure
+    env = PlasticBagEnv(
+        task="adjust", bag=variant, side_views=1, top_size=tiny, side_size=tiny, wrist_size=tiny
+    )
+    ok, grasps, walls = 0, [], []
+    for s in tqdm(range(seed0, seed0 + episodes), desc=f"expert {variant}", leave=False):
+        t = time.perf_counter()
+        ep = run_expert_episode(env, variant, s)
+        walls.append(time.perf_counter() - t)
+        ok += ep.adjusted
+        if ep.adjusted:
+            grasps.append(ep.grasps)
+    env.close()
+    return {
+        "asr": ok / episodes,
+        "n": episodes,
+        "grasps_mean": float(np.mean(grasps)) if grasps else float("nan"),
+        "grasps_median": float(np.median(grasps)) if grasps else float("nan"),
+        "episode_s": float(np.mean(walls)),
+    }
+
+
 def speed(variant: str = "white", n: int = 3) -> dict:
-    from iim_lerobot.envs.state import EnvState, encode_state
+    from iim_lerobot.envs.plastic_bag import PlasticBagEnv
     from iim_lerobot.sim.expert import expert_action
 
-    w = BagWorld(VARIANTS[variant])
+    env = PlasticBagEnv(task="adjust", bag=variant)
+    w = env.world
     out = {"pick_place_s": [], "steps_per_s": [], "render_top_ms": [], "render_side_ms": []}
     for s in range(n):
         w.reset(s, pose="drop")
-        st = EnvState(
-            0, 0, w.gripper_pos("right"), w.gripper_pos("left"), w.filler_pose(), w.keypoints_3d(), w.vertices
-        )
-        a = expert_action(encode_state(st))
-        grasps = {"right": (a.R, a.theta_R)}
+        a = expert_action(env.environment_state())
         t, t_sim = time.perf_counter(), w.data.time
-        w.pick_and_place(grasps, int(a.place))
+        w.pick_and_place({"right": (a.R, a.theta_R)}, int(a.place))  # always p1: the figure the target names
         dt = time.perf_counter() - t
         out["pick_place_s"].append(dt)
-        out["steps_per_s"].append((w.data.time - t_sim) / 0.004 / dt)
+        out["steps_per_s"].append((w.data.time - t_sim) / w.model.opt.timestep / dt)
         for cam, key in (("top", "render_top_ms"), ("side_00", "render_side_ms")):
             t = time.perf_counter()
             for _ in range(10):
                 w.render(cam)
             out[key].append((time.perf_counter() - t) * 100)
+    env.close()
     return {k: float(np.mean(v)) for k, v in out.items()}
 
 
@@ -61,6 +87,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--drops", type=int, default=100, help="seeded drops per variant for the DI rate")
     ap.add_argument("--variants", nargs="+", default=list(VARIANTS))
     ap.add_argument("--skip-di", action="store_true")
+    ap.add_argument("--episodes", type=int, default=0, help="expert adjust-task episodes per variant (ASR)")
     args = ap.parse_args(argv)
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     print(f"mujoco {mujoco.__version__}, one thread")
@@ -78,6 +105,15 @@ def main(argv: list[str] | None = None) -> None:
             k, n = di_rate(v, args.drops)
             flag = "  <- world too easy (> 20%)" if k / n > 0.2 else ""
             print(f"DI rate {v:6s}: {100 * k / n:5.1f}% ({k}/{n}); paper 4%{flag}")
+    if args.episodes:
+        for v in args.variants:
+            r = expert_asr(v, args.episodes)
+            flag = "  <- below the 90% target" if r["asr"] < 0.9 else ""
+            print(
+                f"expert {v:6s}: ASR {100 * r['asr']:5.1f}% of {r['n']} within {MAX_GRASPS} grasps, "
+                f"grasps mean {r['grasps_mean']:.1f} median {r['grasps_median']:.0f} (paper ~4), "
+                f"{r['episode_s']:.1f} s/episode{flag}"
+            )
 
 
 if __name__ == "__main__":

@@ -28,6 +28,7 @@ from iim_lerobot.sim.world import ARMS, BagWorld
 MAX_GRASPS = 10
 TASKS = ("full", "adjust", "knot")
 MAX_STEPS = {"full": MAX_GRASPS + 3, "adjust": MAX_GRASPS + 1, "knot": 2}
+MIN_GRASP_SEPARATION = 0.03  # m between the p2 grasp points: two 2F-85 jaws cannot close closer
 AGENT_POS_DIM = 8  # right gripper xyz, left gripper xyz, right held, left held
 
 
@@ -63,7 +64,7 @@ class PlasticBagEnv(gym.Env):
                 "environment_state": spaces.Box(-np.inf, np.inf, (STATE_DIM,), dtype=np.float32),
             }
         )
-        self.action_space = spaces.Box(-10.0, 10.0, (A.ACTION_DIM,), dtype=np.float32)
+        self.action_space = spaces.Box(A.ACTION_LOW, A.ACTION_HIGH, dtype=np.float32)
         self.stage = STAGE_ADJUST
         self.grasps = 0
         self._seed = 0
@@ -81,12 +82,17 @@ class PlasticBagEnv(gym.Env):
             vertices=w.vertices,
         )
 
+    def environment_state(self) -> np.ndarray:
+        """The privileged ``environment_state`` row (layout in ``iim_lerobot.envs.state``) of the current
+        world, without rendering: what the expert reads."""
+        return encode_state(self._state())
+
     def _obs(self) -> dict:
         w = self.world
         held = [float(len(w.held[a]) > 0) for a in ARMS]
         agent = np.concatenate([w.gripper_pos("right"), w.gripper_pos("left"), held]).astype(np.float32)
         pixels = {name: w.render(name) for name in w.camera_names()}
-        state = encode_state(self._state())
+        state = self.environment_state()
         if not np.all(np.isfinite(state)):
             raise FloatingPointError("environment_state holds non-finite values after the health check")
         return {"pixels": pixels, "agent_pos": agent, "environment_state": state}
@@ -140,36 +146,33 @@ class PlasticBagEnv(gym.Env):
             raise RuntimeError("step() called after the episode ended; call reset()")
         a = A.decode(action)
         extra: dict = {"primitive": a.kind.name}
-        success, terminated = False, False
         w = self.world
+        refusal = self._refusal(a)
+        if refusal is not None:
+            # A well-formed action whose primitive does not fit the stage (a knot while adjusting, p2 with
+            # the grippers on top of each other) ends the episode as a failure and moves nothing: a policy
+            # learns that it failed, and a recording never holds a primitive the robot could not execute.
+            self.stage = STAGE_DONE
+            return self._obs(), 0.0, True, False, self._info(False, invalid_action=refusal, **extra)
+        success, terminated = False, False
         if self.stage == STAGE_ADJUST:
             if a.kind in (A.Primitive.P1, A.Primitive.P2):
                 grasps = {"right": (a.R, a.theta_R)}
                 if a.kind is A.Primitive.P2:
-                    if np.linalg.norm(a.L[:2] - a.R[:2]) < 0.03:
-                        raise ValueError(
-                            f"p2 grasp points L={a.L.round(3).tolist()} and R={a.R.round(3).tolist()} "
-                            "are closer "
-                            "than the 3 cm the two grippers need"
-                        )
                     grasps["left"] = (a.L, a.theta_L)
                 extra.update(w.pick_and_place(grasps, int(a.place)))
                 self.grasps += 1
                 if self.grasps >= MAX_GRASPS:
                     terminated = True
-            elif a.kind is A.Primitive.END:
+            else:
                 res = w.insert_and_lift({"right": (a.R, a.n_R), "left": (a.L, a.n_L)})
                 extra["insert_and_lift"] = res
                 if self.task == "adjust" or not res["success"]:
                     success, terminated = res["success"], True
                 else:
                     self.stage = STAGE_KNOT1
-            else:
-                raise ValueError(f"action kind {a.kind.name} is not allowed while adjusting (p1, p2 or end)")
-        elif self.stage in (STAGE_KNOT1, STAGE_KNOT2):
+        else:
             want = A.Primitive.KNOT1 if self.stage == STAGE_KNOT1 else A.Primitive.KNOT2
-            if a.kind is not want:
-                raise ValueError(f"action kind {a.kind.name} given where the knot needs {want.name}")
             res = w.knot_action(1 if want is A.Primitive.KNOT1 else 2, a.goal)
             extra["knot"] = res
             if not res["success"]:
@@ -185,6 +188,22 @@ class PlasticBagEnv(gym.Env):
             self.stage = STAGE_DONE
         obs = self._obs()
         return obs, float(success), terminated, False, self._info(success, **extra)
+
+    def _refusal(self, a: A.MacroAction) -> str | None:
+        """Why a well-formed action cannot run in the current stage, or None when it can."""
+        if self.stage == STAGE_ADJUST:
+            if a.kind not in (A.Primitive.P1, A.Primitive.P2, A.Primitive.END):
+                return f"action kind {a.kind.name} is not allowed while adjusting (P1, P2 or END)"
+            if a.kind is A.Primitive.P2 and np.linalg.norm(a.L[:2] - a.R[:2]) < MIN_GRASP_SEPARATION:
+                return (
+                    f"p2 grasp points L={a.L.round(3).tolist()} and R={a.R.round(3).tolist()} are closer "
+                    f"than the {MIN_GRASP_SEPARATION * 100:.0f} cm the two grippers need"
+                )
+            return None
+        want = A.Primitive.KNOT1 if self.stage == STAGE_KNOT1 else A.Primitive.KNOT2
+        if a.kind is not want:
+            return f"action kind {a.kind.name} given where the knot needs {want.name}"
+        return None
 
     def render(self):
         if self.render_mode != "rgb_array":

@@ -43,3 +43,29 @@ def point_in_polygon(point: np.ndarray, ring: np.ndarray, plane: dict) -> float:
         if (y1 > q[1]) != (y2 > q[1]) and q[0] < x1 + (q[1] - y1) * (x2 - x1) / (y2 - y1):
             crossings += 1
     return float(dist if crossings % 2 else -dist)
+
+
+def ring_aim_point(ring: np.ndarray, plane: dict | None = None, grid: int = 24) -> tuple[np.ndarray, float]:
+    """The point of the ring opening farthest from its rim (on the TLS plane) and that clearance (m).
+
+    A crumpled loop is often crescent-shaped, and then its keypoint mean lies outside it; a finger aimed
+    at the deepest point of the opening still goes through. Found by a grid search over the polygon's
+    bounding box on the plane, refined once around the best cell."""
+    ring = np.asarray(ring, dtype=float)
+    plane = fit_ring_plane(ring) if plane is None else plane
+    _, _, vt = np.linalg.svd(ring - plane["centre"])
+    uv = (ring - plane["centre"]) @ vt[:2].T
+    lo, hi = uv.min(axis=0), uv.max(axis=0)
+    best, best_c = plane["centre"], point_in_polygon(plane["centre"], ring, plane)
+    for _ in range(2):
+        us, vs = np.linspace(lo[0], hi[0], grid), np.linspace(lo[1], hi[1], grid)
+        for u in us:
+            for v in vs:
+                p = plane["centre"] + u * vt[0] + v * vt[1]
+                c = point_in_polygon(p, ring, plane)
+                if c > best_c:
+                    best, best_c = p, c
+        q = (best - plane["centre"]) @ vt[:2].T
+        step = (hi - lo) / grid
+        lo, hi = q - step, q + step
+    return best, float(best_c)

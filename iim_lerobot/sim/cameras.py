@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from iim_lerobot.geometry.camera import CameraCalibration, from_mujoco_camera
+
 # C_right looks straight down over 75.4 cm x 56.6 cm with the bag centred (paper, section 3.1).
 TOP_FIELD = (0.754, 0.566)
 TOP_HEIGHT = 0.80
@@ -17,6 +19,18 @@ WRIST_FOVY_DEG = 70.0
 NUM_SIDE_VIEWS = 15
 SIDE_TARGET = np.array([0.0, 0.0, 0.10])
 SIDE_RADIUS = 0.62
+
+
+TOP_XYAXES = np.array([1.0, 0.0, 0.0, 0.0, 1.0, 0.0])  # image right = table +x, image up = table +y
+
+
+def top_calibration(size: tuple[int, int] = TOP_SIZE) -> CameraCalibration:
+    """C_right's calibration without building a world (it never moves): what the scene's ``top`` camera
+    exports, so rules that work on the top view (placement side, the expert's mask) share its geometry."""
+    h, w = size
+    x, y = TOP_XYAXES[:3], TOP_XYAXES[3:]
+    xmat = np.stack([x, y, np.cross(x, y)], axis=1)
+    return from_mujoco_camera("top", w, h, TOP_FOVY_DEG, np.array([0.0, 0.0, TOP_HEIGHT]), xmat)
 
 
 def side_view_positions(h: int = NUM_SIDE_VIEWS) -> np.ndarray:

@@ -15,18 +15,18 @@ from iim_lerobot.actions import (
     WORKSPACE_LOW,
     L,
     MacroAction,
-    PlaceSide,
     Primitive,
     R,
     encode,
 )
 from iim_lerobot.envs.state import STAGE_ADJUST, STAGE_KNOT1, STAGE_KNOT2, decode_state
+from iim_lerobot.geometry.planes import ring_aim_point
 from iim_lerobot.planning.placement import placement_side
 from iim_lerobot.sim import cameras as rig
 from iim_lerobot.sim.bag import build_bag_mesh
 from iim_lerobot.sim.variants import BagParams
 from iim_lerobot.sim.world import ring_geometry, standing_pose
-from iim_lerobot.skeleton import KEYPOINT_INDEX
+from iim_lerobot.skeleton import KEYPOINT_INDEX, RINGS
 
 _MESH = build_bag_mesh(BagParams())  # topology only: identical for every bag size
 GRASP_BELOW = 0.01  # the fingertips close this far below the film they aim at
@@ -54,14 +54,10 @@ def covered(points: np.ndarray, vertices: np.ndarray, margin: float = 0.01) -> n
 def top_mask(vertices: np.ndarray, size: tuple[int, int] = rig.TOP_SIZE) -> np.ndarray:
     """The bag's silhouette in the top-down view, rasterised from the film triangles."""
     h, w = size
-    f = (h / 2) / np.tan(np.radians(rig.TOP_FOVY_DEG) / 2)
-    depth = rig.TOP_HEIGHT - vertices[:, 2]
-    u = f * vertices[:, 0] / depth + w / 2
-    v = -f * vertices[:, 1] / depth + h / 2
+    pts, _ = rig.top_calibration(size).project(vertices)
     mask = np.zeros((h, w), np.uint8)
-    pts = np.stack([u, v], axis=1)
     for t in _MESH.triangles:
-        cv2.fillConvexPoly(mask, np.round(pts[t] * 16).astype(np.int32), 1, shift=4)
+        cv2.fillConvexPoly(mask, np.round((pts[t] - 0.5) * 16).astype(np.int32), 1, shift=4)  # centres
     return mask.astype(bool)
 
 
@@ -96,21 +92,29 @@ def expert_action(state_vec: np.ndarray, rng: np.random.Generator | None = None)
     if s.stage != STAGE_ADJUST:
         raise ValueError(f"expert: no action in stage {s.stage} (the episode is over)")
     ok, _ = standing_pose(v, _MESH)
+    reachable = False
     if ok:
         rings = ring_geometry(v, _MESH)
+        kp = v[_MESH.keypoint_vertex]
+        aim = {h: ring_aim_point(kp[list(RINGS[h])], rings[h])[0] for h in rings}
+        reachable = all(np.all((p >= WORKSPACE_LOW) & (p <= WORKSPACE_HIGH)) for p in aim.values())
+    if ok and reachable:
         return MacroAction(
             Primitive.END,
-            R=rings["right"]["centre"],
-            L=rings["left"]["centre"],
+            R=aim["right"],
+            L=aim["left"],
             n_R=-rings["right"]["normal"],
             n_L=-rings["left"]["normal"],
         )
     grasps = {h: handle_grasp(v, h) for h in ("left", "right")}
     free = {h: g for h, g in grasps.items() if g is not None}
     place = placement_side(top_mask(v))
-    if len(free) == 2 and np.linalg.norm(free["left"][0][:2] - free["right"][0][:2]) >= P2_MIN_SEPARATION:
+    # A person whose dual lifts keep failing rearranges the bag with a single-handle lift in between.
+    rearrange = s.grasps >= 2 and s.grasps % 2 == 0
+    apart = len(free) == 2 and np.linalg.norm(free["left"][0][:2] - free["right"][0][:2]) >= P2_MIN_SEPARATION
+    if apart and not rearrange:
         r, lft = sorted(free.values(), key=lambda g: -g[0][0])  # the right arm takes the handle on the right
-        return MacroAction(Primitive.P2, R=r[0], theta_R=r[1], L=lft[0], theta_L=lft[1], place=PlaceSide.STAY)
+        return MacroAction(Primitive.P2, R=r[0], theta_R=r[1], L=lft[0], theta_L=lft[1], place=place)
     if free:
         g = max(free.values(), key=lambda g: g[0][2])
         return MacroAction(Primitive.P1, R=g[0], theta_R=g[1], place=place)

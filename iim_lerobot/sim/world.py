@@ -34,20 +34,31 @@ from iim_lerobot.skeleton import BODY, RINGS  # noqa: E402
 TIMESTEP = 0.004
 LIFT_HEIGHT = 0.55  # p1 / p2 lift height (paper)
 RELEASE_HEIGHT = 0.45  # gripper height at the place point before opening: the bag bottom just above the table
-RELEASE_HEIGHT_P2 = 0.38  # held by both handles the bag hangs lower: set it down on its filler
-PLACE_OFFSET = 0.15  # m, the left / right place points sit this far from the grasp along x
+RELEASE_HEIGHT_P2 = 0.25  # lowest p2 set-down height: it stops earlier, when the filler rests on the table
+SET_DOWN_SPEED = 0.25  # m/s
+# The left / right placing positions are fixed points of the table frame (the paper's Figure 4): a bag
+# carried there is re-centred in the view, which keeps repeated pick-and-places from walking it off the
+# table. "stay" releases in situ, above the grasp point.
+PLACE_POINTS = {-1: np.array([-0.15, 0.0]), 1: np.array([0.15, 0.0])}
 INSERT_APPROACH = 0.10  # m, start of the insertion before the ring centre (paper)
 INSERT_DEPTH = 0.05  # m, how far past the ring centre the gripper goes
 INSERT_SPACING = 0.25  # m, gripper distance while lifting (paper)
 INSERT_LIFT_HEIGHT = 0.50  # m (paper); a parameter of insert_and_lift
+KNOT_POINT = (0.0, 0.0)  # table xy under the midpoint of the two grippers after insert-and-lift
 JAW_HALF = np.array([0.04, 0.011])  # closing axis, pad width (m)
 JAW_BELOW, JAW_ABOVE = 0.005, 0.035
 KNOT_TOLERANCE = 0.025  # m
 FINGER_RADIUS = 0.008
+RING_MIN_AREA = 8e-4  # m^2 of ring opening on its plane: below this the loop has collapsed flat
+# Film is limp: a closed finger whose path crosses a collapsed loop between its two layers spreads them
+# and goes through, so the hook asks for a crossing this far inside the ring polygon, not a finger-wide
+# hole. A loop pressed flat (area below RING_MIN_AREA) or a crossing outside it still fails.
+INSERT_MIN_CLEARANCE = 0.002
 FINGER_LENGTH = 0.09
 POOL = 24  # equality constraints per gripper
 HOME = {"right": np.array([0.45, -0.45, 0.65]), "left": np.array([-0.45, -0.45, 0.65])}
 TABLE_HALF = (0.60, 0.45)
+DROP_AXIS_Z = (-0.35, 0.5)  # range of the bag axis' world-z component at a drop (see reset)
 ARMS = ("right", "left")
 
 
@@ -119,7 +130,7 @@ def build_scene_xml(p: BagParams, mesh: BagMesh, filler: Filler, side_views: int
 <light pos="0.3 -0.3 1.6" dir="-0.2 0.2 -1" castshadow="false" diffuse=".35 .35 .35"/>
 <geom name="table" type="box" size="{TABLE_HALF[0]} {TABLE_HALF[1]} 0.02" pos="0 0 -0.02" material="table"
  friction="0.8"/>
-<camera name="top" pos="0 0 {rig.TOP_HEIGHT}" xyaxes="1 0 0 0 1 0" fovy="{rig.TOP_FOVY_DEG:.6f}"/>
+<camera name="top" pos="0 0 {rig.TOP_HEIGHT}" xyaxes="{_fmt(rig.TOP_XYAXES)}" fovy="{rig.TOP_FOVY_DEG:.6f}"/>
 {"".join(side)}
 <body name="filler" pos="0 0 0.1"><freejoint/>{fgeom}</body>
 {"".join(grippers)}
@@ -161,7 +172,9 @@ class BagWorld:
         if filler_index not in self._models:
             xml = build_scene_xml(self.params, self.mesh, self.params.fillers[filler_index], self.side_views)
             m = mujoco.MjModel.from_xml_string(xml)
-            self._models[filler_index] = (m, mujoco.MjData(m))
+            d = mujoco.MjData(m)
+            mujoco.mj_forward(m, d)  # camera poses and ground truth are readable before the first reset
+            self._models[filler_index] = (m, d)
         self.filler_index = filler_index
         self.model, self.data = self._models[filler_index]
         m = self.model
@@ -229,10 +242,12 @@ class BagWorld:
         f_local = np.array([0.0, 0.0, f_half_h + 0.035])  # clear of the narrow bottom seam
         if pose == "drop":
             # Dropped from a hand, not tipped out: the mouth never points more than ~70 degrees below the
-            # horizon, otherwise the filler simply falls out of the open mouth.
+            # horizon, otherwise the filler simply falls out of the open mouth. Nor is it set down: the
+            # bag's axis leans at least 60 degrees from upright, else it often lands standing on its filler
+            # and a direct insert-and-lift succeeds far more often than the paper's 4%.
             while True:
                 R = Rotation.random(random_state=rng)
-                if R.as_matrix()[2, 2] > -0.35:
+                if DROP_AXIS_Z[0] < R.as_matrix()[2, 2] < DROP_AXIS_Z[1]:
                     break
             offset = np.array([*rng.uniform(-0.04, 0.04, 2), rng.uniform(0.38, 0.48)])
         elif pose == "upright":
@@ -266,6 +281,36 @@ class BagWorld:
         self.health.notes.append(f"numerical blow-up at t={self.data.time:.3f}s; state reset to rest")
         mujoco.mj_resetData(self.model, self.data)
         mujoco.mj_forward(self.model, self.data)
+
+    def filler_bottom_z(self) -> float:
+        """Height of the filler's lowest point (its support on the table is at 0)."""
+        f = self.params.fillers[self.filler_index]
+        Rm = Rotation.from_quat(self.filler_pose()[3:], scalar_first=True).as_matrix()
+        if f.kind == "box":
+            extent = float(np.abs(Rm[2]) @ np.asarray(f.size[:3]))
+        else:  # bottle: a cylinder of radius size[0] and half height size[1] along its local z
+            c = abs(Rm[2, 2])
+            extent = c * f.size[1] + np.sqrt(max(0.0, 1 - c * c)) * f.size[0]
+        return float(self.filler_pose()[2] - extent)
+
+    def _wait_still(self, max_time: float, speed: float = 0.05) -> None:
+        t0 = self.data.time
+        while self.data.time - t0 < max_time and not self.health.unstable:
+            self.step_time(0.05)
+            if np.abs(self.data.qvel[self.filler_dadr : self.filler_dadr + 3]).max() < speed:
+                break
+
+    def _lower_until_filler_rests(self, arms: tuple[str, ...], speed: float, z_min: float) -> None:
+        d, dt = self.data, 0.02
+        while not self.health.unstable:
+            if self.filler_bottom_z() < 0.004:
+                return
+            z = d.mocap_pos[self.mocap[arms[0]]][2]
+            if z <= z_min:
+                return
+            for a in arms:
+                d.mocap_pos[self.mocap[a]][2] = max(z_min, z - speed * dt)
+            self.step_time(dt)
 
     def settle(self, max_time: float = 2.0, speed: float = 0.05) -> float:
         """Simulate until the film and filler are nearly still (or ``max_time``); returns the time used."""
@@ -382,11 +427,25 @@ class BagWorld:
         mujoco.mj_forward(self.model, d)
         up = {a: np.array([*d.mocap_pos[self.mocap[a]][:2], LIFT_HEIGHT]) for a in grasps}
         self._move(up, speed=1.0)
-        shift = np.array([PLACE_OFFSET * place, 0.0, 0.0])
+        if self.vertices[:, 2].min() > 0.03 and self.filler_bottom_z() < 0.01:
+            # the whole bag is in the air but the filler stayed on the table: it is no longer in the bag
+            self.health.filler_out = True
+            self.health.notes.append("filler left the bag (it stayed on the table when the bag was lifted)")
+        # p1 carries its gripper to the place point, p2 the midpoint of its two grippers (their spacing kept)
+        mid = np.mean([up[a][:2] for a in grasps], axis=0)
+        shift = np.zeros(3)
+        if place != 0:
+            shift[:2] = PLACE_POINTS[place] - mid
         self._move({a: up[a] + shift for a in grasps}, speed=0.8)
-        self.step_time(0.2)
-        z_rel = RELEASE_HEIGHT_P2 if len(grasps) == 2 else RELEASE_HEIGHT
-        self._move({a: np.array([*(up[a] + shift)[:2], z_rel]) for a in grasps}, speed=0.6)
+        if len(grasps) == 2:
+            # p2 sets the bag down the way a person does: let it stop swinging, lower it slowly until the
+            # filler rests on the table (on the robot: the wrist force drops), then open.
+            self._wait_still(max_time=1.0)
+            self._lower_until_filler_rests(tuple(grasps), speed=SET_DOWN_SPEED, z_min=RELEASE_HEIGHT_P2)
+            self.step_time(0.15)
+        else:
+            self.step_time(0.2)
+            self._move({a: np.array([*(up[a] + shift)[:2], RELEASE_HEIGHT]) for a in grasps}, speed=0.6)
         self._park(tuple(grasps))
         settle = self.settle(max_time=2.0)
         handle = set(np.concatenate([self.mesh.handle_vertices["left"], self.mesh.handle_vertices["right"]]))
@@ -404,8 +463,9 @@ class BagWorld:
     ) -> dict:
         """Each arm maps to (ring centre c, insertion direction n). The closed gripper starts 0.1 m before c
         (at c - 0.1 n) and travels along n to c + INSERT_DEPTH n. It is on the ring when its path crosses the
-        plane of the six simulated ring points inside the ring polygon, at least a finger radius from its
-        rim (a closed ring, or a path that misses it, fails here); the ring's top film is then tied to the
+        plane of the six simulated ring points inside the ring polygon (``INSERT_MIN_CLEARANCE`` from its
+        rim: limp film layers part for the finger) and no other film lies across the path (a ring flattened
+        under the body, or a path that misses it, fails here); the ring's top film is then tied to the
         finger. Both grippers then go 0.25 m apart and lift to ``lift_height`` in simulation, and the result
         is read off: success when the whole bag and its filler hang clear of the table on both grippers.
         The paper's 0.5 m lifts every variant here clear of the table, so it is the default."""
@@ -434,8 +494,16 @@ class BagWorld:
                 return info
             crossing = start + t * (end - start)
             margin = point_in_polygon(crossing, ring, plane)
-            if margin < FINGER_RADIUS:
+            if margin < INSERT_MIN_CLEARANCE:
                 info["reason"] = f"{arm} gripper misses the ring opening (clearance {margin * 1000:.0f} mm)"
+                return info
+            # The closed gripper is a blunt finger: film other than the ring's own strip lying across its
+            # path (a handle under the body, the other handle interleaved) is pushed along, not entered.
+            # Only the approach counts: past the crossing the finger is inside the loop.
+            own = self.mesh.handle_vertices[arm]
+            hit = self.film_on_segment(start, crossing - FINGER_RADIUS * n, exclude=own)
+            if hit is not None:
+                info["reason"] = f"{arm} insertion path is blocked by the film at {np.round(hit, 3).tolist()}"
                 return info
             d.mocap_quat[self.mocap[arm]] = _quat_from_minus_z(n)
             d.mocap_pos[self.mocap[arm]] = end
@@ -444,11 +512,13 @@ class BagWorld:
             )
             self._hold(arm, top)
         mujoco.mj_forward(self.model, d)
-        mid = np.mean([self.gripper_pos(a) for a in rings], axis=0)
         side = {"right": 1.0, "left": -1.0}
         rise = {a: self.gripper_pos(a) + np.array([0, 0, 0.05]) for a in rings}
         self._move(rise, speed=0.3)
-        top_pos = {a: np.array([mid[0] + side[a] * INSERT_SPACING / 2, mid[1], lift_height]) for a in rings}
+        # The bag is lifted to the knotting point above the table centre, where both arms reach and the
+        # knot goals lie inside the workspace wherever on the table the bag stood.
+        kx, ky = KNOT_POINT
+        top_pos = {a: np.array([kx + side[a] * INSERT_SPACING / 2, ky, lift_height]) for a in rings}
         self._move(top_pos, speed=0.4)
         self.step_time(0.6)
         self.check_health()
@@ -465,6 +535,29 @@ class BagWorld:
         else:
             info["success"] = True
         return info
+
+    def film_on_segment(self, a: np.ndarray, b: np.ndarray, exclude: np.ndarray = ()) -> np.ndarray | None:
+        """First point where the segment a->b pierces a film triangle (Moller-Trumbore), ignoring triangles
+        with a vertex in ``exclude``; None when the segment is free."""
+        v = self.vertices
+        tri = self.mesh.triangles
+        if len(exclude):
+            tri = tri[~np.isin(tri, exclude).any(axis=1)]
+        p0, e1, e2 = v[tri[:, 0]], v[tri[:, 1]] - v[tri[:, 0]], v[tri[:, 2]] - v[tri[:, 0]]
+        dvec = np.asarray(b, float) - np.asarray(a, float)
+        h = np.cross(dvec, e2)
+        det = np.einsum("ij,ij->i", e1, h)
+        ok = np.abs(det) > 1e-12
+        inv = np.where(ok, 1.0 / np.where(ok, det, 1.0), 0.0)
+        s = np.asarray(a, float) - p0
+        u = inv * np.einsum("ij,ij->i", s, h)
+        q = np.cross(s, e1)
+        w = inv * (q @ dvec)
+        t = inv * np.einsum("ij,ij->i", e2, q)
+        hits = ok & (u >= 0) & (w >= 0) & (u + w <= 1) & (t >= 0) & (t <= 1)
+        if not hits.any():
+            return None
+        return np.asarray(a, float) + t[hits].min() * dvec
 
     # ----------------------------------------------------------------- knot (proxy)
     def knot_layers(self, handle: str, layer: str) -> np.ndarray:
@@ -576,8 +669,12 @@ def ring_geometry(vertices: np.ndarray, mesh: BagMesh) -> dict[str, dict]:
 
 def standing_pose(vertices: np.ndarray, mesh: BagMesh) -> tuple[bool, str]:
     """The standing pose, geometrically: the bottom seam on the table (mean z <= 6 cm), the mouth at least
-    8 cm above it, both handle rings raised (centre z >= 0.10 m), open (area on their TLS plane >= 25 cm^2)
-    and apart (centres >= 0.10 m apart). Whether insert-and-lift then works is decided by executing it."""
+    8 cm above it, both handle rings raised (centre z >= 0.10 m), open (area on their TLS plane at least
+    ``RING_MIN_AREA``, and the deepest point of the opening, ``ring_aim_point``, at least
+    ``INSERT_MIN_CLEARANCE`` inside the loop) and apart (centres >= 0.10 m apart). Whether
+    insert-and-lift then works is decided by executing it."""
+    from iim_lerobot.geometry.planes import ring_aim_point
+
     kp = vertices[mesh.keypoint_vertex]
     bottom_z = vertices[mesh.bottom, 2].mean()
     mouth_z = kp[12, 2]
@@ -589,8 +686,11 @@ def standing_pose(vertices: np.ndarray, mesh: BagMesh) -> tuple[bool, str]:
     for k, r in rings.items():
         if r["centre"][2] < 0.10:
             return False, f"{k} ring low (z {r['centre'][2]:.3f})"
-        if r["area"] < 25e-4:
+        if r["area"] < RING_MIN_AREA:
             return False, f"{k} ring closed (area {r['area'] * 1e4:.1f} cm^2)"
+        _, clearance = ring_aim_point(kp[list(RINGS[k])], r)
+        if clearance < INSERT_MIN_CLEARANCE:
+            return False, f"{k} ring too narrow at its centre (clearance {clearance * 1000:.0f} mm)"
     if np.linalg.norm(rings["left"]["centre"] - rings["right"]["centre"]) < 0.10:
         return False, "rings interleaved or too close"
     return True, "standing"

@@ -1,0 +1,211 @@
+"""SfM grasp depth: the cloud of the rendered side views, the paper's cylinder rule, its fallbacks, the
+temporary folder, and input errors.
+
+The scene is the white bag with an *opaque* film. The stock white film is translucent (alpha 0.8) and
+MuJoCo blends the film's layers when it renders, so SIFT also matches the print of the layers under the
+top one and the cylinder rule reads a grasp that is too low (``python -m iim_lerobot.perception.measure``
+reports both films); the opaque film tests the pipeline itself.
+"""
+
+import dataclasses
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from iim_lerobot.perception import sfm
+from iim_lerobot.perception.measure import sample_grasp_points, surface_height
+from iim_lerobot.perception.sfm import GraspDepth, grasp_depth, sparse_cloud
+
+SEED = 0
+TOLERANCE = 0.02  # m; measure.py on the opaque film: median 0.8 mm, p90 5.2 mm (5 drops x 30 grasps)
+
+
+class _RecordingTemporaryDirectory(tempfile.TemporaryDirectory):
+    """TemporaryDirectory that remembers every folder it made, to check they are gone afterwards."""
+
+    made: list[Path] = []
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        type(self).made.append(Path(self.name))
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory):
+    from iim_lerobot.sim.variants import VARIANTS
+    from iim_lerobot.sim.world import BagWorld
+
+    white = VARIANTS["white"]
+    world = BagWorld(dataclasses.replace(white, rgba=(*white.rgba[:3], 1.0)))
+    world.reset(SEED)
+    side = [n for n in world.camera_names() if n.startswith("side_")]
+    images = [world.render(n) for n in side]
+    masks = [world.bag_mask(n) for n in side]
+    cals = [world.calibration(n) for n in side]
+
+    scratch = tmp_path_factory.mktemp("sfm_scratch")
+    old_tempdir, old_cls = tempfile.tempdir, tempfile.TemporaryDirectory
+    _RecordingTemporaryDirectory.made = []
+    tempfile.tempdir, tempfile.TemporaryDirectory = str(scratch), _RecordingTemporaryDirectory
+    try:
+        t0 = time.perf_counter()
+        cloud = sparse_cloud(images, cals, masks, num_threads=1)
+        seconds = time.perf_counter() - t0
+    finally:
+        tempfile.tempdir, tempfile.TemporaryDirectory = old_tempdir, old_cls
+    yield {
+        "world": world,
+        "images": images,
+        "masks": masks,
+        "cals": cals,
+        "cloud": cloud,
+        "seconds": seconds,
+        "scratch": scratch,
+        "made": list(_RecordingTemporaryDirectory.made),
+        "vertices": world.vertices,
+        "film_radius": float(world.model.flex_radius[0]),
+    }
+    world.close()
+
+
+def _flat_grasp_points(vertices, triangles, n):
+    """Grasp points where the bag top is flat within 5 mm over the 1 cm cylinder, where "the height at
+    (x, y)" is well defined, drawn with a fixed generator."""
+    xy, z = sample_grasp_points(vertices, triangles, 200, np.random.default_rng(0))
+    flat = np.ones(len(xy), bool)
+    for a in np.linspace(0, 2 * np.pi, 8, endpoint=False):
+        flat &= (
+            np.abs(surface_height(vertices, triangles, xy + 0.01 * np.array([np.cos(a), np.sin(a)])) - z)
+            < 5e-3
+        )
+    return xy[flat][:n], z[flat][:n]
+
+
+# ------------------------------------------------------------------------------------------ cloud
+
+
+def test_cloud_is_metric_and_on_the_bag(scene):
+    cloud = scene["cloud"]
+    assert cloud.ndim == 2 and cloud.shape[1] == 3 and len(cloud) > 500, f"only {len(cloud)} points"
+    assert np.isfinite(cloud).all()
+    world = scene["world"]
+    z_top = surface_height(scene["vertices"], world.mesh.triangles, cloud[:, :2]) + scene["film_radius"]
+    on_top = np.abs(cloud[:, 2] - z_top) < 6e-3
+    assert on_top.mean() > 0.7, f"only {on_top.mean():.0%} of the points lie on the film's top surface"
+    assert cloud[:, 2].min() >= -0.005  # nothing below the table top survives
+
+
+def test_temporary_folder_is_removed(scene):
+    assert len(scene["made"]) == 1, "sparse_cloud should work in exactly one temporary folder"
+    assert scene["made"][0].parent == scene["scratch"]
+    assert not scene["made"][0].exists()
+    assert list(scene["scratch"].iterdir()) == []
+
+
+def test_temporary_folder_is_removed_when_colmap_fails(scene, monkeypatch, tmp_path):
+    import pycolmap
+
+    def boom(*args, **kwargs):
+        raise RuntimeError("matching failed")
+
+    monkeypatch.setattr(pycolmap, "match_exhaustive", boom)
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
+    with pytest.raises(RuntimeError, match="matching failed"):
+        sparse_cloud(scene["images"][:2], scene["cals"][:2], upscale=1)
+    assert list(tmp_path.iterdir()) == []
+
+
+# ------------------------------------------------------------------------------------ grasp depth
+
+
+def test_grasp_depth_matches_the_film_top(scene):
+    world = scene["world"]
+    xy, z = _flat_grasp_points(scene["vertices"], world.mesh.triangles, 5)
+    assert len(xy) == 5
+    truth = z + scene["film_radius"]
+    got = [grasp_depth(scene["cloud"], q) for q in xy]
+    err = np.array([g.z - t for g, t in zip(got, truth, strict=True)])
+    report = [(g.method, round(e * 1e3, 1)) for g, e in zip(got, err, strict=True)]
+    assert all(g.ok for g in got), report
+    assert np.all(np.abs(err) < TOLERANCE), report
+    assert np.median(np.abs(err)) < 5e-3, report
+    assert sum(g.method == "sfm" for g in got) >= 3, report
+
+
+def test_grasp_off_the_bag_falls_back_and_says_so(scene):
+    # A table corner: the masked cloud holds nothing there, so the cylinder is empty.
+    g = grasp_depth(scene["cloud"], np.array([0.55, 0.40]))
+    assert g.method != "sfm" and g.fallback
+    assert not g.ok and np.isnan(g.z) and g.method == "none"
+    assert "no estimate" in g.message
+
+
+def test_cloud_is_reasonably_fast(scene):
+    # 15 views at 320 x 240 upscaled twice, one thread: ~8 s on the 2-core CI machine
+    assert scene["seconds"] < 45.0
+
+
+# --------------------------------------------------------------------------------- the rule itself
+
+
+def test_cylinder_rule_averages_the_ten_highest_points():
+    rng = np.random.default_rng(0)
+    inside = np.column_stack([rng.uniform(-0.005, 0.005, (20, 2)), np.linspace(0.0, 0.19, 20)])
+    outside = np.array([[0.05, 0.0, 1.0], [0.0, 0.02, 1.0]])  # high, but outside the 1 cm cylinder
+    g = grasp_depth(np.vstack([inside, outside]), np.zeros(2))
+    assert isinstance(g, GraspDepth)
+    assert g.method == "sfm" and g.ok and not g.fallback and g.n_points == 10 and g.radius == 0.01
+    assert g.z == pytest.approx(np.linspace(0.0, 0.19, 20)[-10:].mean())
+
+
+def test_sparse_cylinder_widens_then_uses_nearest_points():
+    near = np.array([[0.004, 0.0, 0.10], [0.0, 0.017, 0.12], [0.018, 0.0, 0.11], [-0.019, 0.0, 0.13]])
+    g = grasp_depth(near, np.zeros(2))
+    assert g.method == "sfm_wide" and g.ok and g.fallback
+    assert g.radius == pytest.approx(0.02) and g.n_points == 4
+    assert g.z == pytest.approx(0.115) and "fallback" in g.message
+
+    far = np.array([[0.035, 0.0, 0.10], [0.0, 0.04, 0.12], [-0.045, 0.0, 0.2], [0.2, 0.2, 0.5]])
+    g = grasp_depth(far, np.zeros(2))
+    assert g.method == "nearest_median" and g.ok and g.n_points == 3
+    assert g.z == pytest.approx(0.12) and "median" in g.message
+
+    g = grasp_depth(np.zeros((0, 3)), np.zeros(2))
+    assert g.method == "none" and not g.ok and np.isnan(g.z)
+
+
+# ----------------------------------------------------------------------------------------- errors
+
+
+def test_bad_grasp_inputs_raise_naming_them():
+    with pytest.raises(ValueError, match=r"cloud must have shape \(M, 3\), got shape \(4, 2\)"):
+        grasp_depth(np.zeros((4, 2)), np.zeros(2))
+    with pytest.raises(ValueError, match="cloud must be finite"):
+        grasp_depth(np.full((4, 3), np.nan), np.zeros(2))
+    with pytest.raises(ValueError, match="xy must be"):
+        grasp_depth(np.zeros((4, 3)), np.zeros(3))
+
+
+def test_bad_views_raise_naming_them(scene):
+    images, cals, masks = scene["images"], scene["cals"], scene["masks"]
+    with pytest.raises(
+        ValueError, match=r"images\[3\] \(view 'side_03'\) must be a uint8 array of shape \(240, 320, 3\)"
+    ):
+        sparse_cloud([*images[:3], images[3][:100], *images[4:]], cals)
+    with pytest.raises(ValueError, match=r"images\[2\] \(view 'side_02'\) is missing"):
+        sparse_cloud([*images[:2], None, *images[3:]], cals)
+    with pytest.raises(ValueError, match="got 14 images and 15 calibrations"):
+        sparse_cloud(images[:14], cals)
+    with pytest.raises(ValueError, match=r"calibrations\[1\] is missing"):
+        sparse_cloud(images[:3], [cals[0], None, cals[2]])
+    with pytest.raises(ValueError, match=r"masks\[0\] \(view 'side_00'\) must have shape \(240, 320\)"):
+        sparse_cloud(images, cals, [m[:, :10] for m in masks])
+    with pytest.raises(ValueError, match="float64"):
+        sparse_cloud([im.astype(np.float64) for im in images], cals)
+
+
+def test_module_exports():
+    assert sfm.GRASP_RADIUS == 0.01 and sfm.GRASP_TOP_K == 10
