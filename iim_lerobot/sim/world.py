@@ -57,7 +57,7 @@ INSERT_MIN_CLEARANCE = 0.002
 FINGER_LENGTH = 0.09
 POOL = 24  # equality constraints per gripper
 HOME = {"right": np.array([0.45, -0.45, 0.65]), "left": np.array([-0.45, -0.45, 0.65])}
-TABLE_HALF = (0.60, 0.45)
+TABLE_HALF = (0.75, 0.65)  # wider than the view: a handle hanging over the edge must be rare
 DROP_AXIS_Z = (-0.35, 0.5)  # range of the bag axis' world-z component at a drop (see reset)
 ARMS = ("right", "left")
 
@@ -165,6 +165,7 @@ class BagWorld:
         self.filler_index = 0
         self.health = Health()
         self.held: dict[str, np.ndarray] = {a: np.zeros(0, dtype=int) for a in ARMS}
+        self.hooked: dict[str, str] = {}  # arm -> handle ring it holds after insert-and-lift
         self._use(0)
 
     # ----------------------------------------------------------------- model plumbing
@@ -231,6 +232,7 @@ class BagWorld:
         mujoco.mj_resetData(m, d)
         self.health = Health()
         self.held = {a: np.zeros(0, dtype=int) for a in ARMS}
+        self.hooked = {}
         d.eq_active[:] = 0
         for a in ARMS:
             m.geom_contype[self.finger[a]] = m.geom_conaffinity[self.finger[a]] = 0
@@ -335,11 +337,15 @@ class BagWorld:
             return self.health
         fp = self.filler_pose()[:3]
         centroid = v.mean(axis=0)
-        if np.linalg.norm(fp - centroid) > 0.8 * self.params.length:
+        if np.linalg.norm(fp - centroid) > 0.8 * self.params.length and not self.health.filler_out:
             self.health.filler_out = True
+            gap = float(np.linalg.norm(fp - centroid))
+            self.health.notes.append(f"filler out: {gap:.2f} m from the bag, t={self.data.time:.2f}s")
         if (np.abs(centroid[0]) > TABLE_HALF[0] or np.abs(centroid[1]) > TABLE_HALF[1]) or v[
             :, 2
         ].min() < -0.1:
+            if not self.health.off_table:
+                self.health.notes.append(f"bag off the table, t={self.data.time:.2f}s")
             self.health.off_table = True
         return self.health
 
@@ -474,6 +480,7 @@ class BagWorld:
         d = self.data
         info: dict = {"success": False, "reason": ""}
         kp = self.keypoints_3d()
+        hooked: dict[str, str] = {}
         for arm, (c, n) in rings.items():
             n = np.asarray(n, float) / np.linalg.norm(n)
             c = np.asarray(c, float)
@@ -482,7 +489,10 @@ class BagWorld:
                 if p[2] < FINGER_RADIUS + 0.003:
                     info["reason"] = f"{arm} insertion {name} point z={p[2]:.3f} m is inside the table"
                     return info
-            ring = kp[list(RINGS[arm])]
+            # Each gripper hooks the ring it is aimed at, whichever handle that is (a bag standing turned
+            # round presents its "left" handle to the right arm).
+            handle = min(RINGS, key=lambda h: float(np.linalg.norm(kp[list(RINGS[h])].mean(axis=0) - c)))
+            ring = kp[list(RINGS[handle])]
             plane = fit_ring_plane(ring)
             denom = float(np.dot(end - start, plane["normal"]))
             if abs(denom) < 1e-9:
@@ -500,7 +510,7 @@ class BagWorld:
             # The closed gripper is a blunt finger: film other than the ring's own strip lying across its
             # path (a handle under the body, the other handle interleaved) is pushed along, not entered.
             # Only the approach counts: past the crossing the finger is inside the loop.
-            own = self.mesh.handle_vertices[arm]
+            own = self.mesh.handle_vertices[handle]
             hit = self.film_on_segment(start, crossing - FINGER_RADIUS * n, exclude=own)
             if hit is not None:
                 info["reason"] = f"{arm} insertion path is blocked by the film at {np.round(hit, 3).tolist()}"
@@ -508,9 +518,14 @@ class BagWorld:
             d.mocap_quat[self.mocap[arm]] = _quat_from_minus_z(n)
             d.mocap_pos[self.mocap[arm]] = end
             top = np.concatenate(
-                [self.mesh.apex[arm], kp_vertices(self.mesh, arm, ("front_top", "back_top"))]
+                [self.mesh.apex[handle], kp_vertices(self.mesh, handle, ("front_top", "back_top"))]
             )
             self._hold(arm, top)
+            hooked[arm] = handle
+        if len(set(hooked.values())) < len(hooked):
+            info["reason"] = "both grippers aimed at the same ring"
+            return info
+        self.hooked = hooked
         mujoco.mj_forward(self.model, d)
         side = {"right": 1.0, "left": -1.0}
         rise = {a: self.gripper_pos(a) + np.array([0, 0, 0.05]) for a in rings}
@@ -573,9 +588,11 @@ class BagWorld:
         action 1 left; both grippers then pull apart. The knot counts as tied when both actions succeeded
         and the bag is still held clear of the table after the pull. Where the handles dangle is physical."""
         goal = np.asarray(goal, float)
-        arm, handle, want, other = (
+        # "the left handle" is the one the left gripper hooked (the handles' own names do not matter here)
+        arm, holder, want, other = (
             ("right", "left", "back", "front") if action == 1 else ("left", "right", "front", "back")
         )
+        handle = self.hooked.get(holder, holder)
         v = self.vertices
         d_want = float(np.linalg.norm(v[self.knot_layers(handle, want)] - goal, axis=1).min())
         d_other = float(np.linalg.norm(v[self.knot_layers(handle, other)] - goal, axis=1).min())

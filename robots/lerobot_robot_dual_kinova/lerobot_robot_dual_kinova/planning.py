@@ -1,0 +1,802 @@
+"""Backend-independent sequencing of the macro actions into arm and gripper commands (shared by sim and
+Kortex).
+
+One macro action (``iim_lerobot.actions``) becomes a :class:`Plan`: a list of :class:`ArmMove` (one or both
+arms, joint-space samples at a uniform ``dt``), :class:`GripperMove` and :class:`Capture` commands. Every
+joint target comes from the IK of ``iim_lerobot.kinematics`` and the geometry mirrors the simulated
+primitives of ``iim_lerobot.sim.world`` (lift height, release heights, place points, insertion distances are
+imported from there: one source of truth).
+
+``PrimitivePlanner.plan`` raises :class:`UnreachableWaypointError` (a ``UnreachableError`` naming the
+waypoint) when IK cannot reach a waypoint; ``PrimitivePlanner.check`` raises ``SafetyError`` (naming the limit
+and the waypoint) when a target or any sample of any trajectory breaks the safety limits. Both run before the
+first command is sent, so a refused action moves nothing.
+
+Waypoints of each primitive (arm moves are ``joint`` = linear in joint space, or ``cartesian`` = IK samples
+every ``CARTESIAN_STEP`` along a straight TCP line, orientation slerped):
+
+- p1 (right arm) / p2 (both arms at once): open, ``pre_grasp`` (joint, ``approach`` above the grasp, tool
+  down), ``grasp`` (cartesian descent), close, ``lift`` (cartesian, to ``LIFT_HEIGHT``), ``place`` (joint, at
+  the lift height above the place point; p2 shifts both grippers so that their midpoint goes there), ``lower``
+  (cartesian, to the release height; for p2 the lowest set-down height ``RELEASE_HEIGHT_P2``: the world stops
+  lowering earlier when the filler rests on the table, a real robot would stop on the wrist force), open,
+  ``retreat`` (cartesian, ``approach`` up), ``ready`` (joint).
+- end (both): close (the closed gripper is a finger), ``insert_approach`` (joint, ``INSERT_APPROACH`` before
+  the ring centre, tool z along the insertion direction), ``insert`` (cartesian, ``INSERT_DEPTH`` past the
+  centre), ``rise`` (cartesian, 5 cm up), ``insert_lift`` (cartesian, ``INSERT_SPACING`` apart at
+  ``INSERT_LIFT_HEIGHT`` above ``KNOT_POINT``, the finger turned level along the insertion's horizontal
+  direction, or pointing up: a finger whose tip points down would let the handle slide off on the real robot).
+- knot 1: right opens, ``pre_goal`` (joint, ``KNOT_APPROACH`` before the goal), ``goal`` (cartesian), close,
+  ``draw`` (cartesian), then the left arm ``back_off`` (cartesian) -- the world's knot proxy moves.
+- knot 2: right ``rotate`` (joint, 90 deg about the tool axis), left opens, ``pre_goal``, ``goal``, close,
+  ``pull`` (both apart).
+
+Orientation decisions (``decisions`` in the README):
+
+- A straight-down TCP at the 0.55 m lift height is out of reach of both arms (joint 5). Every top-down
+  waypoint therefore takes the smallest tilt of the tool axis, in ``TILT_STEP_DEG`` steps up to
+  ``max_tilt_deg`` (25 deg by default), that IK reaches, trying the direction away from the arm's base first
+  (that brings the wrist closer to the base). Grasps at table height are reached at 0 deg; the tilt of every
+  waypoint is reported in the plan (``ArmMove.tilt_deg``) and so in what ``send_action`` returns.
+- Insertion and knot approaches keep the tool axis on the required direction and search the roll about it
+  (a closed 2F-85 is a finger; its roll does not matter to the bag).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+from iim_lerobot import actions as A
+from iim_lerobot.kinematics import frames as F
+from iim_lerobot.kinematics.ik import DualArmKinematics, UnreachableError
+from iim_lerobot.kinematics.safety import (
+    DEFAULT_LIMITS,
+    SafetyError,
+    SafetyLimits,
+    check_joint_targets,
+    check_joint_trajectory,
+    check_tcp_paths,
+)
+from iim_lerobot.sim.world import (
+    INSERT_APPROACH,
+    INSERT_DEPTH,
+    INSERT_LIFT_HEIGHT,
+    INSERT_SPACING,
+    KNOT_POINT,
+    LIFT_HEIGHT,
+    PLACE_POINTS,
+    RELEASE_HEIGHT,
+    RELEASE_HEIGHT_P2,
+)
+from scipy.spatial.transform import Rotation, Slerp
+
+ARMS: tuple[str, ...] = ("right", "left")  # the order of every per-arm vector of the robot (right first)
+GRIPPER_OPEN, GRIPPER_CLOSED = 0.0, 1.0  # Kortex's gripper position convention: 0 open, 1 closed
+# Where each arm waits: tool down 40 cm above the table, just outside the top image (|x| > 0.377 m) so that it
+# neither hides the bag from C_right nor stands in the left arm's side-view sweep.
+READY_TCP: dict[str, tuple[float, float, float]] = {
+    "right": (0.42, -0.25, 0.40),
+    "left": (-0.42, -0.25, 0.40),
+}
+APPROACH = 0.10  # m above a grasp (pre-grasp) and above a release (retreat)
+INSERT_RISE = 0.05  # m, the world's rise after the insertion, before the lift
+KNOT_APPROACH = 0.06  # m before a knot goal
+KNOT_DRAW = np.array([0.06, 0.0, 0.02])  # the world's knot-1 draw of the right gripper
+KNOT_BACK_OFF = np.array([-0.06, -0.08, 0.0])  # the world's knot-1 back-off of the left gripper
+KNOT_PULL = 0.08  # m each gripper moves outwards in knot 2
+CARTESIAN_STEP = 0.01  # m between IK samples on straight TCP segments
+TILT_STEP_DEG = 5.0
+MAX_TILT_DEG = 25.0  # grasp waypoints (pre-grasp, grasp): the jaws still close round the grasp point
+MAX_CARRY_TILT_DEG = 60.0  # carry waypoints (lift, place, lower, retreat): the held bag hangs from the jaws
+TILT_AZIMUTHS_DEG = (0.0, 45.0, -45.0, 90.0, -90.0, 180.0)  # relative to "away from the base", tried in order
+JOINT_SPEED = 0.4  # rad/s planned, under the 0.5 rad/s software cap of the safety limits
+TCP_SPEED = 0.10  # m/s planned along straight segments
+DT = 0.05  # s between trajectory samples of joint moves
+ROLLS_DEG = (0.0, 30.0, -30.0, 60.0, -60.0, 90.0, -90.0, 120.0, -120.0, 150.0, -150.0, 180.0)
+# Finger pitch (deg above the horizontal) tried for the insert-and-lift end pose, in order: a closed gripper
+# through a handle ring holds it only while its tip does not point down.
+LIFT_PITCHES_DEG = (0.0, 10.0, 20.0, 30.0, -10.0)
+KNOT_YAWS_DEG = (0.0, 30.0, -30.0, 60.0, -60.0)  # approach directions of a knot goal around +y
+
+
+class UnreachableWaypointError(UnreachableError):
+    """IK cannot reach a waypoint of a plan; ``waypoint`` names it and the message says what was tried."""
+
+    def __init__(self, waypoint: str, err: UnreachableError, tried: str):
+        self.waypoint = waypoint
+        self.arm, self.target, self.q_best = err.arm, err.target, err.q_best
+        self.pos_err, self.rot_err_deg = err.pos_err, err.rot_err_deg
+        ValueError.__init__(self, f"waypoint '{waypoint}' unreachable ({tried}): {err}")
+
+
+# ------------------------------------------------------------------------------------------------ commands
+@dataclass(frozen=True, eq=False)
+class ArmMove:
+    """One motion of one or both arms. ``trajectories[arm]`` is (N+1, 6) joint samples every ``dt`` s, time
+    aligned between arms (same N); ``tcp[arm]`` the TCP pose (4x4, table frame) at the end; ``tilt_deg[arm]``
+    the tool tilt chosen for that end pose (0 = as nominal). ``mode`` tells a backend how to execute it:
+    ``joint`` (joint-space move to the last sample) or ``cartesian`` (straight TCP line to ``tcp``)."""
+
+    label: str
+    mode: str
+    trajectories: dict[str, np.ndarray]
+    dt: float
+    tcp: dict[str, np.ndarray]
+    tilt_deg: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def targets(self) -> dict[str, np.ndarray]:
+        return {arm: t[-1].copy() for arm, t in self.trajectories.items()}
+
+    @property
+    def duration(self) -> float:
+        n = max(len(t) for t in self.trajectories.values()) - 1
+        return float(n * self.dt)
+
+    def summary(self) -> dict:
+        return {
+            "type": "move",
+            "label": self.label,
+            "mode": self.mode,
+            "arms": list(self.trajectories),
+            "duration_s": round(self.duration, 3),
+            "q_target": {a: np.round(q, 5).tolist() for a, q in self.targets.items()},
+            "tcp_target": {a: np.round(T[:3, 3], 4).tolist() for a, T in self.tcp.items()},
+            "tilt_deg": {a: float(t) for a, t in self.tilt_deg.items()},
+        }
+
+
+@dataclass(frozen=True)
+class GripperMove:
+    """Open (0) or close (1) one gripper."""
+
+    label: str
+    arm: str
+    position: float
+
+    def summary(self) -> dict:
+        return {"type": "gripper", "label": self.label, "arm": self.arm, "position": float(self.position)}
+
+
+@dataclass(frozen=True)
+class Capture:
+    """Grab one image of an arm's wrist camera into observation key ``camera`` (the arm stands still)."""
+
+    label: str
+    arm: str
+    camera: str
+
+    def summary(self) -> dict:
+        return {"type": "capture", "label": self.label, "arm": self.arm, "camera": self.camera}
+
+
+Command = ArmMove | GripperMove | Capture
+
+
+@dataclass(eq=False)
+class Plan:
+    """A checked-or-not sequence of commands from ``q_start`` to ``q_final`` (arm -> (6,) joints)."""
+
+    kind: str
+    commands: list[Command]
+    q_start: dict[str, np.ndarray]
+    q_final: dict[str, np.ndarray]
+    gripper_start: dict[str, float]
+    gripper_final: dict[str, float]
+    action: np.ndarray | None = None
+    checked: bool = False
+
+    @property
+    def moves(self) -> list[ArmMove]:
+        return [c for c in self.commands if isinstance(c, ArmMove)]
+
+    @property
+    def labels(self) -> list[str]:
+        return [c.label for c in self.commands]
+
+    @property
+    def max_tilt_deg(self) -> float:
+        return max((t for m in self.moves for t in m.tilt_deg.values()), default=0.0)
+
+    @property
+    def duration(self) -> float:
+        return float(sum(m.duration for m in self.moves))
+
+    def summary(self) -> list[dict]:
+        """JSON-safe description of every command, in order (what ``send_action`` returns as ``plan``)."""
+        return [c.summary() for c in self.commands]
+
+
+# ----------------------------------------------------------------------------------------------- geometry
+def _rot(axis: np.ndarray, angle: float) -> np.ndarray:
+    return Rotation.from_rotvec(np.asarray(axis, float) * angle).as_matrix()
+
+
+def tilted(T: np.ndarray, tilt_deg: float, azimuth: float) -> np.ndarray:
+    """``T`` with its tool axis tipped by ``tilt_deg`` towards the horizontal direction ``azimuth`` (rad),
+    rotating about the TCP point (the grasp point stays where it is)."""
+    if tilt_deg == 0.0:
+        return np.array(T, dtype=float)
+    d = np.array([np.cos(azimuth), np.sin(azimuth), 0.0])
+    k = np.array([d[1], -d[0], 0.0])  # rotating about k by +t tips a downward tool z towards +d
+    out = np.array(T, dtype=float)
+    out[:3, :3] = _rot(k, np.radians(tilt_deg)) @ out[:3, :3]
+    return out
+
+
+def along(position: np.ndarray, direction: np.ndarray, roll_deg: float = 0.0) -> np.ndarray:
+    """TCP pose at ``position`` with the tool z along ``direction`` (any 3-D direction; the insertion through
+    a ring), rolled by ``roll_deg`` about it. At roll 0 the jaws close horizontally when the axis is not
+    vertical."""
+    z = np.asarray(direction, float)
+    z = z / np.linalg.norm(z)
+    ref = np.array([0.0, 0.0, 1.0]) if abs(z[2]) < 0.95 else np.array([1.0, 0.0, 0.0])
+    x = np.cross(ref, z)
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    T = np.eye(4)
+    T[:3, :3] = _rot(z, np.radians(roll_deg)) @ np.column_stack([x, y, z])
+    T[:3, 3] = np.asarray(position, float)
+    return T
+
+
+def away_from_base(arm: str, xy: np.ndarray) -> float:
+    """Azimuth (rad) of the horizontal direction from the arm's base to ``xy``."""
+    d = np.asarray(xy, float)[:2] - F.BASE_XYZ[arm][:2]
+    return float(np.arctan2(d[1], d[0]))
+
+
+def camera_pose_from_flange(T_flange: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """MuJoCo camera (position, 3x3 rotation with columns x right, y up, z backwards) of a wrist camera taken
+    as the flange frame (the convention of ``iim_lerobot.kinematics.reachability``: the flange z looks at the
+    scene, x is the image's right). The Gen3's real camera sits a few cm off the flange: calibrate it
+    there."""
+    R = np.asarray(T_flange, float)[:3, :3]
+    return np.asarray(T_flange, float)[:3, 3].copy(), np.column_stack([R[:, 0], -R[:, 1], -R[:, 2]])
+
+
+CONTINUOUS_JOINTS = (0, 3, 5)  # joints 1, 4, 6 turn without end stops on the Gen3
+
+
+def unwrap_continuous(q_goal: np.ndarray, q_ref: np.ndarray) -> np.ndarray:
+    """``q_goal`` with each continuous joint moved by whole turns to within pi of ``q_ref`` (same pose), when
+    that stays inside the joint limits: the joint-linear path then is the short way round, the way a
+    controller takes a continuous joint to an angle, so the checked path is the executed one."""
+    q = np.asarray(q_goal, float).copy()
+    for j in CONTINUOUS_JOINTS:
+        d = (q[j] - q_ref[j] + np.pi) % (2 * np.pi) - np.pi
+        if F.JOINT_LOWER[j] <= q_ref[j] + d <= F.JOINT_UPPER[j]:
+            q[j] = q_ref[j] + d
+    return q
+
+
+# ------------------------------------------------------------------------------------------------ planner
+class PrimitivePlanner:
+    """Plans macro actions and view sweeps through IK and checks them against the safety limits.
+
+    Args:
+        kin: the IK model (one is built when None).
+        limits: the safety limits every plan is checked against.
+        joint_speed: planned joint speed (rad/s); a value above the limits' speed bound is refused by
+            ``check``.
+        tcp_speed: planned TCP speed on straight segments (m/s).
+        max_tilt_deg: largest tool tilt a top-down waypoint may take (see the module docstring).
+        approach: pre-grasp / retreat height above the grasp / release point (m).
+        dt: sample period of joint moves (s).
+    """
+
+    def __init__(
+        self,
+        kin: DualArmKinematics | None = None,
+        limits: SafetyLimits = DEFAULT_LIMITS,
+        joint_speed: float = JOINT_SPEED,
+        tcp_speed: float = TCP_SPEED,
+        max_tilt_deg: float = MAX_TILT_DEG,
+        max_carry_tilt_deg: float = MAX_CARRY_TILT_DEG,
+        approach: float = APPROACH,
+        dt: float = DT,
+    ):
+        self.kin = kin if kin is not None else DualArmKinematics()
+        self.limits = limits
+        self.joint_speed, self.tcp_speed = float(joint_speed), float(tcp_speed)
+        self.max_tilt_deg, self.max_carry_tilt_deg = float(max_tilt_deg), float(max_carry_tilt_deg)
+        self.approach, self.dt = float(approach), float(dt)
+        if not (self.joint_speed > 0 and self.tcp_speed > 0 and self.dt > 0):
+            raise ValueError("joint_speed, tcp_speed and dt must be positive")
+        self.ready_q: dict[str, np.ndarray] = {}
+        for arm in ARMS:
+            T = self.kin.top_down(*READY_TCP[arm], 0.0 if arm == "right" else np.pi)
+            self.ready_q[arm] = self._solve("ready", arm, T, None)
+
+    # -------------------------------------------------------------------------------------- kinematics
+    def fk(self, arm: str, q: np.ndarray, frame: str = "tcp") -> np.ndarray:
+        return self.kin.fk(arm, np.asarray(q, float), frame=frame)
+
+    def _solve(
+        self, label: str, arm: str, T: np.ndarray, q_seed: np.ndarray | None, frame: str = "tcp"
+    ) -> np.ndarray:
+        try:
+            return self.kin.solve(arm, T, q_init=q_seed, frame=frame)
+        except UnreachableError as e:
+            raise UnreachableWaypointError(f"{label}/{arm}", e, "nominal pose") from e
+
+    def _solve_first(
+        self,
+        label: str,
+        arm: str,
+        candidates: Sequence[tuple[np.ndarray, float]],
+        q_seed: np.ndarray | None,
+        tried: str,
+    ) -> tuple[np.ndarray, np.ndarray, float]:
+        """The first (pose, tilt) candidate IK reaches: (q, pose, tilt). Raises naming the waypoint."""
+        first: UnreachableError | None = None
+        for T, tilt in candidates:
+            try:
+                return self.kin.solve(arm, T, q_init=q_seed), T, tilt
+            except UnreachableError as e:
+                first = first or e
+        assert first is not None
+        raise UnreachableWaypointError(f"{label}/{arm}", first, tried)
+
+    def solve_top_down(
+        self,
+        label: str,
+        arm: str,
+        xyz: np.ndarray,
+        yaw: float,
+        q_seed: np.ndarray | None,
+        max_tilt_deg: float | None = None,
+    ) -> tuple[np.ndarray, np.ndarray, float]:
+        """Smallest tilt (<= ``max_tilt_deg``, default the grasp limit) of a top-down pose that IK reaches,
+        in ``TILT_STEP_DEG`` steps, away from the base first."""
+        limit = self.max_tilt_deg if max_tilt_deg is None else float(max_tilt_deg)
+        T0 = self.kin.top_down(*np.asarray(xyz, float), yaw)
+        az0 = away_from_base(arm, np.asarray(xyz, float))
+        cands: list[tuple[np.ndarray, float]] = [(T0, 0.0)]
+        for k in range(1, int(np.floor(limit / TILT_STEP_DEG + 1e-9)) + 1):
+            tilt = k * TILT_STEP_DEG
+            cands += [(tilted(T0, tilt, az0 + np.radians(daz)), tilt) for daz in TILT_AZIMUTHS_DEG]
+        return self._solve_first(label, arm, cands, q_seed, f"tilt 0..{limit:g} deg")
+
+    def solve_carry(
+        self, label: str, arm: str, xyz: np.ndarray, yaw: float, q_seed: np.ndarray | None
+    ) -> tuple[np.ndarray, np.ndarray, float]:
+        """``solve_top_down`` with the carry tilt limit (the gripper holds the bag)."""
+        return self.solve_top_down(label, arm, xyz, yaw, q_seed, self.max_carry_tilt_deg)
+
+    def solve_along(
+        self, label: str, arm: str, xyz: np.ndarray, direction: np.ndarray, q_seed: np.ndarray | None
+    ) -> tuple[np.ndarray, np.ndarray, float]:
+        """Tool z along ``direction`` at ``xyz``; the roll about it is searched (reported as tilt 0)."""
+        cands = [(along(xyz, direction, r), 0.0) for r in ROLLS_DEG]
+        return self._solve_first(
+            label, arm, cands, q_seed, f"rolls {list(ROLLS_DEG)} deg about the tool axis"
+        )
+
+    # ------------------------------------------------------------------------------------- trajectories
+    def _joint_move(
+        self,
+        label: str,
+        q_now: Mapping[str, np.ndarray],
+        goals: Mapping[str, np.ndarray],
+        tcp: Mapping[str, np.ndarray],
+        tilt: Mapping[str, float] | None = None,
+    ) -> ArmMove:
+        goals = {a: unwrap_continuous(goals[a], q_now[a]) for a in goals}
+        dq = max(float(np.max(np.abs(np.asarray(goals[a]) - q_now[a]))) for a in goals)
+        n = max(1, int(np.ceil(dq / self.joint_speed / self.dt - 1e-9)))
+        s = np.linspace(0.0, 1.0, n + 1)[:, None]
+        traj = {a: q_now[a] + s * (np.asarray(goals[a], float) - q_now[a]) for a in goals}
+        return ArmMove(
+            label, "joint", traj, self.dt, {a: np.array(T) for a, T in tcp.items()}, dict(tilt or {})
+        )
+
+    def _line_move(
+        self,
+        label: str,
+        q_now: Mapping[str, np.ndarray],
+        goals: Mapping[str, np.ndarray],
+        tilt: Mapping[str, float] | None = None,
+    ) -> ArmMove:
+        """Straight TCP lines from the current poses to ``goals`` (arm -> 4x4), IK every CARTESIAN_STEP with
+        the orientation slerped; one uniform dt keeps every arm's joints and TCP under the planned speeds."""
+        start = {a: self.fk(a, q_now[a]) for a in goals}
+        length = {a: float(np.linalg.norm(goals[a][:3, 3] - start[a][:3, 3])) for a in goals}
+        n = max(1, int(np.ceil(max(length.values()) / CARTESIAN_STEP)))
+        traj: dict[str, np.ndarray] = {}
+        for a, T1 in goals.items():
+            T0 = start[a]
+            slerp = Slerp([0.0, 1.0], Rotation.from_matrix(np.stack([T0[:3, :3], T1[:3, :3]])))
+            q = np.asarray(q_now[a], float)
+            rows = [q.copy()]
+            for k in range(1, n + 1):
+                s = k / n
+                T = np.eye(4)
+                T[:3, :3] = slerp([s]).as_matrix()[0]
+                T[:3, 3] = T0[:3, 3] + s * (T1[:3, 3] - T0[:3, 3])
+                try:
+                    q = self.kin.solve(a, T, q_init=q)
+                except UnreachableError as e:
+                    raise UnreachableWaypointError(f"{label}/{a}", e, f"straight line, sample {k}/{n}") from e
+                rows.append(q)
+            traj[a] = np.array(rows)
+        step_q = max(float(np.max(np.abs(np.diff(t, axis=0)))) for t in traj.values())
+        dt = max(step_q / self.joint_speed, max(length.values()) / n / self.tcp_speed, 1e-3)
+        return ArmMove(
+            label, "cartesian", traj, dt, {a: np.array(T) for a, T in goals.items()}, dict(tilt or {})
+        )
+
+    # ------------------------------------------------------------------------------------------- plans
+    def plan(
+        self,
+        action: np.ndarray | A.MacroAction,
+        q_now: Mapping[str, np.ndarray],
+        gripper_now: Mapping[str, float] | None = None,
+    ) -> Plan:
+        """Plan one macro action from the current joints. Raises ``ValueError`` for a malformed action and
+        ``UnreachableWaypointError`` for a waypoint IK cannot reach. Call :meth:`check` before executing."""
+        a = action if isinstance(action, A.MacroAction) else A.decode(np.asarray(action, float))
+        b = _Builder(self, q_now, gripper_now)
+        if a.kind in (A.Primitive.P1, A.Primitive.P2):
+            self._pick_and_place(b, a)
+        elif a.kind is A.Primitive.END:
+            self._insert_and_lift(b, a)
+        else:
+            self._knot(b, a)
+        vec = action.copy() if isinstance(action, np.ndarray) else A.encode(a)
+        return b.plan(a.kind.name.lower(), vec)
+
+    def _pick_and_place(self, b: _Builder, a: A.MacroAction) -> None:
+        arms = ("right",) if a.kind is A.Primitive.P1 else ("right", "left")
+        grasp = {"right": (np.asarray(a.R, float), a.theta_R), "left": (np.asarray(a.L, float), a.theta_L)}
+        for arm in arms:
+            b.grip("open", arm, GRIPPER_OPEN)
+        pre, pts, yaws = {}, {}, {}
+        for arm in arms:
+            p, yaw = grasp[arm]
+            pts[arm], yaws[arm] = p, yaw
+            pre[arm] = self.solve_top_down("pre_grasp", arm, p + [0, 0, self.approach], yaw, b.q[arm])
+        b.joint("pre_grasp", pre)
+        b.line(
+            "grasp", {arm: self.solve_top_down("grasp", arm, pts[arm], yaws[arm], b.q[arm]) for arm in arms}
+        )
+        for arm in arms:
+            b.grip("close", arm, GRIPPER_CLOSED)
+        up = {arm: np.array([pts[arm][0], pts[arm][1], LIFT_HEIGHT]) for arm in arms}
+        b.line("lift", {arm: self.solve_carry("lift", arm, up[arm], yaws[arm], b.q[arm]) for arm in arms})
+        shift = np.zeros(3)
+        if int(a.place) != 0:
+            mid = np.mean([up[arm][:2] for arm in arms], axis=0)
+            shift[:2] = PLACE_POINTS[int(a.place)] - mid
+            b.joint(
+                "place",
+                {arm: self.solve_carry("place", arm, up[arm] + shift, yaws[arm], b.q[arm]) for arm in arms},
+            )
+        z_rel = RELEASE_HEIGHT_P2 if len(arms) == 2 else RELEASE_HEIGHT
+        low = {arm: np.array([*(up[arm] + shift)[:2], z_rel]) for arm in arms}
+        b.line("lower", {arm: self.solve_carry("lower", arm, low[arm], yaws[arm], b.q[arm]) for arm in arms})
+        for arm in arms:
+            b.grip("release", arm, GRIPPER_OPEN)
+        b.line(
+            "retreat",
+            {
+                arm: self.solve_carry("retreat", arm, low[arm] + [0, 0, self.approach], yaws[arm], b.q[arm])
+                for arm in arms
+            },
+        )
+        b.joint_q("ready", {arm: self.ready_q[arm] for arm in arms})
+
+    def _insert_and_lift(self, b: _Builder, a: A.MacroAction) -> None:
+        rings = {"right": (np.asarray(a.R, float), np.asarray(a.n_R, float)),
+                 "left": (np.asarray(a.L, float), np.asarray(a.n_L, float))}  # fmt: skip
+        for arm in ARMS:
+            b.grip("close", arm, GRIPPER_CLOSED)  # the closed gripper goes through the ring like a finger
+        start = {arm: c - INSERT_APPROACH * n for arm, (c, n) in rings.items()}
+        end = {arm: c + INSERT_DEPTH * n for arm, (c, n) in rings.items()}
+        b.joint(
+            "insert_approach",
+            {
+                arm: self.solve_along("insert_approach", arm, start[arm], rings[arm][1], b.q[arm])
+                for arm in ARMS
+            },
+        )
+        b.line_keep("insert", {arm: end[arm] for arm in ARMS})
+        b.line_keep("rise", {arm: end[arm] + [0, 0, INSERT_RISE] for arm in ARMS})
+        side = {"right": 1.0, "left": -1.0}
+        kx, ky = KNOT_POINT  # the world lifts the bag to the knotting point above the table centre
+        top = {arm: np.array([kx + side[arm] * INSERT_SPACING / 2, ky, INSERT_LIFT_HEIGHT]) for arm in ARMS}
+        lift = {}
+        for arm in ARMS:
+            n_h = np.array([rings[arm][1][0], rings[arm][1][1], 0.0])
+            if np.linalg.norm(n_h) < 1e-3:  # a vertical insertion: lift pointing outwards
+                n_h = np.array([side[arm], 0.0, 0.0])
+            cands = []
+            for pitch in LIFT_PITCHES_DEG:  # the finger level or pointing up keeps the handle on it
+                d = n_h / np.linalg.norm(n_h) * np.cos(np.radians(pitch)) + [0, 0, np.sin(np.radians(pitch))]
+                cands += [(along(top[arm], d, r), abs(pitch)) for r in ROLLS_DEG]
+            lift[arm] = self._solve_first(
+                "insert_lift", arm, cands, b.q[arm], f"finger pitch {LIFT_PITCHES_DEG} deg"
+            )
+        b.line_or_free("insert_lift", lift)
+
+    def _knot(self, b: _Builder, a: A.MacroAction) -> None:
+        goal = np.asarray(a.goal, float)
+        if a.kind is A.Primitive.KNOT1:
+            arm = "right"
+        else:
+            arm = "left"
+            T = self.fk("right", b.q["right"])
+            T[:3, :3] = T[:3, :3] @ _rot(np.array([0.0, 0.0, 1.0]), np.pi / 2)  # 90 deg about the tool axis
+            b.joint(
+                "rotate", {"right": self._solve_first("rotate", "right", [(T, 0.0)], b.q["right"], "nominal")}
+            )
+        b.grip("open", arm, GRIPPER_OPEN)
+        cands = []
+        for yaw in KNOT_YAWS_DEG:
+            d = np.array([-np.sin(np.radians(yaw)), np.cos(np.radians(yaw)), 0.0])  # +y turned by yaw
+            cands += [(along(goal - KNOT_APPROACH * d, d, r), 0.0) for r in ROLLS_DEG]
+        q, T, _ = self._solve_first("pre_goal", arm, cands, b.q[arm], "approach yaws and rolls")
+        b.joint_q("pre_goal", {arm: q}, {arm: T})
+        b.line_keep("goal", {arm: goal})
+        b.grip("close", arm, GRIPPER_CLOSED)
+        if a.kind is A.Primitive.KNOT1:
+            b.line_keep("draw", {"right": goal + KNOT_DRAW})
+            left = self.fk("left", b.q["left"])[:3, 3]
+            b.line_keep("back_off", {"left": left + KNOT_BACK_OFF})
+        else:
+            pr, pl = self.fk("right", b.q["right"])[:3, 3], self.fk("left", b.q["left"])[:3, 3]
+            b.line_keep("pull", {"right": pr + [KNOT_PULL, 0, 0], "left": pl - [KNOT_PULL, 0, 0]})
+
+    def plan_home(
+        self, q_now: Mapping[str, np.ndarray], gripper_now: Mapping[str, float] | None = None
+    ) -> Plan:
+        """Open both grippers and bring both arms to the ready pose (before an episode)."""
+        b = _Builder(self, q_now, gripper_now)
+        for arm in ARMS:
+            b.grip("open", arm, GRIPPER_OPEN)
+        b.joint_q("ready", {arm: self.ready_q[arm] for arm in ARMS})
+        return b.plan("home", None)
+
+    def plan_views(
+        self,
+        q_now: Mapping[str, np.ndarray],
+        view_q: Sequence[np.ndarray],
+        cameras: Sequence[str],
+        gripper_now: Mapping[str, float] | None = None,
+        top: np.ndarray | None = None,
+    ) -> Plan:
+        """The observation sweep: (optionally the right arm to the ``top`` view joints and back), then the
+        left arm through every view (a ``Capture`` at each) and back to its ready pose."""
+        b = _Builder(self, q_now, gripper_now)
+        if top is not None:
+            b.joint_q("top_view", {"right": np.asarray(top, float)})
+            b.capture("top", "right", "top")
+            b.joint_q("ready", {"right": self.ready_q["right"]})
+        for k, (q, cam) in enumerate(zip(view_q, cameras, strict=True)):
+            b.joint_q(f"view_{k:02d}", {"left": np.asarray(q, float)})
+            b.capture(cam, "left", cam)
+        b.joint_q("ready", {"left": self.ready_q["left"]})
+        return b.plan("observe", None)
+
+    # -------------------------------------------------------------------------------------------- check
+    def check(self, plan: Plan) -> Plan:
+        """Refuse the plan (``SafetyError`` naming the limit and the waypoint) unless every target and every
+        trajectory sample respects the joint limits, the speed bound, the workspace box and the minimum TCP
+        distance (the idle arm counted where it stands), and each move starts where the arm is."""
+        q = {a: np.asarray(v, float) for a, v in plan.q_start.items()}
+        for m in plan.moves:
+            try:
+                self.check_move(m, q)
+            except SafetyError as e:
+                raise SafetyError(
+                    e.limit, e.arm, e.value, e.bound, f"{e.detail} (waypoint '{m.label}')"
+                ) from e
+            for arm, traj in m.trajectories.items():
+                q[arm] = traj[-1]
+        plan.checked = True
+        return plan
+
+    def check_move(self, m: ArmMove, q: Mapping[str, np.ndarray]) -> None:
+        """The checks of :meth:`check` for one move, from the joints ``q`` of both arms."""
+        for arm, traj in m.trajectories.items():
+            if np.max(np.abs(traj[0] - q[arm])) > 1e-6:
+                raise SafetyError(
+                    "trajectory continuity",
+                    arm,
+                    traj[0].tolist(),
+                    np.asarray(q[arm]).tolist(),
+                    "trajectory does not start at the arm's current joints",
+                )
+            check_joint_targets({arm: traj[-1]}, self.limits)
+            check_joint_trajectory(arm, traj, m.dt, self.limits)
+        n = len(next(iter(m.trajectories.values())))
+        paths = {}
+        for arm in ARMS:
+            if arm in m.trajectories:
+                paths[arm] = np.array([self.fk(arm, qk)[:3, 3] for qk in m.trajectories[arm]])
+            else:
+                paths[arm] = np.repeat(self.fk(arm, q[arm])[:3, 3][None], n, axis=0)
+        check_tcp_paths(paths, self.limits)
+
+    def free_move(
+        self,
+        label: str,
+        q_now: Mapping[str, np.ndarray],
+        goals: Mapping[str, np.ndarray],
+        tcp: Mapping[str, np.ndarray],
+        tilt: Mapping[str, float] | None = None,
+    ) -> ArmMove:
+        """A transit: linear in joint space, unless that path leaves the workspace box or brings the TCPs
+        too close (joint-space arcs can swing the wrist behind the base); then a straight TCP line to the same
+        poses when IK follows it. Whatever is returned is checked again with the whole plan."""
+        m = self._joint_move(label, q_now, goals, tcp, tilt)
+        try:
+            self.check_move(m, q_now)
+            return m
+        except SafetyError:
+            pass
+        try:
+            line = self._line_move(label, q_now, {a: np.asarray(tcp[a]) for a in goals}, tilt)
+            self.check_move(line, q_now)
+            return line
+        except (SafetyError, UnreachableError):
+            return m  # the plan's check refuses it, naming the limit of the joint-space path
+
+
+class _Builder:
+    """Accumulates the commands of one plan while tracking the joints and grippers it leaves behind."""
+
+    def __init__(
+        self,
+        planner: PrimitivePlanner,
+        q_now: Mapping[str, np.ndarray],
+        gripper_now: Mapping[str, float] | None,
+    ):
+        self.p = planner
+        self.q0 = {a: np.asarray(q_now[a], float).copy() for a in ARMS}
+        self.q = {a: v.copy() for a, v in self.q0.items()}
+        g = dict(gripper_now or {})
+        self.g0 = {a: float(g.get(a, GRIPPER_OPEN)) for a in ARMS}
+        self.g = dict(self.g0)
+        self.commands: list[Command] = []
+
+    def _add(self, m: ArmMove) -> None:
+        self.commands.append(m)
+        for arm, traj in m.trajectories.items():
+            self.q[arm] = traj[-1].copy()
+
+    def joint(self, label: str, sol: Mapping[str, tuple[np.ndarray, np.ndarray, float]]) -> None:
+        self._add(
+            self.p.free_move(
+                label,
+                self.q,
+                {a: s[0] for a, s in sol.items()},
+                {a: s[1] for a, s in sol.items()},
+                {a: s[2] for a, s in sol.items()},
+            )
+        )
+
+    def joint_q(
+        self, label: str, goals: Mapping[str, np.ndarray], tcp: Mapping[str, np.ndarray] | None = None
+    ) -> None:
+        tcp = dict(tcp or {a: self.p.fk(a, q) for a, q in goals.items()})
+        self._add(self.p.free_move(label, self.q, goals, tcp))
+
+    def line(self, label: str, sol: Mapping[str, tuple[np.ndarray, np.ndarray, float]]) -> None:
+        """Straight line to the poses the waypoint search chose (its q only seeds the samples)."""
+        self._add(
+            self.p._line_move(
+                label, self.q, {a: s[1] for a, s in sol.items()}, {a: s[2] for a, s in sol.items()}
+            )
+        )
+
+    def line_or_free(self, label: str, sol: Mapping[str, tuple[np.ndarray, np.ndarray, float]]) -> None:
+        """A straight line when IK follows it all the way, else a transit (``free_move``) to the same
+        poses."""
+        try:
+            self.line(label, sol)
+        except UnreachableError:
+            self.joint(label, sol)
+
+    def line_keep(self, label: str, positions: Mapping[str, np.ndarray]) -> None:
+        """Straight line to new TCP positions keeping each tool's current orientation."""
+        goals = {}
+        for a, p in positions.items():
+            T = self.p.fk(a, self.q[a])
+            T[:3, 3] = np.asarray(p, float)
+            goals[a] = T
+        self._add(self.p._line_move(label, self.q, goals))
+
+    def grip(self, label: str, arm: str, position: float) -> None:
+        self.commands.append(GripperMove(label, arm, float(position)))
+        self.g[arm] = float(position)
+
+    def capture(self, label: str, arm: str, camera: str) -> None:
+        self.commands.append(Capture(label, arm, camera))
+
+    def plan(self, kind: str, action: np.ndarray | None) -> Plan:
+        return Plan(kind, self.commands, self.q0, dict(self.q), self.g0, dict(self.g), action)
+
+
+# --------------------------------------------------------------------------------------------- view poses
+def view_candidates(
+    position: np.ndarray, target: np.ndarray, max_azimuth_deg: float = 120.0, max_elevation_deg: float = 40.0
+) -> np.ndarray:
+    """Positions on nearby viewing spheres around ``target`` (radius -0.15..+0.05 m, azimuth within
+    ``max_azimuth_deg``, elevation within ``max_elevation_deg`` and 10..80 deg, 5 deg steps), sorted by
+    distance from ``position`` (the rig's view), nearest first."""
+    rel = np.asarray(position, float) - np.asarray(target, float)
+    r0 = float(np.linalg.norm(rel))
+    el0 = float(np.arcsin(rel[2] / r0))
+    az0 = float(np.arctan2(rel[1], rel[0]))
+    d_el = np.radians(np.arange(-max_elevation_deg, max_elevation_deg + 1e-9, 5.0))
+    d_az = np.radians(np.arange(-max_azimuth_deg, max_azimuth_deg + 1e-9, 5.0))
+    r = np.array([r0, r0 - 0.05, r0 - 0.10, r0 - 0.15, r0 + 0.05])[:, None, None]
+    el = np.clip(el0 + d_el, np.radians(10.0), np.radians(80.0))[None, :, None]
+    az = (az0 + d_az)[None, None, :]
+    xyz = np.stack(
+        np.broadcast_arrays(r * np.cos(el) * np.cos(az), r * np.cos(el) * np.sin(az), r * np.sin(el)), -1
+    )
+    pts = np.unique(np.round(xyz.reshape(-1, 3) + target, 6), axis=0)
+    return pts[np.argsort(np.linalg.norm(pts - position, axis=1), kind="stable")]
+
+
+def search_view_positions(
+    kin: DualArmKinematics,
+    rig_positions: np.ndarray,
+    target: np.ndarray,
+    min_separation: float = 0.05,
+    arm: str = "left",
+) -> tuple[np.ndarray, list[np.ndarray]]:
+    """For each rig view, the nearest position (``view_candidates``) whose look-at pose (wrist camera =
+    flange, image upright) IK reaches, at least ``min_separation`` from the views already chosen (so two
+    unreachable rig views do not collapse onto one). Returns (positions (h, 3), joints per view)."""
+    chosen: list[np.ndarray] = []
+    qs: list[np.ndarray] = []
+    q_prev = None
+    for i, p in enumerate(np.asarray(rig_positions, float)):
+        for c in view_candidates(p, target):
+            if any(np.linalg.norm(c - o) < min_separation for o in chosen):
+                continue
+            q = kin.reachable(arm, kin.look_at(c, target), q_init=q_prev, frame="flange")
+            if q is not None:
+                chosen.append(c)
+                qs.append(q)
+                q_prev = q
+                break
+        else:
+            raise RuntimeError(f"no reachable view pose near rig view {i} at {np.round(p, 3).tolist()}")
+    return np.array(chosen), qs
+
+
+def view_joints(
+    kin: DualArmKinematics, positions: np.ndarray, target: np.ndarray, arm: str = "left"
+) -> list[np.ndarray]:
+    """IK of given view positions (look-at poses, flange frame); raises ``UnreachableWaypointError``."""
+    out: list[np.ndarray] = []
+    q_prev = None
+    for i, p in enumerate(np.asarray(positions, float)):
+        try:
+            q_prev = kin.solve(arm, kin.look_at(p, target), q_init=q_prev, frame="flange")
+        except UnreachableError as e:
+            raise UnreachableWaypointError(f"view_{i:02d}/{arm}", e, "look-at pose") from e
+        out.append(q_prev)
+    return out
+
+
+def main() -> int:
+    """Print the reachable view positions nearest to the rig's 15 (paste them into ``VIEW_POSITIONS``)."""
+    from iim_lerobot.sim.cameras import SIDE_TARGET, side_view_positions
+
+    rig = side_view_positions(15)
+    pos, _ = search_view_positions(DualArmKinematics(), rig, SIDE_TARGET)
+    for i, (p, r) in enumerate(zip(pos, rig, strict=True)):
+        shift = float(np.linalg.norm(p - r))
+        print(f"    ({p[0]:.4f}, {p[1]:.4f}, {p[2]:.4f}),  # side_{i:02d}, {shift:.3f} m from the rig's")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,124 @@
+"""Recording demonstrations: ``lerobot-record`` with the ``dual_kinova`` sim robot and the ``iim_expert``
+teleop (headless, in a subprocess), and ``iim-record-demos`` resuming after an injected crash."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+
+import numpy as np
+import pytest
+from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+from iim_lerobot.actions import ACTION_NAMES
+from iim_lerobot.envs.state import STATE_DIM
+
+REPO = Path(__file__).resolve().parents[1]
+VENV_BIN = Path(sys.executable).parent
+SMALL = ["--side-views", "3", "--top-size", "48x64", "--side-size", "48x64", "--wrist-size", "48x64"]
+CAMERAS = ["top", "side_00", "side_01", "side_02", "wrist_right", "wrist_left"]
+
+
+def _env() -> dict[str, str]:
+    env = dict(os.environ)
+    env.update(HF_HUB_OFFLINE="1", MUJOCO_GL="egl", OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
+    env["PYTHONPATH"] = os.pathsep.join(p for p in (str(REPO), env.get("PYTHONPATH", "")) if p)
+    return env
+
+
+def test_lerobot_record_with_the_sim_robot_and_the_expert_teleop(tmp_path: Path) -> None:
+    from lerobot_robot_dual_kinova.dual_kinova import STATE_NAMES
+
+    root = tmp_path / "iim_demos_test"
+    cmd = [
+        str(VENV_BIN / "lerobot-record"),
+        "--robot.type=dual_kinova",
+        "--robot.backend=sim",
+        "--robot.side_views=3",
+        *[
+            f"--robot.{k}_{d}={v}"
+            for k in ("top", "side", "wrist")
+            for d, v in (("height", 48), ("width", 64))
+        ],
+        "--robot.on_refusal=end_episode",
+        "--teleop.type=iim_expert",
+        "--dataset.repo_id=local/iim_demos_test",
+        f"--dataset.root={root}",
+        "--dataset.single_task=Knot the plastic bag",
+        "--dataset.fps=1",
+        "--dataset.num_episodes=2",
+        "--dataset.episode_time_s=6",  # one or two macro actions: episodes end on time, not on the task
+        "--dataset.reset_time_s=0",
+        "--dataset.push_to_hub=false",
+        # 0.4.4 drops image features from the dataset when video=false: keep the default (video) on
+        "--dataset.video=true",
+        "--display_data=false",
+        "--play_sounds=false",
+    ]
+    out = subprocess.run(cmd, env=_env(), capture_output=True, text=True, timeout=400, cwd=tmp_path)
+    assert out.returncode == 0, out.stderr[-4000:]
+    ds = LeRobotDataset("local/iim_demos_test", root=root, video_backend="pyav")
+    assert ds.num_episodes == 2 and len(ds) >= 2
+    assert ds.meta.robot_type == "dual_kinova"
+    f = ds.features
+    assert f["observation.state"]["shape"] == (14,) and f["observation.state"]["names"] == list(STATE_NAMES)
+    assert f["action"]["shape"] == (19,) and f["action"]["names"] == list(ACTION_NAMES)
+    for cam in CAMERAS:
+        assert f[f"observation.images.{cam}"]["shape"] == (48, 64, 3)
+    item = ds[0]
+    assert tuple(item["observation.images.side_01"].shape) == (3, 48, 64)
+    assert int(round(float(item["action"][0]))) in (0, 1, 2)  # an adjusting primitive first
+
+
+def test_record_demos_resumes_after_a_crash_and_keeps_finished_episodes(tmp_path: Path, monkeypatch) -> None:
+    from lerobot_robot_dual_kinova import record_demos
+    from lerobot_robot_dual_kinova.dual_kinova import STATE_NAMES, DualKinova
+
+    root = tmp_path / "demos"
+    args = [
+        "--bag",
+        "white",
+        "--root",
+        str(root),
+        "--repo-id",
+        "local/iim_demos_crash",
+        *SMALL,
+        "--max-steps",
+        "1",
+    ]
+    real_send = DualKinova.send_action
+    calls = {"n": 0}
+
+    def crashing_send(self, action):
+        calls["n"] += 1
+        if calls["n"] == 2:  # inside the second episode, after its observation and the expert's choice
+            raise RuntimeError("injected crash")
+        return real_send(self, action)
+
+    monkeypatch.setattr(DualKinova, "send_action", crashing_send)
+    with pytest.raises(RuntimeError, match="injected crash"):
+        record_demos.main([*args, "--episodes", "3"])
+    ds = LeRobotDataset("local/iim_demos_crash", root=root)
+    assert ds.num_episodes == 1 and len(ds) == 1
+
+    monkeypatch.setattr(DualKinova, "send_action", real_send)
+    assert record_demos.main([*args, "--episodes", "2"]) == 0
+    ds = LeRobotDataset("local/iim_demos_crash", root=root)
+    assert ds.num_episodes == 2 and len(ds) == 2
+    f = ds.features
+    assert f["observation.environment_state"]["shape"] == (STATE_DIM,)
+    assert f["observation.state"]["names"] == list(STATE_NAMES)
+    assert f["action"]["names"] == list(ACTION_NAMES)
+    assert all(f[f"observation.images.{c}"]["dtype"] == "image" for c in CAMERAS)
+    item = ds[1]
+    assert tuple(item["observation.images.top"].shape) == (3, 48, 64)
+    assert bool(item["next.done"])  # --max-steps 1 truncates every episode after its first frame
+    side = json.loads((root / "meta" / "iim_record_demos.json").read_text())
+    assert [e["seed"] for e in side["episodes"]] == [0, 1]  # the crashed attempt (seed 1) was recorded again
+    assert np.all(np.isfinite(item["observation.environment_state"].numpy()))

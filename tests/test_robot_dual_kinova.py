@@ -1,0 +1,358 @@
+"""The ``dual_kinova`` robot plugin: registration, refusals before motion, sim execution, the Kortex
+sequencing against a recording fake client, the missing-kortex_api message, and the ``iim_click`` event
+handling."""
+
+from __future__ import annotations
+
+import importlib.util
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")  # before anything imports mujoco
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+
+import numpy as np
+import pytest
+from lerobot.cameras.realsense.configuration_realsense import RealSenseCameraConfig
+from lerobot.robots.config import RobotConfig
+from lerobot.robots.utils import make_robot_from_config
+from lerobot.teleoperators.config import TeleoperatorConfig
+from lerobot.teleoperators.utils import make_teleoperator_from_config
+from lerobot_robot_dual_kinova import (
+    DualKinova,
+    DualKinovaConfig,
+    IimClickTeleop,
+    IimClickTeleopConfig,
+    IimExpertTeleop,
+    IimExpertTeleopConfig,
+)
+from lerobot_robot_dual_kinova.config_dual_kinova import VIEW_POSITIONS, VIEW_TARGET
+from lerobot_robot_dual_kinova.dual_kinova import STATE_NAMES
+from lerobot_robot_dual_kinova.kortex_backend import (
+    KORTEX_INSTALL,
+    KortexBackend,
+    base_pose_to_tcp,
+    tcp_to_base_pose,
+)
+from lerobot_robot_dual_kinova.planning import PrimitivePlanner, UnreachableWaypointError, view_joints
+from lerobot_robot_dual_kinova.teleop_iim_click import (
+    ClickState,
+    action_from_state,
+    apply_event,
+    pixel_to_table,
+    run_events,
+)
+from lerobot_robot_dual_kinova.teleop_iim_expert import expert_action_for, fallback_actions
+
+from iim_lerobot import actions as A
+from iim_lerobot.kinematics.ik import DualArmKinematics
+from iim_lerobot.kinematics.safety import SafetyError
+from iim_lerobot.sim import cameras as rig
+
+SERIALS = {"wrist_right": "111111111111", "wrist_left": "222222222222"}  # serials: no device lookup
+SMALL = dict(
+    side_views=3, top_height=48, top_width=64, side_height=48, side_width=64, wrist_height=48, wrist_width=64
+)
+
+
+def _action(kind: A.Primitive, **fields) -> np.ndarray:
+    return A.encode(A.MacroAction(kind, **fields))
+
+
+def _as_dict(vec: np.ndarray) -> dict[str, float]:
+    return {k: float(vec[i]) for i, k in enumerate(A.ACTION_NAMES)}
+
+
+@pytest.fixture(scope="module")
+def sim_robot():
+    robot = DualKinova(DualKinovaConfig(id="test_sim", seed=3, **SMALL))
+    robot.connect()
+    yield robot
+    if robot.is_connected:
+        robot.disconnect()
+
+
+def _snapshot(robot: DualKinova) -> tuple:
+    w = robot.backend.world
+    return (
+        w.vertices.copy(),
+        float(w.data.time),
+        robot.backend.env.stage,
+        robot.backend.env.grasps,
+        {a: q.copy() for a, q in robot.q.items()},
+    )
+
+
+def _assert_unchanged(before: tuple, robot: DualKinova) -> None:
+    after = _snapshot(robot)
+    assert np.array_equal(before[0], after[0]), "film vertices moved"
+    assert before[1:4] == after[1:4], "simulation time / stage / grasps changed"
+    assert all(np.array_equal(before[4][a], after[4][a]) for a in before[4]), "joint state changed"
+
+
+# --------------------------------------------------------------------------------------------- registry
+def test_configs_are_registered_and_devices_are_built_by_lerobot() -> None:
+    assert RobotConfig.get_choice_class("dual_kinova") is DualKinovaConfig
+    assert TeleoperatorConfig.get_choice_class("iim_expert") is IimExpertTeleopConfig
+    assert TeleoperatorConfig.get_choice_class("iim_click") is IimClickTeleopConfig
+    robot = make_robot_from_config(DualKinovaConfig(**SMALL))
+    assert isinstance(robot, DualKinova)
+    assert list(robot.observation_features)[:14] == list(STATE_NAMES)
+    assert robot.observation_features["side_02"] == (48, 64, 3)
+    assert list(robot.action_features) == list(A.ACTION_NAMES)
+    assert isinstance(make_teleoperator_from_config(IimExpertTeleopConfig()), IimExpertTeleop)
+    assert isinstance(make_teleoperator_from_config(IimClickTeleopConfig()), IimClickTeleop)
+
+
+def test_stored_view_poses_are_reachable_and_six_are_the_rigs() -> None:
+    kin = DualArmKinematics()
+    qs = view_joints(kin, np.array(VIEW_POSITIONS), np.array(VIEW_TARGET))
+    assert len(qs) == 15
+    rig_pos = rig.side_view_positions(15)
+    same = [i for i in range(15) if np.linalg.norm(rig_pos[i] - VIEW_POSITIONS[i]) < 1e-3]
+    assert same == [0, 1, 11, 12, 13, 14]
+
+
+# ------------------------------------------------------------------------------------- refusals (sim)
+def test_unreachable_grasp_is_refused_before_any_motion(sim_robot: DualKinova) -> None:
+    before = _snapshot(sim_robot)
+    # the far-left corner at table height: the right arm would need a 35 deg tilt, the grasp limit is 25
+    vec = _action(A.Primitive.P1, R=np.array([-0.377, 0.283, 0.02]), place=A.PlaceSide.STAY)
+    with pytest.raises(UnreachableWaypointError, match="waypoint '(pre_grasp|grasp)/right' unreachable"):
+        sim_robot.send_action(_as_dict(vec))
+    _assert_unchanged(before, sim_robot)
+
+
+def test_unsafe_targets_are_refused_naming_the_limit(sim_robot: DualKinova) -> None:
+    before = _snapshot(sim_robot)
+    close = _action(
+        A.Primitive.P2, R=np.array([0.03, 0.0, 0.02]), L=np.array([-0.03, 0.0, 0.02]), place=A.PlaceSide.STAY
+    )
+    with pytest.raises(SafetyError, match="minimum TCP distance"):
+        sim_robot.send_action(_as_dict(close))
+    floor = _action(A.Primitive.P1, R=np.array([0.1, 0.0, 0.001]), place=A.PlaceSide.STAY)
+    with pytest.raises(SafetyError, match=r"workspace box: right TCP z=0\.0010.*(waypoint 'grasp')"):
+        sim_robot.send_action(_as_dict(floor))
+    _assert_unchanged(before, sim_robot)
+
+
+def test_planned_speed_above_the_cap_is_refused() -> None:
+    cfg = DualKinovaConfig(joint_speed=0.8)
+    planner = PrimitivePlanner(limits=cfg.safety_limits(), joint_speed=cfg.joint_speed)
+    plan = planner.plan(_action(A.Primitive.P1, R=np.array([0.1, 0.0, 0.02])), planner.ready_q)
+    with pytest.raises(SafetyError, match="joint speed limit"):
+        planner.check(plan)
+
+
+# ----------------------------------------------------------------------------------------- sim motion
+def test_side_cameras_sit_at_the_fk_pose_of_the_left_wrist(sim_robot: DualKinova) -> None:
+    w = sim_robot.backend.world
+    for name, q in zip(sim_robot.side_cameras, sim_robot.view_q, strict=True):
+        T = sim_robot.planner.fk("left", q, frame="flange")
+        cal = w.calibration(name)
+        assert np.allclose(cal.camera_center, T[:3, 3], atol=1e-6)
+        assert np.allclose(cal.R_world_camera, T[:3, :3], atol=1e-6)  # OpenCV camera frame = flange frame
+
+
+def test_expert_p1_in_sim_moves_the_bag_and_returns_the_plan(sim_robot: DualKinova) -> None:
+    obs = sim_robot.get_observation()
+    assert obs["top"].shape == (48, 64, 3) and obs["side_00"].shape == (48, 64, 3)
+    vec, _ = expert_action_for(sim_robot)
+    if int(round(vec[A.KIND])) != A.Primitive.P1:  # make it a p1 the arms can execute
+        vec = next(v for _, v in [("expert", vec), *fallback_actions(vec)]
+                   if int(round(v[A.KIND])) == A.Primitive.P1 and sim_robot.refusal(v) is None)  # fmt: skip
+    v0 = sim_robot.backend.world.vertices.copy()
+    out = sim_robot.send_action(_as_dict(vec))
+    moved = np.linalg.norm(sim_robot.backend.world.vertices - v0, axis=1).max()
+    assert moved > 0.02, f"the bag barely moved ({moved:.4f} m)"
+    assert out["result"]["primitive"] == "P1"
+    labels = [c["label"] for c in out["plan"]]
+    expect = ["open", "pre_grasp", "grasp", "close", "lift", "lower", "release", "retreat", "ready"]
+    assert [x for x in labels if x != "place"] == expect
+    assert all(c["arms"] == ["right"] for c in out["plan"] if c["type"] == "move")
+    assert 0.0 <= out["max_tilt_deg"] <= 60.0
+    lift = next(c for c in out["plan"] if c["label"] == "lift")
+    assert lift["tcp_target"]["right"][2] == pytest.approx(0.55, abs=1e-6)
+    assert np.allclose([sim_robot.q["right"]], [sim_robot.planner.ready_q["right"]])
+
+
+# ------------------------------------------------------------------------------------------- kortex
+class FakeArm:
+    """Records every command; reaches joint targets exactly and Cartesian targets through our IK."""
+
+    def __init__(self, arm: str, log: list, kin: DualArmKinematics, q0: np.ndarray):
+        self.arm, self.log, self.kin, self.q, self.g = arm, log, kin, np.array(q0, float), 0.0
+
+    def connect(self) -> None:
+        self.log.append((self.arm, "connect"))
+
+    def disconnect(self) -> None:
+        self.log.append((self.arm, "disconnect"))
+
+    def joint_angles(self) -> np.ndarray:
+        return self.q.copy()
+
+    def gripper_position(self) -> float:
+        return self.g
+
+    def tool_pose(self) -> np.ndarray:
+        return tcp_to_base_pose(self.arm, self.kin.fk(self.arm, self.q))
+
+    def start_joint_move(self, q: np.ndarray, speed: float) -> None:
+        self.log.append((self.arm, "joints", np.array(q)))
+        self.q = np.array(q, float)
+
+    def start_cartesian_move(self, pose: np.ndarray, speed: float) -> None:
+        self.log.append((self.arm, "pose", np.array(pose)))
+        self.q = self.kin.solve(self.arm, base_pose_to_tcp(self.arm, pose), q_init=self.q)
+
+    def wait_action(self, timeout: float) -> None:
+        self.log.append((self.arm, "wait"))
+
+    def set_gripper(self, position: float, timeout: float) -> None:
+        self.log.append((self.arm, "gripper", float(position)))
+        self.g = float(position)
+
+    def stop(self) -> None:
+        self.log.append((self.arm, "stop"))
+
+
+class FakeCamera:
+    def __init__(self) -> None:
+        self.is_connected = False
+
+    def connect(self) -> None:
+        self.is_connected = True
+
+    def disconnect(self) -> None:
+        self.is_connected = False
+
+    def read(self) -> np.ndarray:
+        return np.full((480, 640, 3), 128, np.uint8)
+
+
+def test_kortex_sequencing_against_a_recording_fake_client() -> None:
+    cams = {k: RealSenseCameraConfig(s, fps=30, width=640, height=480) for k, s in SERIALS.items()}
+    cfg = DualKinovaConfig(id="test_kortex", backend="kortex", cameras=cams, **SMALL)
+    robot = DualKinova(cfg)
+    kin, log = DualArmKinematics(), []
+    start = {
+        "right": np.array([0.9, -0.2, -1.7, 0.0, -1.6, -0.6]),
+        "left": np.array([-0.9, -0.2, -1.7, 0.0, -1.6, 0.6]),
+    }
+    robot.backend = KortexBackend(
+        cfg,
+        client_factory=lambda arm, ip: FakeArm(arm, log, kin, start[arm]),
+        camera_factory=lambda configs: {k: FakeCamera() for k in configs},
+    )
+    robot.cameras = robot.backend.cameras
+    robot.connect()  # moves both arms home (open, ready), checked like any plan
+    assert all(np.allclose(robot.q[a], robot.planner.ready_q[a]) for a in ("right", "left"))
+
+    del log[:]
+    obs = robot.get_observation()  # right arm: top view and back; left arm: the 3 views and back
+    assert obs["top"].shape == (48, 64, 3) and obs["side_01"].shape == (48, 64, 3)
+    right = [e[1] for e in log if e[0] == "right"]
+    left = [e[1] for e in log if e[0] == "left"]
+    assert right == ["joints", "wait", "joints", "wait"]
+    # a transit is joint-space unless that arc leaves the box; then it is a straight TCP line ("pose")
+    assert [x in ("joints", "pose") for x in left[::2]] == [True] * 4 and left[1::2] == ["wait"] * 4
+    moves = [e for e in log if e[0] == "left" and e[1] != "wait"]
+    for k in range(3):
+        if moves[k][1] == "joints":
+            d = (moves[k][2] - robot.view_q[k] + np.pi) % (2 * np.pi) - np.pi  # continuous joints: mod 2 pi
+            assert np.allclose(d, 0.0, atol=1e-9)
+        else:
+            tcp = robot.planner.fk("left", robot.view_q[k])[:3, 3]
+            assert np.allclose(base_pose_to_tcp("left", moves[k][2])[:3, 3], tcp, atol=1e-6)
+
+    del log[:]
+    grasp = np.array([0.1, 0.0, 0.02])
+    robot.send_action(_as_dict(_action(A.Primitive.P1, R=grasp, theta_R=0.3, place=A.PlaceSide.RIGHT)))
+    assert all(e[0] == "right" for e in log), "p1 must not move the left arm"
+    seq = [e[1] if e[1] != "gripper" else f"gripper {e[2]:g}" for e in log if e[1] != "wait"]
+    assert seq == [
+        "gripper 0",  # open
+        "joints",  # pre-grasp
+        "pose",  # descend to the grasp
+        "gripper 1",  # close
+        "pose",  # lift
+        "joints",  # to the place point
+        "pose",  # lower
+        "gripper 0",  # release
+        "pose",  # retreat
+        "joints",  # ready
+    ]
+    assert sum(e[1] == "wait" for e in log) == 7  # every arm move waits for its action notification
+    poses = [e[2] for e in log if e[1] == "pose"]
+    assert np.allclose(base_pose_to_tcp("right", poses[0])[:3, 3], grasp, atol=1e-6)
+    assert base_pose_to_tcp("right", poses[1])[2, 3] == pytest.approx(0.55)
+    assert np.allclose(base_pose_to_tcp("right", poses[2])[:2, 3], [0.15, 0.0], atol=1e-6)
+
+    del log[:]
+    with pytest.raises(UnreachableWaypointError):
+        robot.send_action(_as_dict(_action(A.Primitive.P1, R=np.array([-0.377, 0.283, 0.02]))))
+    assert log == [], "a refused action sent commands"
+
+    robot.disconnect()
+    assert ("right", "stop") in log and ("left", "stop") in log
+    assert log.index(("right", "stop")) < log.index(("right", "disconnect"))
+
+
+@pytest.mark.skipif(importlib.util.find_spec("kortex_api") is not None, reason="kortex_api is installed")
+def test_missing_kortex_api_says_how_to_install() -> None:
+    cams = {k: RealSenseCameraConfig(s, fps=30, width=640, height=480) for k, s in SERIALS.items()}
+    backend = KortexBackend(DualKinovaConfig(backend="kortex", cameras=cams), camera_factory=lambda c: {})
+    with pytest.raises(ImportError) as err:
+        backend.connect()
+    msg = str(err.value)
+    assert "not on PyPI" in msg and "pip install" in msg and "github.com/Kinovarobotics/kortex" in msg
+    assert KORTEX_INSTALL in msg
+
+
+# -------------------------------------------------------------------------------------------- iim_click
+def test_click_events_are_a_pure_function() -> None:
+    pts = {(10.0, 20.0): np.array([0.2, 0.1, 0.05]), (40.0, 20.0): np.array([-0.1, 0.0, 0.03])}
+    s = ClickState()
+    for ev in [("click", 10, 20), ("key", "1"), ("key", "x"), ("key", "d")]:
+        s = apply_event(s, ev)
+    assert s.complete and s.kind is A.Primitive.P1 and s.place is A.PlaceSide.RIGHT
+    v = action_from_state(s, lambda uv: pts[uv])
+    assert v[A.KIND] == 0 and np.allclose(v[A.R], [0.2, 0.1, 0.05]) and v[A.PLACE] == 1
+    assert v[A.THETA_R] == pytest.approx(np.radians(22.5))
+    v2, s2 = run_events(
+        [("click", 40, 20), ("click", 10, 20), ("key", "2"), ("key", "a")], lambda uv: pts[uv]
+    )
+    assert (
+        v2[A.KIND] == 1
+        and np.allclose(v2[A.R], pts[(10.0, 20.0)])
+        and np.allclose(v2[A.L], pts[(40.0, 20.0)])
+    )
+    assert v2[A.PLACE] == -1
+    v3, _ = run_events([("click", 40, 20), ("click", 10, 20), ("key", "e")], lambda uv: pts[uv])
+    assert (
+        v3[A.KIND] == 2 and np.dot(v3[A.N_R][:2], (v3[A.L] - v3[A.R])[:2]) > 0
+    )  # the right finger points in
+    assert np.allclose(v3[A.N_L], -v3[A.N_R])
+    incomplete, s4 = run_events([("click", 1, 1), ("key", "2"), ("key", "s")], lambda uv: np.zeros(3))
+    assert incomplete is None and not s4.complete  # p2 needs two clicks
+    with pytest.raises(KeyboardInterrupt):
+        run_events([("key", "q")], lambda uv: np.zeros(3))
+
+
+def test_click_without_depth_meets_the_fallback_plane() -> None:
+    cal = rig.top_calibration((120, 160))
+    p = pixel_to_table((80.0, 60.0), cal, lambda uv: None, fallback_grasp_z=0.02)
+    assert np.allclose(p, [0.0, 0.0, 0.02], atol=1e-9)
+
+
+def test_click_teleop_on_the_sim_robot_centre_pixel_is_the_table_centre(sim_robot: DualKinova) -> None:
+    teleop = IimClickTeleop(IimClickTeleopConfig(robot_id="test_sim"))
+    teleop.connect()
+    h, w = 48, 64
+    teleop.queue_events([("click", w / 2, h / 2), ("key", "1"), ("key", "s")])
+    act = teleop.get_action()
+    teleop.disconnect()
+    assert act["kind"] == 0 and act["place"] == 0
+    assert abs(act["R_x"]) < 0.01 and abs(act["R_y"]) < 0.01
+    surface = sim_robot.surface_point((w / 2, h / 2))
+    assert act["R_z"] == pytest.approx(max(surface[2] - 0.01, 0.004), abs=1e-6)
