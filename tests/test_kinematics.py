@@ -203,11 +203,11 @@ def test_safety_refuses_tcp_outside_the_box_and_too_close():
         SafetyError, match=r"workspace box: right TCP x=0\.4000 m .* above the box bound 0\.3000"
     ):
         check_tcp_targets({"right": np.array([0.4, 0.0, 0.2])}, limits)
-    T = DualArmKinematics.top_down(0.04, 0.0, 0.2, 0.0)
+    T = DualArmKinematics.top_down(0.03, 0.0, 0.2, 0.0)
     with pytest.raises(
-        SafetyError, match=r"minimum TCP distance: .* 0\.0800 m apart, below the minimum 0\.1000 m"
+        SafetyError, match=r"minimum TCP distance: .* 0\.0600 m apart, below the minimum 0\.0800 m"
     ):
-        check_tcp_targets({"left": (-0.04, 0.0, 0.2), "right": T})
+        check_tcp_targets({"left": (-0.03, 0.0, 0.2), "right": T})
     check_tcp_targets({"left": (-0.1, 0.0, 0.2), "right": (0.1, 0.0, 0.2)})  # 0.2 m apart: fine
     paths = {
         "left": np.linspace((-0.3, 0, 0.2), (-0.01, 0, 0.2), 5),

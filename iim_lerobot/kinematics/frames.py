@@ -111,7 +111,10 @@ HOME_Q = np.array([0.0, 0.15, -1.82, 0.0, -1.17, 0.0])
 # place / lift motions leave the image; z stays 1 cm above the table top.
 TCP_WORKSPACE_LOW = np.array([-0.75, -0.55, 0.01])
 TCP_WORKSPACE_HIGH = np.array([0.75, 0.75, 0.95])
-MIN_TCP_DISTANCE = 0.10  # m between the two TCPs: two 2F-85 bodies (85 mm wide) must not touch
+# m between the two TCPs. Two 2F-85s side by side (85 mm across the jaws) touch near 0.09 m, but the knot
+# works close by: in action 2 the left jaws take the handle the right gripper holds, with the right gripper
+# turned 90 degrees (the paper's reason for the turn), which leaves room at 0.08 m.
+MIN_TCP_DISTANCE = 0.08
 
 
 def rpy_matrix(rpy: tuple[float, float, float] | np.ndarray) -> np.ndarray:

@@ -103,6 +103,22 @@ def grasp_height(vertices: np.ndarray, handle: str, p: np.ndarray, yaw: float) -
     return float(max(min(z, p[2] + 0.003), 0.004))
 
 
+MAX_INSERT_TILT_DEG = 45.0
+
+
+def insertion_direction(outward_normal: np.ndarray) -> np.ndarray:
+    """Into the ring along its normal, levelled to the horizontal when the normal is within
+    ``MAX_INSERT_TILT_DEG`` of it: the path through the ring opening crosses it at the same aim point, a
+    level finger stays clear of the table, and the arms reach level tool poses far more often (see
+    ``iim_lerobot/kinematics/reachability.py``) than ones pointing down across the table."""
+    n = -np.asarray(outward_normal, dtype=float)
+    flat = np.array([n[0], n[1], 0.0])
+    norm = float(np.linalg.norm(flat))
+    if norm > np.cos(np.radians(MAX_INSERT_TILT_DEG)):
+        return flat / norm
+    return n
+
+
 def hooked_handle(vertices: np.ndarray, gripper: np.ndarray) -> str:
     """The handle whose sealed top is nearest the gripper: the one it holds after insert-and-lift."""
     dist = {h: float(np.linalg.norm(vertices[_MESH.apex[h]].mean(axis=0) - gripper)) for h in RINGS}
@@ -139,8 +155,8 @@ def expert_action(state_vec: np.ndarray, rng: np.random.Generator | None = None)
             Primitive.END,
             R=aim[on_right],
             L=aim[on_left],
-            n_R=-rings[on_right]["normal"],
-            n_L=-rings[on_left]["normal"],
+            n_R=insertion_direction(rings[on_right]["normal"]),
+            n_L=insertion_direction(rings[on_left]["normal"]),
         )
     grasps = {h: handle_grasp(v, h) for h in ("left", "right")}
     free = {h: g for h, g in grasps.items() if g is not None}

@@ -48,6 +48,9 @@ KNOT_POINT = (0.0, 0.0)  # table xy under the midpoint of the two grippers after
 JAW_HALF = np.array([0.04, 0.011])  # closing axis, pad width (m)
 JAW_BELOW, JAW_ABOVE = 0.005, 0.035
 KNOT_TOLERANCE = 0.025  # m
+# After the pull the bag must still hang: its lowest film above this (film resting on the table sits at
+# its 3 mm radius; a bag hanging from 0.5 m just clears the table, so 2 cm would fail held bags)
+KNOT_HELD_MIN_Z = 0.008
 FINGER_RADIUS = 0.008
 RING_MIN_AREA = 8e-4  # m^2 of ring opening on its plane: below this the loop has collapsed flat
 # Film is limp: a closed finger whose path crosses a collapsed loop between its two layers spreads them
@@ -616,7 +619,7 @@ class BagWorld:
             self.check_health()
             info["bag_min_z"] = float(self.vertices[:, 2].min())
             if action == 2:
-                info["success"] = bool(info["bag_min_z"] > 0.02)
+                info["success"] = bool(info["bag_min_z"] > KNOT_HELD_MIN_Z)
         return info
 
     # ----------------------------------------------------------------- cameras and ground truth

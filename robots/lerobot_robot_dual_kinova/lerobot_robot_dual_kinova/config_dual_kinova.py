@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
 import numpy as np
+from iim_lerobot.kinematics.frames import MIN_TCP_DISTANCE
 from iim_lerobot.sim.cameras import NUM_SIDE_VIEWS, SIDE_SIZE, SIDE_TARGET, TOP_SIZE, WRIST_SIZE
 from lerobot.cameras import CameraConfig
 from lerobot.robots.config import RobotConfig
@@ -127,7 +128,7 @@ class DualKinovaConfig(RobotConfig):
     workspace_low: list[float] = field(default_factory=lambda: [-0.75, -0.55])
     workspace_high: list[float] = field(default_factory=lambda: [0.75, 0.75, 0.95])
     max_joint_speed: float = 0.5
-    min_tcp_distance: float = 0.10
+    min_tcp_distance: float = MIN_TCP_DISTANCE
     right_ip: str = "192.168.1.10"
     left_ip: str = "192.168.1.11"
     port: int = 10000
