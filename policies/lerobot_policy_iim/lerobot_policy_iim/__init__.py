@@ -3,7 +3,9 @@
 Importing this package (LeRobot does it for every installed ``lerobot_policy_*`` distribution) registers:
 
 - ``EnvConfig`` ``plastic_bag`` (``env_config.PlasticBagEnv``): the simulated bag world;
-- ``PreTrainedConfig`` ``iim_oracle`` (``IIMOracleConfig``): the privileged simulation expert.
+- ``PreTrainedConfig`` ``iim_oracle`` (``IIMOracleConfig``): the privileged simulation expert;
+- ``iim_sam``, ``iim_gcn``, ``iim_primitive``: the spatial action maps, the task-progress GCN and the
+  learned knot primitives (registered at the end of this file).
 
 LeRobot finds the policy class and processor factory of a type by module name
 (``configuration_x`` -> ``modeling_x`` / ``processor_x``), so those modules are imported lazily.
@@ -16,7 +18,12 @@ from typing import Any
 from .configuration_iim_oracle import IIMOracleConfig
 from .env_config import PlasticBagEnv
 
-__all__ = ["IIMOracleConfig", "IIMOraclePolicy", "PlasticBagEnv", "make_iim_oracle_pre_post_processors"]
+__all__ = [
+    "IIMOracleConfig",
+    "IIMOraclePolicy",
+    "PlasticBagEnv",
+    "make_iim_oracle_pre_post_processors",
+]
 
 
 def __getattr__(name: str) -> Any:
@@ -29,3 +36,11 @@ def __getattr__(name: str) -> Any:
 
         return make_iim_oracle_pre_post_processors
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+# --- iim_sam / iim_gcn / iim_primitive ---
+# Registers the configs of φ (spatial action maps), G (task progress GCN) and the learned knot primitives;
+# their policies live in modeling_iim_sam / modeling_iim_gcn / modeling_iim_primitive (found by LeRobot).
+from .configuration_iim_gcn import IIMGcnConfig as IIMGcnConfig  # noqa: E402
+from .configuration_iim_primitive import IIMPrimitiveConfig as IIMPrimitiveConfig  # noqa: E402
+from .configuration_iim_sam import IIMSamConfig as IIMSamConfig  # noqa: E402

@@ -1,0 +1,131 @@
+"""Config of ``iim_primitive``: the learned knot primitives of the paper (section 3.4), a 4-layer CNN per
+knot action regressing its 3-D goal from one wrist image with a Huber loss."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from iim_lerobot.actions import ACTION_DIM
+from iim_lerobot.sim.cameras import WRIST_SIZE
+from lerobot.configs.policies import PreTrainedConfig
+from lerobot.configs.types import NormalizationMode
+from lerobot.optim.optimizers import AdamWConfig, OptimizerConfig
+from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig, LRSchedulerConfig
+from lerobot.utils.constants import ACTION
+
+WRIST_RIGHT_KEY = "observation.images.wrist_right"
+WRIST_LEFT_KEY = "observation.images.wrist_left"
+
+
+@PreTrainedConfig.register_subclass("iim_primitive")
+@dataclass
+class IIMPrimitiveConfig(PreTrainedConfig):
+    """Knot action 1's goal from the right wrist image, knot action 2's from the left one.
+
+    Train with ``lerobot-train --policy.type=iim_primitive --dataset.repo_id=... --dataset.root=...`` on the
+    IIM demonstrations: frames whose ``action[0]`` is 3 (knot action 1) train the right-wrist network on
+    ``action[10:13]``, frames of kind 4 (knot action 2) the left-wrist one; all other frames are masked out.
+
+    Args:
+        right_key / left_key: the wrist image features.
+        image_size: (height, width) the wrist images must have.
+        channels: output channels of the 4 convolution layers (3x3, stride 2); the paper gives "4 layers,
+            hidden size 256", read here as a 256-wide last layer and a 256-unit hidden layer of the head.
+        hidden_dim: the head's hidden layer.
+        goal_prior: (x, y, z) m, the output when the network's correction is 0 (near where knot goals lie:
+            under the two lifted grippers); the network regresses the offset from it.
+        goal_scale: m per unit of the network's output and of the Huber loss: the loss is quadratic for
+            errors below ``huber_delta * goal_scale`` (2 cm by default) and linear beyond, so a few frames
+            whose handle hangs far off (the paper's Figure 5(b)) do not dominate.
+        huber_delta: delta of the Huber loss, in units of ``goal_scale``.
+        lr, weight_decay, warmup_steps, decay_steps, grad_clip_norm: AdamW and a cosine schedule.
+    """
+
+    right_key: str = WRIST_RIGHT_KEY
+    left_key: str = WRIST_LEFT_KEY
+    image_size: tuple[int, int] = WRIST_SIZE
+    channels: tuple[int, int, int, int] = (32, 64, 128, 256)
+    hidden_dim: int = 256
+    goal_prior: tuple[float, float, float] = (0.0, 0.0, 0.35)
+    goal_scale: float = 0.02
+    huber_delta: float = 1.0
+    lr: float = 1e-3
+    weight_decay: float = 1e-4
+    warmup_steps: int = 20
+    decay_steps: int = 5_000
+    grad_clip_norm: float = 5.0
+
+    normalization_mapping: dict[str, NormalizationMode] = field(
+        default_factory=lambda: {
+            # The model scales its images itself; goals must reach the loss in metres (and the action
+            # stats mix the knot goals with the zeros other kinds write there).
+            "VISUAL": NormalizationMode.IDENTITY,
+            "STATE": NormalizationMode.IDENTITY,
+            "ENV": NormalizationMode.IDENTITY,
+            "ACTION": NormalizationMode.IDENTITY,
+        }
+    )
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        self.image_size = tuple(int(v) for v in self.image_size)
+        self.channels = tuple(int(c) for c in self.channels)
+        self.goal_prior = tuple(float(v) for v in self.goal_prior)
+        if len(self.image_size) != 2 or min(self.image_size) < 16:
+            raise ValueError(
+                f"iim_primitive image_size={self.image_size} must be (height, width), each >= 16"
+            )
+        if len(self.channels) != 4 or min(self.channels) < 1:
+            raise ValueError(f"iim_primitive channels={self.channels} must be 4 positive widths (4 layers)")
+        if len(self.goal_prior) != 3:
+            raise ValueError(f"iim_primitive goal_prior={self.goal_prior} must be a 3-D point")
+        if self.goal_scale <= 0 or self.huber_delta <= 0:
+            raise ValueError("iim_primitive goal_scale and huber_delta must be positive")
+
+    @property
+    def observation_delta_indices(self) -> None:
+        return None
+
+    @property
+    def action_delta_indices(self) -> None:
+        return None
+
+    @property
+    def reward_delta_indices(self) -> None:
+        return None
+
+    def get_optimizer_preset(self) -> OptimizerConfig:
+        return AdamWConfig(lr=self.lr, weight_decay=self.weight_decay, grad_clip_norm=self.grad_clip_norm)
+
+    def get_scheduler_preset(self) -> LRSchedulerConfig | None:
+        return CosineDecayWithWarmupSchedulerConfig(
+            num_warmup_steps=self.warmup_steps,
+            num_decay_steps=self.decay_steps,
+            peak_lr=self.lr,
+            decay_lr=self.lr * 0.01,
+        )
+
+    def validate_features(self) -> None:
+        """Both wrist images at ``image_size``; when outputs are declared, the 19-float macro action."""
+        feats = self.input_features or {}
+        if feats:
+            for key in (self.right_key, self.left_key):
+                if key not in feats:
+                    raise ValueError(
+                        f"iim_primitive reads '{key}' (a wrist view of the knot stage); the input "
+                        f"features are {sorted(feats)}: record the wrist views (no --no-wrist) or set "
+                        f"--policy.right_key / --policy.left_key"
+                    )
+                shape = tuple(feats[key].shape)
+                want = (3, *self.image_size)
+                if shape != want:
+                    raise ValueError(
+                        f"iim_primitive: '{key}' has shape {shape}, expected {want}; set "
+                        f"--policy.image_size to the recorded (height, width) if that size is intended"
+                    )
+        if self.output_features and ACTION in self.output_features:
+            shape = tuple(self.output_features[ACTION].shape)
+            if shape != (ACTION_DIM,):
+                raise ValueError(
+                    f"iim_primitive: '{ACTION}' must have shape ({ACTION_DIM},), the features say {shape}"
+                )
