@@ -4,6 +4,9 @@ Importing this package (LeRobot does it for every installed ``lerobot_policy_*``
 
 - ``EnvConfig`` ``plastic_bag`` (``env_config.PlasticBagEnv``): the simulated bag world;
 - ``PreTrainedConfig`` ``iim_oracle`` (``IIMOracleConfig``): the privileged simulation expert;
+- ``PreTrainedConfig`` ``iim_keypoint`` (``IIMKeypointConfig``): the RLE keypoint detector f (train it with
+  ``lerobot-train --policy.type=iim_keypoint`` on a PBPose dataset; detect with
+  ``IIMKeypointPolicy.predict_keypoints(images)``);
 - ``iim_sam``, ``iim_gcn``, ``iim_primitive``: the spatial action maps, the task-progress GCN and the
   learned knot primitives (registered at the end of this file).
 
@@ -15,13 +18,17 @@ from __future__ import annotations
 
 from typing import Any
 
+from .configuration_iim_keypoint import IIMKeypointConfig
 from .configuration_iim_oracle import IIMOracleConfig
 from .env_config import PlasticBagEnv
 
 __all__ = [
+    "IIMKeypointConfig",
+    "IIMKeypointPolicy",
     "IIMOracleConfig",
     "IIMOraclePolicy",
     "PlasticBagEnv",
+    "make_iim_keypoint_pre_post_processors",
     "make_iim_oracle_pre_post_processors",
 ]
 
@@ -35,6 +42,14 @@ def __getattr__(name: str) -> Any:
         from .processor_iim_oracle import make_iim_oracle_pre_post_processors
 
         return make_iim_oracle_pre_post_processors
+    if name == "IIMKeypointPolicy":
+        from .modeling_iim_keypoint import IIMKeypointPolicy
+
+        return IIMKeypointPolicy
+    if name == "make_iim_keypoint_pre_post_processors":
+        from .processor_iim_keypoint import make_iim_keypoint_pre_post_processors
+
+        return make_iim_keypoint_pre_post_processors
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 

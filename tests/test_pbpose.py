@@ -1,0 +1,229 @@
+"""PBPose-style data: the generator's determinism, labels and splits, the LeRobot dataset, COCO export."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+
+import numpy as np
+import pytest
+
+from iim_lerobot.perception import coco
+from iim_lerobot.perception.pbpose import (
+    KNOT_STATES,
+    PLACEMENTS,
+    VARIANT_NAMES,
+    PBPoseConfig,
+    SceneGenerator,
+    dataset_features,
+    load_arrays,
+    mirror_permutations,
+    read_sidecar,
+    scene_plans,
+    split_episodes,
+)
+from iim_lerobot.skeleton import KEYPOINT_INDEX, LEFT_RING, NUM_KEYPOINTS, RIGHT_RING
+
+REPO = Path(__file__).resolve().parents[1]
+# Two variants, two scenes each; the first scenes are upright and lifted so every path of the generator runs.
+TINY = PBPoseConfig(
+    variants=("white", "grey"),
+    scenes_per_variant=2,
+    views_per_scene=3,
+    image_size=(60, 80),
+    seed=3,
+    p_standing=0.75,
+    p_in_air=1.0,
+)
+
+
+@pytest.fixture(scope="module")
+def tiny_frames() -> list[list[dict]]:
+    gen = SceneGenerator(TINY)
+    try:
+        return [gen.scene(p) for p in scene_plans(TINY)]
+    finally:
+        gen.close()
+
+
+@pytest.fixture(scope="module")
+def tiny_root(tmp_path_factory) -> Path:
+    """The TINY dataset written by the command, in a subprocess (as a user runs it)."""
+    root = tmp_path_factory.mktemp("pbpose") / "ds"
+    cmd = [
+        sys.executable,
+        "-m",
+        "iim_lerobot.cli.make_pbpose",
+        "--root",
+        str(root),
+        "--variants",
+        "white",
+        "grey",
+        "--scenes-per-variant",
+        "2",
+        "--views",
+        "3",
+        "--image-size",
+        "60x80",
+        "--seed",
+        "3",
+        "--p-standing",
+        "0.75",
+        "--p-in-air",
+        "1.0",
+        "--quiet",
+        "--coco",
+        str(root.parent / "coco"),
+    ]
+    env = dict(os.environ, OMP_NUM_THREADS="1", HF_HUB_OFFLINE="1", MUJOCO_GL="egl", PYTHONPATH=str(REPO))
+    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    return root
+
+
+def test_frames_have_the_documented_fields(tiny_frames) -> None:
+    feats = dataset_features(TINY)
+    for frames in tiny_frames:
+        assert len(frames) == TINY.views_per_scene
+        for f in frames:
+            assert set(f) == set(feats)
+            for k, ft in feats.items():
+                if ft["dtype"] == "image":
+                    assert f[k].shape == (60, 80, 3) and f[k].dtype == np.uint8
+                else:
+                    assert f[k].shape == tuple(ft["shape"]) and f[k].dtype == np.dtype(ft["dtype"]), k
+            kp = f["observation.keypoints"]
+            assert set(np.unique(kp[:, 2])) <= {0.0, 1.0, 2.0}
+            assert (kp[:, 2] > 0).sum() >= 1
+            x, y, w, h = f["observation.bbox"]
+            inside = kp[kp[:, 2] > 0]
+            assert w > 0 and h > 0
+            assert np.all(inside[:, 0] >= x - 1e-3) and np.all(inside[:, 0] <= x + w + 1e-3)
+            assert np.all(inside[:, 1] >= y - 1e-3) and np.all(inside[:, 1] <= y + h + 1e-3)
+
+
+def test_labels_are_view_canonical(tiny_frames) -> None:
+    """The left side (ring, side point, bottom corner) is the one on the image's left: the convention that
+    makes labels learnable."""
+    left = [*LEFT_RING, KEYPOINT_INDEX["left_side_mid"], KEYPOINT_INDEX["bottom_left"]]
+    right = [*RIGHT_RING, KEYPOINT_INDEX["right_side_mid"], KEYPOINT_INDEX["bottom_right"]]
+    for frames in tiny_frames:
+        for f in frames:
+            kp = f["observation.keypoints"]
+            assert kp[left, 0].mean() <= kp[right, 0].mean()
+            # the mesh-identity labels are the same points up to one of the four relabellings
+            assert f["label.keypoints_mesh"].shape == (NUM_KEYPOINTS, 3)
+
+
+def test_factors_vary_and_are_labelled(tiny_frames) -> None:
+    first = [frames[0] for frames in tiny_frames]
+    variants = {VARIANT_NAMES[int(f["label.variant"][0])] for f in first}
+    assert variants == {"white", "grey"}
+    knots = {KNOT_STATES[int(f["label.knot_state"][0])] for f in first}
+    places = {PLACEMENTS[int(f["label.placement"][0])] for f in first}
+    assert "initial_stage" in knots and "in_air" in places  # the lifted, grippers-in-view state exists
+    views = np.stack([f["label.view"] for frames in tiny_frames for f in frames])
+    assert np.ptp(views[:, 0]) > 30.0 and np.ptp(views[:, 1]) > 5.0  # view angles differ
+    light = np.stack([f["label.illumination"] for frames in tiny_frames for f in frames])
+    assert np.ptp(light[:, 0]) > 0.05
+
+
+def test_scene_is_deterministic_per_seed(tiny_frames) -> None:
+    plan = scene_plans(TINY)[1]
+    gen = SceneGenerator(TINY)
+    try:
+        again = gen.scene(plan)
+    finally:
+        gen.close()
+    for a, b in zip(tiny_frames[1], again, strict=True):
+        for k in a:
+            np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+    other = SceneGenerator(PBPoseConfig(**{**TINY.to_dict(), "seed": 4}))
+    try:
+        diff = other.scene(plan)
+    finally:
+        other.close()
+    assert not np.array_equal(diff[0]["observation.keypoints"], again[0]["observation.keypoints"])
+
+
+def test_splits_by_seed_and_grey_held_out() -> None:
+    cfg = PBPoseConfig(scenes_per_variant=20, seed=5)
+    plans = scene_plans(cfg)
+    sp = split_episodes(plans)
+    assert sorted(sp["train"] + sp["val"] + sp["test"]) == list(range(cfg.num_scenes))
+    assert not set(sp["train"]) & set(sp["test"]) and not set(sp["val"]) & set(sp["test"])
+    assert (len(sp["train"]), len(sp["val"]), len(sp["test"])) == (64, 8, 8)
+    var = {p.index: p.variant for p in plans}
+    assert {var[i] for i in sp["test"]} == set(VARIANT_NAMES)
+    assert all(var[i] == "grey" for i in sp["grey"]) and len(sp["grey"]) == 20
+    assert all(var[i] != "grey" for s in ("train_no_grey", "val_no_grey", "test_no_grey") for i in sp[s])
+    assert split_episodes(scene_plans(cfg)) == sp  # the same seed gives the same splits
+    assert split_episodes(scene_plans(PBPoseConfig(scenes_per_variant=20, seed=6))) != sp
+
+
+def test_bad_config_is_refused_naming_the_field() -> None:
+    with pytest.raises(ValueError, match="purple"):
+        PBPoseConfig(variants=("white", "purple")).validate()
+    with pytest.raises(ValueError, match="fillers"):
+        PBPoseConfig(fillers=("sand",)).validate()
+    with pytest.raises(ValueError, match="split_fractions"):
+        PBPoseConfig(split_fractions=(0.5, 0.1, 0.1)).validate()
+
+
+def test_mesh_mirror_permutations_are_involutions(white_world) -> None:
+    perms = mirror_permutations(white_world.mesh.points)
+    ident = np.arange(len(white_world.mesh.points))
+    for name, p in perms.items():
+        np.testing.assert_array_equal(p[p], ident, err_msg=name)
+    assert not np.array_equal(perms["left_right"], ident)
+
+
+def test_dataset_on_disk_and_coco_export(tiny_root: Path) -> None:
+    info = json.loads((tiny_root / "meta" / "info.json").read_text())
+    feats = info["features"]
+    assert feats["observation.keypoints"]["dtype"] == "float32" and feats["observation.keypoints"][
+        "shape"
+    ] == [19, 3]
+    assert feats["observation.bbox"]["dtype"] == "float32" and feats["observation.bbox"]["shape"] == [4]
+    assert feats["observation.image"]["shape"] == [60, 80, 3]
+    assert info["total_episodes"] == 4 and info["total_frames"] == 12
+    side = read_sidecar(tiny_root)
+    assert side["splits"]["grey"] == [1, 3]
+    data = load_arrays(tiny_root)
+    assert data.images.shape == (12, 60, 80, 3) and data.keypoints.shape == (12, 19, 3)
+    assert data.keypoints.dtype == np.float32 and data.bbox.dtype == np.float32
+    # the COCO files the command wrote
+    doc = json.loads((tiny_root.parent / "coco" / "train.json").read_text())
+    assert len(doc["images"]) == len(doc["annotations"]) == 12
+    ann = doc["annotations"][0]
+    assert len(ann["keypoints"]) == 57 and set(ann["keypoints"][2::3]) <= {0, 1, 2}
+    assert ann["num_keypoints"] == sum(v > 0 for v in ann["keypoints"][2::3])
+    assert all(ann["keypoints"][3 * i] == 0 for i in range(19) if ann["keypoints"][3 * i + 2] == 0)
+    cat = doc["categories"][0]
+    assert len(cat["keypoints"]) == 19 and min(min(e) for e in cat["skeleton"]) == 1
+    assert (tiny_root.parent / "coco" / doc["images"][0]["file_name"]).is_file()
+    assert ann["attributes"]["variant"] in VARIANT_NAMES
+
+
+def test_oks_ap_measure() -> None:
+    rng = np.random.default_rng(0)
+    gt = np.concatenate([rng.uniform(0, 100, (20, 19, 2)), np.full((20, 19, 1), 2.0)], axis=2)
+    area = np.full(20, 2500.0)
+    perfect = coco.oks_ap(gt[..., :2], np.ones(20), gt, area)
+    assert perfect["AP"] == pytest.approx(1.0)
+    far = coco.oks_ap(gt[..., :2] + 40.0, np.ones(20), gt, area)
+    assert far["AP"] == pytest.approx(0.0)
+    # half the images good: ranking them first by score gives a higher AP than ranking them last
+    pred = gt[..., :2].copy()
+    pred[10:] += 40.0
+    good_first = coco.oks_ap(pred, np.r_[np.ones(10), np.zeros(10)], gt, area)["AP"]
+    good_last = coco.oks_ap(pred, np.r_[np.zeros(10), np.ones(10)], gt, area)["AP"]
+    assert good_first > good_last
+    with pytest.raises(ValueError, match="NaN"):
+        coco.coco_dict(np.full((1, 19, 3), np.nan), np.zeros((1, 4)), np.zeros(1), ["a.png"], (60, 80))
