@@ -314,9 +314,9 @@ def _fake_demos(root: Path, views: int = 3) -> None:
 
 def test_annotate_writes_keypoints_beside_the_original_features(tmp_path: Path) -> None:
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from lerobot_policy_iim import annotate_keypoints
 
     import datasets
-    from lerobot_policy_iim import annotate_keypoints
 
     datasets.disable_progress_bars()
     src, dst, model = tmp_path / "demos", tmp_path / "demos_kp", tmp_path / "model"

@@ -15,7 +15,7 @@ timestamps rewritten as frame_index / fps, since LeRobot 0.4.4's add_frame takes
 recorders wrote); extra sidecar files in the source's ``meta/`` (e.g. ``iim_record_demos.json``) are copied
 and ``meta/iim_annotate_keypoints.json`` records the detector and the timing.
 
-This command imports the plugin ``lerobot_policy_iim`` (a dependency-direction exception for commands).
+The command lives in the plugin because it runs the policy; the core library never imports a plugin.
 """
 
 from __future__ import annotations

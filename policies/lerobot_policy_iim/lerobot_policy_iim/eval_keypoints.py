@@ -19,8 +19,8 @@ validation PCK on ``--val-split`` during training, then measure on every ``--tes
 - training wall time (and the first time the validation PCK came within 90 % of its final value) and
   the inference time for 15 views at the dataset size and at the demonstrations' 240x320.
 
-This command imports the plugin ``lerobot_policy_iim`` (a dependency-direction exception for commands,
-as in ``iim-record-demos``): the core library never does.
+The command lives in the plugin because it trains and runs the policy; the core library
+(``iim_lerobot``) never imports a plugin.
 """
 
 from __future__ import annotations
