@@ -33,6 +33,20 @@ def top_calibration(size: tuple[int, int] = TOP_SIZE) -> CameraCalibration:
     return from_mujoco_camera("top", w, h, TOP_FOVY_DEG, np.array([0.0, 0.0, TOP_HEIGHT]), xmat)
 
 
+def side_calibrations(
+    size: tuple[int, int] = SIDE_SIZE, h: int = NUM_SIDE_VIEWS
+) -> dict[str, CameraCalibration]:
+    """The h fixed side cameras of the simulated scene (``side_00`` ...), without building a world: what
+    ``BagWorld.calibration`` exports for them, for policies that triangulate or reconstruct from the views."""
+    out = {}
+    for name, pos in zip(side_view_names(h), side_view_positions(h), strict=True):
+        xy = look_at_xyaxes(pos, SIDE_TARGET)
+        x, y = xy[:3], xy[3:]
+        xmat = np.stack([x, y, np.cross(x, y)], axis=1)
+        out[name] = from_mujoco_camera(name, size[1], size[0], SIDE_FOVY_DEG, pos, xmat)
+    return out
+
+
 def side_view_positions(h: int = NUM_SIDE_VIEWS) -> np.ndarray:
     """Widely separated viewpoints: azimuths spread round the bag, elevations cycling 25/40/55 degrees."""
     az = np.radians(-90 + np.arange(h) * 360.0 / h)

@@ -22,6 +22,7 @@ from iim_lerobot.actions import (
 )
 from iim_lerobot.envs.state import STAGE_ADJUST, STAGE_KNOT1, STAGE_KNOT2, decode_state
 from iim_lerobot.geometry.planes import ring_aim_point
+from iim_lerobot.planning.insertion import insertion_direction
 from iim_lerobot.planning.placement import placement_side
 from iim_lerobot.sim import cameras as rig
 from iim_lerobot.sim.bag import build_bag_mesh
@@ -101,22 +102,6 @@ def grasp_height(vertices: np.ndarray, handle: str, p: np.ndarray, yaw: float) -
     if under.any():
         z = max(z, float(vertices[under, 2].max()) + JAW_BELOW + 0.003)
     return float(max(min(z, p[2] + 0.003), 0.004))
-
-
-MAX_INSERT_TILT_DEG = 45.0
-
-
-def insertion_direction(outward_normal: np.ndarray) -> np.ndarray:
-    """Into the ring along its normal, levelled to the horizontal when the normal is within
-    ``MAX_INSERT_TILT_DEG`` of it: the path through the ring opening crosses it at the same aim point, a
-    level finger stays clear of the table, and the arms reach level tool poses far more often (see
-    ``iim_lerobot/kinematics/reachability.py``) than ones pointing down across the table."""
-    n = -np.asarray(outward_normal, dtype=float)
-    flat = np.array([n[0], n[1], 0.0])
-    norm = float(np.linalg.norm(flat))
-    if norm > np.cos(np.radians(MAX_INSERT_TILT_DEG)):
-        return flat / norm
-    return n
 
 
 def hooked_handle(vertices: np.ndarray, gripper: np.ndarray) -> str:

@@ -7,8 +7,10 @@ Importing this package (LeRobot does it for every installed ``lerobot_policy_*``
 - ``PreTrainedConfig`` ``iim_keypoint`` (``IIMKeypointConfig``): the RLE keypoint detector f (train it with
   ``lerobot-train --policy.type=iim_keypoint`` on a PBPose dataset; detect with
   ``IIMKeypointPolicy.predict_keypoints(images)``);
-- ``iim_sam``, ``iim_gcn``, ``iim_primitive``: the spatial action maps, the task-progress GCN and the
-  learned knot primitives (registered at the end of this file).
+- ``iim_sam``, ``iim_gcn``, ``iim_primitive``, ``iim_vbe``: the spatial action maps, the task-progress GCN,
+  the learned knot primitives and the VBE baselines' image classifier (registered at the end of this file);
+- ``iim``: the whole decision loop from observations, built from those parts, with the paper's baselines
+  (DI, RP, VBE-S, VBE-T, HKT) as ``--policy.baseline`` switches.
 
 LeRobot finds the policy class and processor factory of a type by module name
 (``configuration_x`` -> ``modeling_x`` / ``processor_x``), so those modules are imported lazily.
@@ -53,9 +55,12 @@ def __getattr__(name: str) -> Any:
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
-# --- iim_sam / iim_gcn / iim_primitive ---
-# Registers the configs of φ (spatial action maps), G (task progress GCN) and the learned knot primitives;
-# their policies live in modeling_iim_sam / modeling_iim_gcn / modeling_iim_primitive (found by LeRobot).
+# --- iim, iim_sam, iim_gcn, iim_primitive, iim_vbe ---
+# Registers the configs of the whole loop (``iim``, with the paper's baselines as switches), φ (spatial
+# action maps), G (task progress GCN), the learned knot primitives and the VBE image classifier; their
+# policies live in the matching modeling_* modules (found by LeRobot).
+from .configuration_iim import IIMConfig as IIMConfig  # noqa: E402
 from .configuration_iim_gcn import IIMGcnConfig as IIMGcnConfig  # noqa: E402
 from .configuration_iim_primitive import IIMPrimitiveConfig as IIMPrimitiveConfig  # noqa: E402
 from .configuration_iim_sam import IIMSamConfig as IIMSamConfig  # noqa: E402
+from .configuration_iim_vbe import IIMVbeConfig as IIMVbeConfig  # noqa: E402

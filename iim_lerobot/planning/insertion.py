@@ -1,0 +1,64 @@
+"""The end step: where and along which direction each gripper enters its handle ring (paper, section 3.3,
+"the normal of the TLS plane of each handle ring is the insertion direction"). Shared by the expert, which
+reads the rings off the simulated mesh, and the learned loop, which reads them off a triangulated skeleton.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from iim_lerobot.actions import WORKSPACE_HIGH, WORKSPACE_LOW, MacroAction, Primitive
+from iim_lerobot.geometry.planes import fit_ring_plane, ring_aim_point
+from iim_lerobot.skeleton import BODY, NUM_KEYPOINTS, RINGS
+
+MAX_INSERT_TILT_DEG = 45.0
+
+
+def insertion_direction(outward_normal: np.ndarray) -> np.ndarray:
+    """Into the ring along its normal, levelled to the horizontal when the normal is within
+    ``MAX_INSERT_TILT_DEG`` of it: the path through the ring opening crosses it at the same aim point, a
+    level finger stays clear of the table, and the arms reach level tool poses far more often (see
+    ``iim_lerobot/kinematics/reachability.py``) than ones pointing down across the table."""
+    n = -np.asarray(outward_normal, dtype=float)
+    flat = np.array([n[0], n[1], 0.0])
+    norm = float(np.linalg.norm(flat))
+    if norm > np.cos(np.radians(MAX_INSERT_TILT_DEG)):
+        return flat / norm
+    return n
+
+
+def end_action_from_skeleton(points19: np.ndarray) -> tuple[MacroAction | None, str]:
+    """Insert-and-lift from a 3-D skeleton (19, 3) in the table frame: each ring's TLS plane, its normal
+    turned away from the body, the deepest point of its opening as the aim; the right arm takes the ring
+    on the table's right (larger x) so the arms never cross.
+
+    Returns the action, or None and the reason when a ring has fewer than 3 finite points, a degenerate
+    plane, or an aim point outside the workspace."""
+    pts = np.asarray(points19, dtype=float)
+    if pts.shape != (NUM_KEYPOINTS, 3):
+        raise ValueError(f"end_action_from_skeleton: points19 must be ({NUM_KEYPOINTS}, 3), got {pts.shape}")
+    body = pts[list(BODY)]
+    body = body[np.all(np.isfinite(body), axis=1)]
+    if len(body) == 0:
+        return None, "no finite body keypoint to orient the ring normals"
+    away = body.mean(axis=0)
+    aims, normals = {}, {}
+    for name, idx in RINGS.items():
+        ring = pts[list(idx)]
+        ring = ring[np.all(np.isfinite(ring), axis=1)]
+        if len(ring) < 3:
+            return None, f"{name} ring: only {len(ring)} finite keypoints (3 needed for a plane)"
+        plane = fit_ring_plane(ring, away_from=away)
+        aims[name], _ = ring_aim_point(ring, plane)
+        normals[name] = plane["normal"]
+        if not np.all((aims[name] >= WORKSPACE_LOW) & (aims[name] <= WORKSPACE_HIGH)):
+            return None, f"{name} ring aim point {np.round(aims[name], 3).tolist()} is outside the workspace"
+    on_right, on_left = sorted(aims, key=lambda h: -aims[h][0])
+    act = MacroAction(
+        Primitive.END,
+        R=aims[on_right],
+        L=aims[on_left],
+        n_R=insertion_direction(normals[on_right]),
+        n_L=insertion_direction(normals[on_left]),
+    )
+    return act, "ok"

@@ -1,0 +1,148 @@
+"""Config of ``iim``: the paper's whole decision loop from the observations alone, and its baselines as
+switches of the same code path (section 4, Table 1)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+from iim_lerobot.actions import ACTION_DIM
+from iim_lerobot.envs.plastic_bag import MAX_GRASPS
+from iim_lerobot.sim.cameras import NUM_SIDE_VIEWS
+from iim_lerobot.sim.expert import GRASP_BELOW
+from lerobot.configs.policies import PreTrainedConfig
+from lerobot.configs.types import NormalizationMode
+from lerobot.optim.optimizers import AdamConfig, OptimizerConfig
+from lerobot.optim.schedulers import LRSchedulerConfig
+from lerobot.utils.constants import ACTION
+
+# Which trained parts each row of Table 1 runs. DI inserts from the first observation (f for the rings,
+# then the knot primitives); RP replaces φ by a random pixel of the bag mask; VBE-S / VBE-T replace G by
+# the image classifier ``iim_vbe`` on the side views / the top view; HKT replaces the knot primitives by
+# fixed goals next to the grippers.
+BASELINE_PARTS: dict[str, tuple[str, ...]] = {
+    "iim": ("keypoint", "gcn", "sam", "primitive"),
+    "di": ("keypoint", "primitive"),
+    "rp": ("keypoint", "gcn", "primitive"),
+    "vbe_s": ("keypoint", "vbe", "sam", "primitive"),
+    "vbe_t": ("keypoint", "vbe", "sam", "primitive"),
+    "hkt": ("keypoint", "gcn", "sam"),
+}
+PART_TYPES: dict[str, str] = {
+    "keypoint": "iim_keypoint",
+    "gcn": "iim_gcn",
+    "sam": "iim_sam",
+    "primitive": "iim_primitive",
+    "vbe": "iim_vbe",
+}
+VBE_VIEW = {"vbe_s": "side", "vbe_t": "top"}
+DEPTH_SOURCES = ("sfm", "fixed")
+
+
+@PreTrainedConfig.register_subclass("iim")
+@dataclass
+class IIMConfig(PreTrainedConfig):
+    """The IIM loop: f on the side views -> G -> p1 / p2 with φ, the SfM grasp depth and the placement rule,
+    or the end with the triangulated skeleton's ring planes -> the two learned knot primitives.
+
+    Build it from trained parts (``--policy.type=iim --policy.keypoint_path=... --policy.gcn_path=...``) or
+    reload a saved bundle (``--policy.path=...``): a bundle holds every part's config in ``parts`` and all
+    weights in one ``model.safetensors``, so the part checkpoints are no longer needed. Nothing is trained
+    here (``forward`` raises); the parts are trained as their own policy types.
+
+    Args:
+        baseline: the row of Table 1 this instance runs: ``iim`` (the method), ``di``, ``rp``, ``vbe_s``,
+            ``vbe_t`` or ``hkt`` (see ``BASELINE_PARTS``).
+        keypoint_path, gcn_path, sam_path, primitive_path, vbe_path: checkpoints (``pretrained_model``
+            folders) of the parts the baseline needs; ignored for a part whose config is in ``parts``.
+        parts: part name -> its encoded config (with ``type``); filled when the parts are loaded, saved
+            with the bundle. Leave empty on the command line.
+        max_grasps: the paper's limit of pick-and-place steps; at the limit the loop declares the end.
+        num_views: h, the side views (``observation.images.side_00`` ...).
+        depth_source: ``sfm`` (the paper: COLMAP cloud of the side views, top-10 points in a 1 cm cylinder)
+            or ``fixed`` (``fixed_grasp_height``; a cheap stand-in for smoke tests, never for the benchmark).
+        fixed_grasp_height: grasp height (m) of ``depth_source=fixed`` and the height used, with a note,
+            when the SfM cloud has no estimate at a grasp point.
+        grasp_below_surface: how far below the reconstructed film top the fingertips close (m); the same
+            depth the expert grasps at (``sim.expert.GRASP_BELOW``).
+        calibration_file: JSON of the side cameras (``geometry.camera.save_calibrations``); None uses the
+            simulated rig (``sim.cameras.side_calibrations``) at the side image size.
+        hkt_goal_offsets: HKT's fixed goals: knot action 1 at the left gripper + the first three, knot
+            action 2 at the right gripper + the last three (m; the expert's mean offsets in the simulated
+            hanging state).
+        seed: seed of RP's random pixels.
+        sfm_threads: threads of the SfM reconstruction.
+    """
+
+    baseline: str = "iim"
+    keypoint_path: str | None = None
+    gcn_path: str | None = None
+    sam_path: str | None = None
+    primitive_path: str | None = None
+    vbe_path: str | None = None
+    parts: dict[str, Any] = field(default_factory=dict)
+    max_grasps: int = MAX_GRASPS
+    num_views: int = NUM_SIDE_VIEWS
+    depth_source: str = "sfm"
+    fixed_grasp_height: float = 0.03
+    grasp_below_surface: float = GRASP_BELOW
+    calibration_file: str | None = None
+    hkt_goal_offsets: tuple[float, ...] = (0.0, 0.0, -0.12, 0.0, 0.0, -0.12)
+    seed: int = 0
+    sfm_threads: int = 1
+
+    normalization_mapping: dict[str, NormalizationMode] = field(
+        default_factory=lambda: {
+            # every part scales its own inputs; actions are metres and radians
+            "VISUAL": NormalizationMode.IDENTITY,
+            "STATE": NormalizationMode.IDENTITY,
+            "ENV": NormalizationMode.IDENTITY,
+            "ACTION": NormalizationMode.IDENTITY,
+        }
+    )
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.baseline not in BASELINE_PARTS:
+            raise ValueError(f"iim baseline={self.baseline!r}; choose one of {sorted(BASELINE_PARTS)}")
+        if self.depth_source not in DEPTH_SOURCES:
+            raise ValueError(f"iim depth_source={self.depth_source!r}; choose one of {DEPTH_SOURCES}")
+        self.hkt_goal_offsets = tuple(float(v) for v in self.hkt_goal_offsets)
+        if len(self.hkt_goal_offsets) != 6:
+            raise ValueError(f"iim hkt_goal_offsets must hold 6 numbers, got {len(self.hkt_goal_offsets)}")
+        if self.max_grasps < 1 or self.num_views < 2:
+            raise ValueError(
+                f"iim max_grasps={self.max_grasps} must be >= 1 and num_views={self.num_views} >= 2"
+            )
+
+    @property
+    def needed_parts(self) -> tuple[str, ...]:
+        return BASELINE_PARTS[self.baseline]
+
+    def part_path(self, part: str) -> str | None:
+        return getattr(self, f"{part}_path")
+
+    @property
+    def observation_delta_indices(self) -> None:
+        return None
+
+    @property
+    def action_delta_indices(self) -> None:
+        return None
+
+    @property
+    def reward_delta_indices(self) -> None:
+        return None
+
+    def get_optimizer_preset(self) -> OptimizerConfig:
+        return AdamConfig()  # never used: the loop is not trained, its parts are
+
+    def get_scheduler_preset(self) -> LRSchedulerConfig | None:
+        return None
+
+    def validate_features(self) -> None:
+        """When outputs are declared, the 19-float macro action; the image inputs are checked per part."""
+        if self.output_features and ACTION in self.output_features:
+            shape = tuple(self.output_features[ACTION].shape)
+            if shape != (ACTION_DIM,):
+                raise ValueError(f"iim: '{ACTION}' must have shape ({ACTION_DIM},), the features say {shape}")

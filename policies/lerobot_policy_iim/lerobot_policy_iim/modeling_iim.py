@@ -1,0 +1,394 @@
+"""``iim``: the paper's Iterative Interactive Modeling loop from the observations alone (sections 3.2-3.4).
+
+One call of ``select_action`` is one decision of Fig. 2, per batch row:
+
+1. Stage. Both grippers holding (``observation.state[6:8]``, the env's ``agent_pos``) means the bag hangs
+   after insert-and-lift: the next action is knot action 1, then knot action 2 (the loop counts them).
+   Otherwise the bag is being adjusted.
+2. Knot: ``iim_primitive`` regresses the goal from the right (action 1) or left (action 2) wrist image;
+   HKT instead puts fixed goals at fixed offsets from the grippers.
+3. Adjust: f (``iim_keypoint``) detects the 19 keypoints in each of the h side views; G (``iim_gcn``) takes
+   their mean state and says ordinary pick (p1), final pick (p2) or end. VBE-S / VBE-T ask the image
+   classifier ``iim_vbe`` instead; DI declares the end at once; at ``max_grasps`` the loop ends too.
+4. p1 / p2: φ (``iim_sam``) scores every (pixel, yaw) of the segmented top view, the selection rule picks R
+   (and L for p2, when it is worth at least 0.8 of R), the grasp height is the paper's SfM cylinder rule
+   on a COLMAP cloud of the side views (``perception.sfm``), the place side the mask-area rule. RP takes
+   random pixels of the bag mask instead of φ.
+5. End: the detections are put in one labelling across views and triangulated
+   (``geometry.correspondence``), each ring's TLS plane gives the insertion direction and its opening the
+   aim point (``planning.insertion.end_action_from_skeleton``).
+
+Nothing here reads ``observation.environment_state``: the privileged state is for ``iim_oracle`` only.
+The parts are submodules, so one ``model.safetensors`` holds every weight and ``config.parts`` every
+part's config: ``save_bundle`` writes a folder that ``--policy.path`` reloads without the part checkpoints.
+What each decision did and how long each part took is kept in ``last_decisions`` (the decision-time
+benchmark reads it).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import draccus
+import numpy as np
+import torch
+from iim_lerobot.actions import (
+    WORKSPACE_HIGH,
+    WORKSPACE_LOW,
+    MacroAction,
+    Primitive,
+    encode,
+)
+from iim_lerobot.geometry.camera import CameraCalibration, load_calibrations
+from iim_lerobot.perception.segmentation import segment_bag
+from iim_lerobot.planning import grasp_selection as gs
+from iim_lerobot.planning.insertion import end_action_from_skeleton
+from iim_lerobot.planning.placement import placement_side
+from iim_lerobot.sim.cameras import side_calibrations, side_view_names
+from lerobot.configs.policies import PreTrainedConfig
+from lerobot.policies.factory import get_policy_class
+from lerobot.policies.pretrained import PreTrainedPolicy
+from lerobot.utils.constants import OBS_IMAGES, OBS_STATE
+from torch import Tensor, nn
+
+from .configuration_iim import PART_TYPES, VBE_VIEW, IIMConfig
+
+CATEGORY_TO_PRIMITIVE = (Primitive.P1, Primitive.P2, Primitive.END)
+MIN_GRASP_Z = 0.004  # the fingertips never aim below the film on the table top
+
+
+def encode_part_config(cfg: PreTrainedConfig) -> dict[str, Any]:
+    """A part's config as a JSON-able dict with its registered ``type`` (what ``config.parts`` stores)."""
+    data = draccus.encode(cfg)
+    data["type"] = cfg.type
+    return data
+
+
+def decode_part_config(data: dict[str, Any]) -> PreTrainedConfig:
+    data = dict(data)
+    kind = data.pop("type", None)
+    if kind is None:
+        raise ValueError(f"iim: a part config in policy.parts has no 'type' (keys {sorted(data)})")
+    return draccus.decode(PreTrainedConfig.get_choice_class(kind), data)
+
+
+@dataclass
+class EpisodeMemory:
+    """What the loop remembers of its own actions in one episode (the real robot knows this too)."""
+
+    grasps: int = 0
+    knot_actions: int = 0
+    rng: np.random.Generator = field(default_factory=np.random.default_rng)
+
+
+class IIMPolicy(PreTrainedPolicy):
+    """The IIM loop as one LeRobot policy (see the module docstring); ``select_action`` -> (B, 19)."""
+
+    config_class = IIMConfig
+    name = "iim"
+
+    def __init__(self, config: IIMConfig, **kwargs: Any) -> None:
+        super().__init__(config)
+        config.validate_features()
+        self.config = config
+        self.parts = nn.ModuleDict({name: self._build_part(name) for name in config.needed_parts})
+        if "vbe" in self.parts:
+            view = getattr(self.parts["vbe"].config, "view", None)
+            if view != VBE_VIEW[config.baseline]:
+                raise ValueError(
+                    f"iim baseline={config.baseline!r} needs an iim_vbe part with view="
+                    f"{VBE_VIEW[config.baseline]!r}; the one given has view={view!r}"
+                )
+        self._memory: list[EpisodeMemory] = []
+        self._calibrations: dict[tuple[int, int], list[CameraCalibration]] = {}
+        self.last_decisions: list[dict[str, Any]] = []
+
+    # ------------------------------------------------------------------------------- parts
+    def _build_part(self, name: str) -> PreTrainedPolicy:
+        cfg = self.config
+        want = PART_TYPES[name]
+        if name in cfg.parts:
+            part_cfg = decode_part_config(cfg.parts[name])
+            if part_cfg.type != want:
+                raise ValueError(f"iim: policy.parts[{name!r}] is a {part_cfg.type!r} config, not {want!r}")
+            return get_policy_class(want)(part_cfg)  # the bundle's model.safetensors fills the weights
+        path = cfg.part_path(name)
+        if path is None:
+            raise ValueError(
+                f"iim baseline={cfg.baseline!r} needs the {want} part: set --policy.{name}_path to its "
+                f"trained checkpoint (a pretrained_model folder), or load a saved bundle with --policy.path"
+            )
+        if not (Path(path) / "config.json").is_file():
+            raise FileNotFoundError(f"iim: --policy.{name}_path={path!r} holds no config.json of a {want}")
+        part = get_policy_class(want).from_pretrained(path)
+        if part.config.type != want:
+            raise ValueError(f"iim: --policy.{name}_path={path!r} is a {part.config.type!r}, not {want!r}")
+        cfg.parts[name] = encode_part_config(part.config)
+        return part
+
+    def get_optim_params(self) -> dict:
+        return {}
+
+    def reset(self) -> None:
+        """A new batch of episodes: forget the grasp and knot counts."""
+        self._memory = []
+
+    def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict | None]:
+        raise NotImplementedError(
+            "iim is not trained as a whole: train its parts (iim_keypoint, iim_gcn, iim_sam, iim_primitive, "
+            "iim_vbe) with lerobot-train and assemble them with --policy.<part>_path or save_bundle"
+        )
+
+    # ------------------------------------------------------------------------------- inputs
+    def _side_keys(self) -> list[str]:
+        return [f"{OBS_IMAGES}.{name}" for name in side_view_names(self.config.num_views)]
+
+    @staticmethod
+    def _need(row: dict[str, Tensor], key: str, why: str) -> Tensor:
+        if key not in row:
+            raise KeyError(f"iim: {why} needs '{key}'; the batch has keys {sorted(row)}")
+        value = row[key]
+        if not torch.isfinite(value.float()).all():
+            raise ValueError(f"iim: '{key}' contains NaN or infinite values")
+        return value
+
+    def side_views(self, row: dict[str, Tensor]) -> Tensor:
+        """(h, 3, H, W) float [0, 1] side views of one row."""
+        views = [self._need(row, k, "the keypoint detector f") for k in self._side_keys()]
+        shapes = {tuple(v.shape) for v in views}
+        if len(shapes) != 1 or len(next(iter(shapes))) != 3 or next(iter(shapes))[0] != 3:
+            raise ValueError(f"iim: the side views must share one (3, H, W) shape, got {sorted(shapes)}")
+        return torch.stack([v.float() for v in views])
+
+    def calibrations(self, size: tuple[int, int]) -> list[CameraCalibration]:
+        """The side cameras, from ``calibration_file`` or the simulated rig at ``size`` (height, width)."""
+        if size not in self._calibrations:
+            names = side_view_names(self.config.num_views)
+            if self.config.calibration_file:
+                cams = load_calibrations(self.config.calibration_file, required=names)
+            else:
+                cams = side_calibrations(size, self.config.num_views)
+            cals = [cams[n] for n in names]
+            for n, c in zip(names, cals, strict=True):
+                if (c.height, c.width) != tuple(size):
+                    raise ValueError(
+                        f"iim: camera {n!r} is calibrated for {(c.height, c.width)} (h, w), the images "
+                        f"are {size}"
+                    )
+            self._calibrations[size] = cals
+        return self._calibrations[size]
+
+    # ------------------------------------------------------------------------------- decisions
+    @torch.no_grad()
+    def select_action(self, batch: dict[str, Tensor], **kwargs: Any) -> Tensor:
+        """(B, ACTION_DIM) macro actions for a batch of observations (one decision per row)."""
+        tensors = {k: v for k, v in batch.items() if isinstance(v, Tensor)}
+        if OBS_STATE not in tensors:
+            raise KeyError(
+                f"iim reads '{OBS_STATE}' (gripper positions and held flags, the env's agent_pos); "
+                f"the batch has keys {sorted(batch)}"
+            )
+        b = tensors[OBS_STATE].shape[0] if tensors[OBS_STATE].ndim == 2 else 1
+        if tensors[OBS_STATE].ndim == 1:
+            tensors = {k: v.unsqueeze(0) for k, v in tensors.items()}
+        if len(self._memory) != b:
+            self._memory = [EpisodeMemory(rng=np.random.default_rng([self.config.seed, i])) for i in range(b)]
+        out, self.last_decisions = [], []
+        for i in range(b):
+            row = {k: v[i] for k, v in tensors.items()}
+            vec, info = self.decide(row, self._memory[i])
+            out.append(vec)
+            self.last_decisions.append(info)
+        return torch.from_numpy(np.stack(out)).to(tensors[OBS_STATE].device)
+
+    @torch.no_grad()
+    def predict_action_chunk(self, batch: dict[str, Tensor], **kwargs: Any) -> Tensor:
+        return self.select_action(batch).unsqueeze(1)
+
+    def decide(self, row: dict[str, Tensor], mem: EpisodeMemory) -> tuple[np.ndarray, dict[str, Any]]:
+        """One decision for one observation row -> (action (19,), what was decided and the timings)."""
+        state = self._need(row, OBS_STATE, "the stage").detach().cpu().double().numpy()
+        if state.shape[0] < 8:
+            raise ValueError(f"iim: '{OBS_STATE}' must hold at least 8 values (agent_pos), got {state.shape}")
+        if state[6] > 0.5 and state[7] > 0.5:
+            return self._knot(row, state, mem)
+        return self._adjust(row, mem)
+
+    def _knot(self, row: dict[str, Tensor], state: np.ndarray, mem: EpisodeMemory) -> tuple[np.ndarray, dict]:
+        t0 = time.perf_counter()
+        kind = Primitive.KNOT1 if mem.knot_actions == 0 else Primitive.KNOT2
+        mem.knot_actions += 1
+        if self.config.baseline == "hkt":
+            off = np.asarray(self.config.hkt_goal_offsets, dtype=float)
+            # action 1 closes by the left gripper's ring, action 2 by the right gripper
+            goal = state[3:6] + off[:3] if kind is Primitive.KNOT1 else state[0:3] + off[3:]
+            source = "fixed offsets (HKT)"
+        else:
+            prim = self.parts["primitive"]
+            key = prim.config.right_key if kind is Primitive.KNOT1 else prim.config.left_key
+            image = self._need(row, key, f"knot action {int(kind) - 2}").unsqueeze(0)
+            goal = prim.predict_goal(image, kind)[0].detach().cpu().double().numpy()
+            source = "iim_primitive"
+        goal = np.clip(goal, WORKSPACE_LOW, WORKSPACE_HIGH)
+        vec = encode(MacroAction(kind, R=np.zeros(3), goal=goal))
+        info = {"kind": kind.name, "goal": goal, "goal_source": source, "ms": {"knot": _ms(t0)}}
+        return vec, info
+
+    def _adjust(self, row: dict[str, Tensor], mem: EpisodeMemory) -> tuple[np.ndarray, dict]:
+        cfg = self.config
+        ms: dict[str, float] = {}
+        info: dict[str, Any] = {"ms": ms, "grasps_before": mem.grasps}
+        t0 = time.perf_counter()
+        views = self.side_views(row)
+        xy, conf = self.parts["keypoint"].predict_keypoints(views)
+        keypoints = torch.cat([xy, conf[..., None]], dim=-1).cpu()  # (h, 19, 3)
+        ms["keypoints"] = _ms(t0)
+
+        t0 = time.perf_counter()
+        if cfg.baseline == "di":
+            category, proba = 2, None
+        elif "vbe" in self.parts:
+            proba = self.parts["vbe"].predict_proba({k: v.unsqueeze(0) for k, v in row.items()})[0]
+            category = int(proba.argmax())
+        else:
+            proba = self.parts["gcn"].predict_proba(keypoints.unsqueeze(0))[0]
+            category = int(proba.argmax())
+        ms["progress"] = _ms(t0)
+        if mem.grasps >= cfg.max_grasps:
+            category = 2
+            info["note"] = f"{cfg.max_grasps} grasps used: end"
+        info["progress"] = None if proba is None else proba.cpu().numpy()
+        info["category"] = CATEGORY_TO_PRIMITIVE[category].name
+
+        if category == 2:
+            vec, end_info = self._end(views, keypoints.numpy(), ms)
+            info.update(end_info)
+            if vec is not None or cfg.baseline == "di" or mem.grasps >= cfg.max_grasps:
+                if vec is None:
+                    vec = self._blind_end(end_info.get("points"))
+                    info["note"] = f"end planned blind: {end_info['end_reason']}"
+                info["kind"] = Primitive.END.name
+                return vec, info
+            info["note"] = f"end not plannable ({end_info['end_reason']}): pick instead"
+            category = 0
+        vec, pick_info = self._pick(row, views, want_p2=category == 1, mem=mem, ms=ms)
+        info.update(pick_info)
+        mem.grasps += 1
+        return vec, info
+
+    # ------------------------------------------------------------------------------- end step
+    def _end(self, views: Tensor, keypoints: np.ndarray, ms: dict) -> tuple[np.ndarray | None, dict]:
+        from iim_lerobot.geometry.correspondence import skeleton_from_detections
+
+        t0 = time.perf_counter()
+        cals = self.calibrations(tuple(views.shape[-2:]))
+        skel = skeleton_from_detections(keypoints[..., :2], keypoints[..., 2], cals)
+        ms["triangulation"] = _ms(t0)
+        act, reason = end_action_from_skeleton(skel.points)
+        info = {"points": skel.points, "end_reason": reason}
+        return (None if act is None else encode(act)), info
+
+    @staticmethod
+    def _blind_end(points: np.ndarray | None) -> np.ndarray:
+        """An insert-and-lift aimed past both sides of the bag's middle, for when no ring could be
+        located: it is executed (DI, or the grasp budget spent) and the world decides that it fails."""
+        centre = np.array([0.0, 0.0, 0.1])
+        if points is not None and np.isfinite(points).all(axis=1).any():
+            centre = np.nanmean(np.where(np.isfinite(points), points, np.nan), axis=0)
+        r = np.clip(centre + [0.08, 0.0, 0.0], WORKSPACE_LOW, WORKSPACE_HIGH)
+        lft = np.clip(centre - [0.08, 0.0, 0.0], WORKSPACE_LOW, WORKSPACE_HIGH)
+        away = np.array([0.0, 1.0, 0.0])
+        return encode(MacroAction(Primitive.END, R=r, L=lft, n_R=away, n_L=away))
+
+    # ------------------------------------------------------------------------------- pick step
+    def _depth_fn(self, views: Tensor, ms: dict, notes: list[str]) -> gs.DepthFn:
+        cfg = self.config
+        if cfg.depth_source == "fixed":
+            z = float(cfg.fixed_grasp_height)
+            return lambda xy: z
+        from iim_lerobot.perception.sfm import grasp_depth, sparse_cloud
+
+        t0 = time.perf_counter()
+        images = [(v.permute(1, 2, 0).clamp(0, 1) * 255).round().byte().cpu().numpy() for v in views]
+        cloud = sparse_cloud(images, self.calibrations(tuple(views.shape[-2:])), num_threads=cfg.sfm_threads)
+        ms["sfm"] = _ms(t0)
+
+        def depth(xy: np.ndarray) -> float:
+            d = grasp_depth(cloud, xy)
+            if not d.ok:
+                notes.append(f"no SfM depth at {np.round(xy, 3).tolist()}: {d.message}")
+                return float("nan")
+            if d.fallback:
+                notes.append(d.message)
+            return max(d.z - cfg.grasp_below_surface, MIN_GRASP_Z)
+
+        return depth
+
+    def _pick(
+        self, row: dict[str, Tensor], views: Tensor, want_p2: bool, mem: EpisodeMemory, ms: dict
+    ) -> tuple[np.ndarray, dict]:
+        notes: list[str] = []
+        sam = self.parts["sam"] if "sam" in self.parts else None
+        top_key = sam.config.image_key if sam is not None else f"{OBS_IMAGES}.top"
+        top = self._need(row, top_key, "the grasp planner (the top-down view)").unsqueeze(0)
+        depth_fn = self._depth_fn(views, ms, notes)
+        t0 = time.perf_counter()
+        if self.config.baseline == "rp":
+            vec, plan = self._random_pick(top[0], want_p2, mem.rng, depth_fn)
+        else:
+            values, masks = sam.predict_heatmaps(top)
+            vec, plan = sam.plan_from_values(values[0].numpy(), masks[0].numpy(), want_p2, depth_fn)
+        ms["grasp"] = _ms(t0)
+        return vec, {"kind": plan["choice"].kind.name, "plan": plan, "depth_notes": notes}
+
+    def _random_pick(
+        self, top: Tensor, want_p2: bool, rng: np.random.Generator, depth_fn: gs.DepthFn
+    ) -> tuple[np.ndarray, dict]:
+        """RP: R (and L for p2) uniformly among the bag-mask pixels, a random yaw bin each."""
+        from iim_lerobot.sim.cameras import top_calibration
+
+        mask = segment_bag(top.cpu().numpy())
+        calib = top_calibration(tuple(mask.shape))
+        rows, cols = np.nonzero(mask)
+        if len(rows) == 0:
+            rows, cols = np.array([mask.shape[0] // 2]), np.array([mask.shape[1] // 2])
+        n = gs.NUM_ROTATIONS
+
+        def pixel(j: int) -> gs.GraspPixel:
+            k = int(rng.integers(n))
+            return gs.GraspPixel(int(cols[j]), int(rows[j]), k, gs.bin_to_theta(k, n), 1.0)
+
+        r = pixel(int(rng.integers(len(rows))))
+        choice = gs.GraspChoice(Primitive.P1, r)
+        if want_p2:
+            far = np.hypot(rows - r.row, cols - r.col) > gs.BLANK_RADIUS_PX
+            if far.any():
+                lft = pixel(int(rng.choice(np.flatnonzero(far))))
+                choice = gs.assign_arms(gs.GraspChoice(Primitive.P2, r, lft))
+        height = float(self.config.fixed_grasp_height)
+        r_pt, _ = gs.grasp_point(choice.R.uv, calib, depth_fn, height)
+        l_pt = None if choice.L is None else gs.grasp_point(choice.L.uv, calib, depth_fn, height)[0]
+        theta_l = 0.0 if choice.L is None else choice.L.theta
+        place = placement_side(mask)
+        act = MacroAction(choice.kind, R=r_pt, theta_R=choice.R.theta, L=l_pt, theta_L=theta_l, place=place)
+        return encode(act), {"choice": choice, "place": place, "R": r_pt, "L": l_pt}
+
+
+def _ms(t0: float) -> float:
+    return (time.perf_counter() - t0) * 1000.0
+
+
+def save_bundle(policy: IIMPolicy, path: str | Path) -> Path:
+    """Write ``policy`` (config with every part's config, one model.safetensors) and its pre/post
+    processors to ``path``, the folder ``lerobot-eval --policy.path`` reads."""
+    from .processor_iim import make_iim_pre_post_processors
+
+    path = Path(path)
+    policy.save_pretrained(path)
+    pre, post = make_iim_pre_post_processors(policy.config)
+    pre.save_pretrained(path)
+    post.save_pretrained(path)
+    return path
