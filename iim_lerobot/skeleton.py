@@ -60,3 +60,38 @@ def adjacency() -> np.ndarray:
     for i, j in EDGES:
         a[i, j] = a[j, i] = 1.0
     return a
+
+
+# ------------------------------------------------------------------------------------- symmetries
+# The bag is mirror-symmetric left-right (across its width) and front-back (across its two film layers).
+# Under each symmetry a keypoint's name maps to its mirror's name: "left" <-> "right" (rings, side mids,
+# bottom corners), and a ring's "front_*" <-> "back_*". ``SYMMETRY_PERMUTATIONS[s][i]`` is the index of
+# the keypoint that index i becomes under symmetry ``s``; every permutation is its own inverse, the two
+# commute, and composing them is XOR of the indices in ``SYMMETRY_NAMES`` order (identity 0,
+# left_right 1, front_back 2, both 3 = 1 ^ 2), the order of ``iim_lerobot.perception.pbpose.SYMMETRIES``.
+# The front/back mirror of ``FRONT_LAYER_POINTS`` (points on the front film away from a seam) is the same
+# point of the back film, which has no keypoint of its own: the permutation leaves them in place.
+SYMMETRY_NAMES: tuple[str, ...] = ("identity", "left_right", "front_back", "both")
+FRONT_LAYER_POINTS: tuple[int, ...] = (KEYPOINT_INDEX["mouth_centre"], KEYPOINT_INDEX["body_centre"])
+
+
+def _name_permutation(*swaps: tuple[str, str]) -> tuple[int, ...]:
+    def mirror(name: str) -> str:
+        for a, b in swaps:
+            if a in name:
+                return name.replace(a, b)
+            if b in name:
+                return name.replace(b, a)
+        return name
+
+    return tuple(KEYPOINT_INDEX[mirror(n)] for n in KEYPOINT_NAMES)
+
+
+_LEFT_RIGHT = _name_permutation(("left", "right"))
+_FRONT_BACK = _name_permutation(("_front_", "_back_"))
+SYMMETRY_PERMUTATIONS: dict[str, tuple[int, ...]] = {
+    "identity": tuple(range(NUM_KEYPOINTS)),
+    "left_right": _LEFT_RIGHT,
+    "front_back": _FRONT_BACK,
+    "both": tuple(_LEFT_RIGHT[j] for j in _FRONT_BACK),
+}

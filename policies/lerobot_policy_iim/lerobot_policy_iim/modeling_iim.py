@@ -155,6 +155,9 @@ class IIMPolicy(PreTrainedPolicy):
             raise ValueError(f"iim: '{key}' contains NaN or infinite values")
         return value
 
+    def _top_key(self) -> str:
+        return self.parts["sam"].config.image_key if "sam" in self.parts else f"{OBS_IMAGES}.top"
+
     def side_views(self, row: dict[str, Tensor]) -> Tensor:
         """(h, 3, H, W) float [0, 1] side views of one row."""
         views = [self._need(row, k, "the keypoint detector f") for k in self._side_keys()]
@@ -241,6 +244,8 @@ class IIMPolicy(PreTrainedPolicy):
         cfg = self.config
         ms: dict[str, float] = {}
         info: dict[str, Any] = {"ms": ms, "grasps_before": mem.grasps}
+        if cfg.baseline != "di":  # every pick reads the top view: a bad one is an error before anything runs
+            self._need(row, self._top_key(), "the grasp planner (the top-down view)")
         t0 = time.perf_counter()
         views = self.side_views(row)
         xy, conf = self.parts["keypoint"].predict_keypoints(views)
@@ -332,8 +337,7 @@ class IIMPolicy(PreTrainedPolicy):
     ) -> tuple[np.ndarray, dict]:
         notes: list[str] = []
         sam = self.parts["sam"] if "sam" in self.parts else None
-        top_key = sam.config.image_key if sam is not None else f"{OBS_IMAGES}.top"
-        top = self._need(row, top_key, "the grasp planner (the top-down view)").unsqueeze(0)
+        top = self._need(row, self._top_key(), "the grasp planner (the top-down view)").unsqueeze(0)
         depth_fn = self._depth_fn(views, ms, notes)
         t0 = time.perf_counter()
         if self.config.baseline == "rp":

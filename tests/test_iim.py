@@ -1,0 +1,190 @@
+"""``iim``: the whole loop from observations (stage logic, baselines as switches, bundle save / load,
+feature errors) with small untrained parts; the trained loop runs in ``test_table1.py``."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from lerobot_policy_iim.configuration_iim import IIMConfig
+from lerobot_policy_iim.configuration_iim_gcn import IIMGcnConfig
+from lerobot_policy_iim.configuration_iim_keypoint import IIMKeypointConfig
+from lerobot_policy_iim.configuration_iim_primitive import IIMPrimitiveConfig
+from lerobot_policy_iim.configuration_iim_sam import IIMSamConfig
+from lerobot_policy_iim.configuration_iim_vbe import IIMVbeConfig
+from lerobot_policy_iim.modeling_iim import IIMPolicy, encode_part_config, save_bundle
+
+from iim_lerobot.actions import GOAL, KIND, WORKSPACE_HIGH, WORKSPACE_LOW, L, Primitive, R
+from iim_lerobot.perception.segmentation import segment_bag
+from iim_lerobot.planning.grasp_selection import table_point_to_pixel
+from iim_lerobot.sim.cameras import SIDE_SIZE, TOP_SIZE, WRIST_SIZE, side_calibrations, top_calibration
+
+torch.set_num_threads(1)
+
+
+def tiny_parts(with_vbe: str | None = None) -> dict:
+    parts = {
+        "keypoint": IIMKeypointConfig(input_size=(48, 64), head_channels=16, flow_layers=2, flow_hidden=16),
+        "gcn": IIMGcnConfig(hidden_dim=8, num_layers=1),
+        "sam": IIMSamConfig(channels=4, num_blocks=1),
+        "primitive": IIMPrimitiveConfig(channels=(4, 4, 4, 4), hidden_dim=8),
+    }
+    if with_vbe:
+        parts["vbe"] = IIMVbeConfig(view=with_vbe, channels=(4, 4))
+    return {k: encode_part_config(v) for k, v in parts.items()}
+
+
+def make_policy(baseline: str = "iim", **kw) -> IIMPolicy:
+    torch.manual_seed(0)
+    vbe = {"vbe_s": "side", "vbe_t": "top"}.get(baseline)
+    return IIMPolicy(IIMConfig(baseline=baseline, parts=tiny_parts(vbe), depth_source="fixed", **kw))
+
+
+def observation(held: bool, seed: int = 0, top: np.ndarray | None = None) -> dict[str, torch.Tensor]:
+    """A batch of one with random side / wrist images, a top view and the agent state."""
+    g = torch.Generator().manual_seed(seed)
+    batch = {f"observation.images.side_{i:02d}": torch.rand(1, 3, *SIDE_SIZE, generator=g) for i in range(15)}
+    for w in ("wrist_right", "wrist_left"):
+        batch[f"observation.images.{w}"] = torch.rand(1, 3, *WRIST_SIZE, generator=g)
+    if top is None:
+        top = np.full((*TOP_SIZE, 3), 90, np.uint8)
+        top[40:80, 50:110] = (230, 60, 60)  # a red bag on a grey table
+    batch["observation.images.top"] = torch.from_numpy(top).permute(2, 0, 1)[None].float() / 255
+    state = np.array([0.13, 0.02, 0.45, -0.12, 0.01, 0.44, float(held), float(held)], np.float32)
+    batch["observation.state"] = torch.from_numpy(state)[None]
+    return batch
+
+
+def test_side_calibrations_match_the_scene(white_world) -> None:
+    cams = side_calibrations()
+    for name in ("side_00", "side_07", "side_14"):
+        ours, scene = cams[name], white_world.calibration(name)
+        np.testing.assert_allclose(ours.K, scene.K, atol=1e-6)
+        np.testing.assert_allclose(ours.camera_center, scene.camera_center, atol=1e-6)  # XML precision
+        p = np.array([[0.05, -0.03, 0.12]])
+        np.testing.assert_allclose(ours.project(p)[0], scene.project(p)[0], atol=1e-3)
+
+
+def test_hkt_knot_goals_are_the_fixed_offsets_from_the_grippers() -> None:
+    pol = make_policy("hkt", hkt_goal_offsets=(0.01, 0.02, -0.1, -0.03, 0.0, -0.08))
+    obs = observation(held=True)
+    a1 = pol.select_action(obs)[0].numpy()
+    a2 = pol.select_action(obs)[0].numpy()
+    assert int(a1[KIND]) == Primitive.KNOT1 and int(a2[KIND]) == Primitive.KNOT2
+    np.testing.assert_allclose(a1[GOAL], [-0.12 + 0.01, 0.01 + 0.02, 0.44 - 0.1], atol=1e-6)  # left + off
+    np.testing.assert_allclose(a2[GOAL], [0.13 - 0.03, 0.02, 0.45 - 0.08], atol=1e-6)  # right + off
+    pol.reset()
+    assert int(pol.select_action(obs)[0, KIND]) == Primitive.KNOT1  # a new episode starts the knot again
+
+
+def test_learned_knot_goals_come_from_the_wrist_images() -> None:
+    pol = make_policy("iim")
+    obs = observation(held=True)
+    a1 = pol.select_action(obs)[0].numpy()
+    prim = pol.parts["primitive"]
+    want = prim.predict_goal(obs["observation.images.wrist_right"], Primitive.KNOT1)[0].numpy()
+    np.testing.assert_allclose(a1[GOAL], np.clip(want, WORKSPACE_LOW, WORKSPACE_HIGH), atol=1e-6)
+    assert pol.last_decisions[0]["goal_source"] == "iim_primitive"
+
+
+def test_rp_picks_random_pixels_inside_the_bag_mask() -> None:
+    pol = make_policy("rp")
+    calls = iter([0, 1] * 3)  # G says p1, p2, p1, ...: RP replaces φ only
+
+    def progress(keypoints: torch.Tensor) -> torch.Tensor:
+        return torch.nn.functional.one_hot(torch.tensor([next(calls)]), 3).float()
+
+    pol.parts["gcn"].predict_proba = progress
+    obs = observation(held=False)
+    mask = segment_bag(obs["observation.images.top"][0].numpy())
+    calib = top_calibration(TOP_SIZE)
+    for _ in range(6):
+        a = pol.select_action(obs)[0].numpy()
+        assert pol.last_decisions[0]["category"] in ("P1", "P2")
+        assert int(a[KIND]) == (Primitive.P2 if pol.last_decisions[0]["category"] == "P2" else Primitive.P1)
+        pts = [a[R]] + ([a[L]] if int(a[KIND]) == Primitive.P2 else [])
+        for p in pts:
+            u, v = table_point_to_pixel(p[None], calib)[0]
+            assert mask[int(v), int(u)], (u, v)
+        assert pol.last_decisions[0]["grasps_before"] == pol._memory[0].grasps - 1
+
+
+def test_di_ends_at_once_and_the_grasp_budget_forces_the_end() -> None:
+    di = make_policy("di")
+    di.select_action(observation(held=False))
+    assert di.last_decisions[0]["category"] == "END" and di.last_decisions[0]["kind"] == "END"
+    pol = make_policy("iim", max_grasps=2)
+    kinds = []
+    for _ in range(3):
+        pol.select_action(observation(held=False))
+        kinds.append(pol.last_decisions[0]["kind"])
+    assert kinds[2] == "END" and all(k in ("P1", "P2", "END") for k in kinds)
+    assert pol.last_decisions[0]["category"] == "END"
+
+
+def test_bundle_round_trip_reproduces_the_decisions(tmp_path) -> None:
+    pol = make_policy("vbe_s")
+    path = save_bundle(pol, tmp_path / "bundle")
+    assert (path / "policy_preprocessor.json").exists()
+    back = IIMPolicy.from_pretrained(path)
+    assert set(back.parts) == {"keypoint", "vbe", "sam", "primitive"}
+    sd, sd2 = pol.state_dict(), back.state_dict()
+    assert sd.keys() == sd2.keys() and all(torch.equal(sd[k], sd2[k]) for k in sd)
+    obs = observation(held=False, seed=3)
+    np.testing.assert_array_equal(pol.select_action(obs).numpy(), back.select_action(obs).numpy())
+
+
+def test_errors_name_what_is_wrong() -> None:
+    with pytest.raises(ValueError, match="--policy.gcn_path"):
+        IIMPolicy(IIMConfig(baseline="iim", parts={k: v for k, v in tiny_parts().items() if k != "gcn"}))
+    with pytest.raises(ValueError, match="baseline"):
+        IIMConfig(baseline="vbe")
+    with pytest.raises(ValueError, match="view='top'"):
+        IIMPolicy(IIMConfig(baseline="vbe_t", parts=tiny_parts("side"), depth_source="fixed"))
+    pol = make_policy("iim")
+    obs = observation(held=False)
+    del obs["observation.images.side_07"]
+    with pytest.raises(KeyError, match="observation.images.side_07"):
+        pol.select_action(obs)
+    obs = observation(held=False)
+    obs["observation.images.top"][0, 0, 0, 0] = float("nan")
+    with pytest.raises(ValueError, match="observation.images.top"):
+        pol.select_action(obs)
+    with pytest.raises(KeyError, match="observation.state"):
+        pol.select_action({k: v for k, v in observation(held=False).items() if k != "observation.state"})
+
+
+def test_end_step_from_exact_detections_is_the_experts_insertion(white_world) -> None:
+    """Ground-truth view-canonical keypoints (as PBPose labels them) in place of f: the loop's end step
+    (cross-view relabelling, triangulation with the world-free rig, ring planes, aim points) must give the
+    expert's insert-and-lift, and that insert-and-lift must hang the bag in the world."""
+    from iim_lerobot.envs.state import EnvState, encode_state
+    from iim_lerobot.perception.pbpose import canonical_keypoint_vertices, mirror_permutations, project_keypoints
+    from iim_lerobot.sim.expert import expert_action
+
+    w = white_world
+    w.reset(1, pose="upright")
+    assert w.standing_pose()[0]
+    perms, verts = mirror_permutations(w.mesh.points), w.vertices
+    names = [f"side_{i:02d}" for i in range(15)]
+    uv, conf, obs = [], [], observation(held=False)
+    for n in names:
+        cal = w.calibration(n)
+        kv, _ = canonical_keypoint_vertices(verts, w.mesh.keypoint_vertex, perms, cal)
+        kp = project_keypoints(verts[kv], cal, w.render(n, "depth"))
+        uv.append(kp[:, :2])
+        conf.append((kp[:, 2] > 1).astype(np.float32))  # the visible ones, as a detector would be sure of
+        obs[f"observation.images.{n}"] = torch.from_numpy(w.render(n)).permute(2, 0, 1)[None].float() / 255
+    exact = (torch.from_numpy(np.stack(uv)).float(), torch.from_numpy(np.stack(conf)))
+    pol = make_policy("di")
+    pol.parts["keypoint"].predict_keypoints = lambda images: exact
+    a = pol.select_action(obs)[0].numpy()
+    state = EnvState(0, 0, w.gripper_pos("right"), w.gripper_pos("left"), w.filler_pose(), w.keypoints_3d(), verts)
+    want = expert_action(encode_state(state))
+    assert want.kind is Primitive.END and int(a[KIND]) == Primitive.END
+    np.testing.assert_allclose(a[R], want.R, atol=5e-3)
+    np.testing.assert_allclose(a[L], want.L, atol=5e-3)
+    for got, ref in ((a[13:16], want.n_R), (a[16:19], want.n_L)):
+        assert np.degrees(np.arccos(np.clip(np.dot(got / np.linalg.norm(got), ref), -1, 1))) < 2.0
+    res = w.insert_and_lift({"right": (a[R], a[13:16]), "left": (a[L], a[16:19])})
+    assert res["success"], res
