@@ -159,7 +159,11 @@ def test_end_step_from_exact_detections_is_the_experts_insertion(white_world) ->
     (cross-view relabelling, triangulation with the world-free rig, ring planes, aim points) must give the
     expert's insert-and-lift, and that insert-and-lift must hang the bag in the world."""
     from iim_lerobot.envs.state import EnvState, encode_state
-    from iim_lerobot.perception.pbpose import canonical_keypoint_vertices, mirror_permutations, project_keypoints
+    from iim_lerobot.perception.pbpose import (
+        canonical_keypoint_vertices,
+        mirror_permutations,
+        project_keypoints,
+    )
     from iim_lerobot.sim.expert import expert_action
 
     w = white_world
@@ -179,7 +183,9 @@ def test_end_step_from_exact_detections_is_the_experts_insertion(white_world) ->
     pol = make_policy("di")
     pol.parts["keypoint"].predict_keypoints = lambda images: exact
     a = pol.select_action(obs)[0].numpy()
-    state = EnvState(0, 0, w.gripper_pos("right"), w.gripper_pos("left"), w.filler_pose(), w.keypoints_3d(), verts)
+    state = EnvState(
+        0, 0, w.gripper_pos("right"), w.gripper_pos("left"), w.filler_pose(), w.keypoints_3d(), verts
+    )
     want = expert_action(encode_state(state))
     assert want.kind is Primitive.END and int(a[KIND]) == Primitive.END
     np.testing.assert_allclose(a[R], want.R, atol=5e-3)
