@@ -37,6 +37,7 @@ PART_TYPES: dict[str, str] = {
 }
 VBE_VIEW = {"vbe_s": "side", "vbe_t": "top"}
 DEPTH_SOURCES = ("sfm", "fixed")
+SFM_PRESET_NAMES = ("fast", "exhaustive")  # keys of perception.sfm.SFM_PRESETS (pycolmap loads lazily)
 
 
 @PreTrainedConfig.register_subclass("iim")
@@ -71,6 +72,8 @@ class IIMConfig(PreTrainedConfig):
             action 2 at the right gripper + the last three (m; the expert's mean offsets in the simulated
             hanging state).
         seed: seed of RP's random pixels.
+        sfm_preset: ``fast`` (neighbour-only matching at the native image size: the decision's time budget)
+            or ``exhaustive`` (every view pair, upscaled images); ``perception.sfm.SFM_PRESETS``.
         sfm_threads: threads of the SfM reconstruction.
     """
 
@@ -89,6 +92,7 @@ class IIMConfig(PreTrainedConfig):
     calibration_file: str | None = None
     hkt_goal_offsets: tuple[float, ...] = (0.0, 0.0, -0.12, 0.0, 0.0, -0.12)
     seed: int = 0
+    sfm_preset: str = "fast"
     sfm_threads: int = 1
 
     normalization_mapping: dict[str, NormalizationMode] = field(
@@ -107,6 +111,8 @@ class IIMConfig(PreTrainedConfig):
             raise ValueError(f"iim baseline={self.baseline!r}; choose one of {sorted(BASELINE_PARTS)}")
         if self.depth_source not in DEPTH_SOURCES:
             raise ValueError(f"iim depth_source={self.depth_source!r}; choose one of {DEPTH_SOURCES}")
+        if self.sfm_preset not in SFM_PRESET_NAMES:
+            raise ValueError(f"iim sfm_preset={self.sfm_preset!r}; choose one of {SFM_PRESET_NAMES}")
         self.hkt_goal_offsets = tuple(float(v) for v in self.hkt_goal_offsets)
         if len(self.hkt_goal_offsets) != 6:
             raise ValueError(f"iim hkt_goal_offsets must hold 6 numbers, got {len(self.hkt_goal_offsets)}")

@@ -9,8 +9,8 @@ from iim_lerobot.sim.cameras import NUM_SIDE_VIEWS, SIDE_SIZE
 from iim_lerobot.skeleton import NUM_KEYPOINTS
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.configs.types import FeatureType, NormalizationMode
-from lerobot.optim.optimizers import AdamWConfig, OptimizerConfig
-from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig, LRSchedulerConfig
+
+from .config_common import SingleFrameAdamWPresets
 
 KEYPOINTS_KEY = "observation.keypoints"
 CATEGORY_NAMES = ("p1", "p2", "end")  # class c is Primitive(c): the demonstrated category is action[0]
@@ -18,7 +18,7 @@ CATEGORY_NAMES = ("p1", "p2", "end")  # class c is Primitive(c): the demonstrate
 
 @PreTrainedConfig.register_subclass("iim_gcn")
 @dataclass
-class IIMGcnConfig(PreTrainedConfig):
+class IIMGcnConfig(SingleFrameAdamWPresets, PreTrainedConfig):
     """G: per step, h = 15 keypoint skeletons (one per side view, detected by f) -> 3 categories.
 
     Train with ``lerobot-train --policy.type=iim_gcn --dataset.repo_id=... --dataset.root=...`` on IIM
@@ -66,29 +66,6 @@ class IIMGcnConfig(PreTrainedConfig):
                 raise ValueError(f"iim_gcn view_size={self.view_size} must be (height, width)")
         if self.num_views < 1 or self.num_layers < 1 or self.hidden_dim < 1:
             raise ValueError("iim_gcn num_views, num_layers and hidden_dim must be >= 1")
-
-    @property
-    def observation_delta_indices(self) -> None:
-        return None
-
-    @property
-    def action_delta_indices(self) -> None:
-        return None
-
-    @property
-    def reward_delta_indices(self) -> None:
-        return None
-
-    def get_optimizer_preset(self) -> OptimizerConfig:
-        return AdamWConfig(lr=self.lr, weight_decay=self.weight_decay, grad_clip_norm=self.grad_clip_norm)
-
-    def get_scheduler_preset(self) -> LRSchedulerConfig | None:
-        return CosineDecayWithWarmupSchedulerConfig(
-            num_warmup_steps=self.warmup_steps,
-            num_decay_steps=self.decay_steps,
-            peak_lr=self.lr,
-            decay_lr=self.lr * 0.01,
-        )
 
     @property
     def resolved_view_size(self) -> tuple[int, int]:

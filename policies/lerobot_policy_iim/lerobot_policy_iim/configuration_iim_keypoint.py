@@ -8,8 +8,8 @@ from dataclasses import dataclass, field
 from iim_lerobot.skeleton import NUM_KEYPOINTS
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.configs.types import FeatureType, NormalizationMode
-from lerobot.optim.optimizers import AdamWConfig, OptimizerConfig
-from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig, LRSchedulerConfig
+
+from .config_common import SingleFrameAdamWPresets
 
 BACKBONES = ("resnet10", "resnet18", "resnet34", "resnet50")
 LOSSES = ("rle", "l1")
@@ -19,7 +19,7 @@ KEYPOINTS_KEY = "observation.keypoints"
 
 @PreTrainedConfig.register_subclass("iim_keypoint")
 @dataclass
-class IIMKeypointConfig(PreTrainedConfig):
+class IIMKeypointConfig(SingleFrameAdamWPresets, PreTrainedConfig):
     """RLE keypoint regression of the 19-point bag skeleton from one image.
 
     Train with ``lerobot-train --policy.type=iim_keypoint --dataset.repo_id=... --dataset.root=...`` on a
@@ -88,29 +88,6 @@ class IIMKeypointConfig(PreTrainedConfig):
             raise ValueError(
                 f"iim_keypoint num_keypoints={self.num_keypoints}: the skeleton has {NUM_KEYPOINTS}"
             )
-
-    @property
-    def observation_delta_indices(self) -> None:
-        return None
-
-    @property
-    def action_delta_indices(self) -> None:
-        return None
-
-    @property
-    def reward_delta_indices(self) -> None:
-        return None
-
-    def get_optimizer_preset(self) -> OptimizerConfig:
-        return AdamWConfig(lr=self.lr, weight_decay=self.weight_decay, grad_clip_norm=self.grad_clip_norm)
-
-    def get_scheduler_preset(self) -> LRSchedulerConfig | None:
-        return CosineDecayWithWarmupSchedulerConfig(
-            num_warmup_steps=self.warmup_steps,
-            num_decay_steps=self.decay_steps,
-            peak_lr=self.lr,
-            decay_lr=self.lr * 0.01,
-        )
 
     @property
     def image_feature_key(self) -> str | None:

@@ -9,9 +9,9 @@ from iim_lerobot.actions import ACTION_DIM
 from iim_lerobot.sim.cameras import WRIST_SIZE
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.configs.types import NormalizationMode
-from lerobot.optim.optimizers import AdamWConfig, OptimizerConfig
-from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig, LRSchedulerConfig
 from lerobot.utils.constants import ACTION
+
+from .config_common import SingleFrameAdamWPresets
 
 WRIST_RIGHT_KEY = "observation.images.wrist_right"
 WRIST_LEFT_KEY = "observation.images.wrist_left"
@@ -19,7 +19,7 @@ WRIST_LEFT_KEY = "observation.images.wrist_left"
 
 @PreTrainedConfig.register_subclass("iim_primitive")
 @dataclass
-class IIMPrimitiveConfig(PreTrainedConfig):
+class IIMPrimitiveConfig(SingleFrameAdamWPresets, PreTrainedConfig):
     """Knot action 1's goal from the right wrist image, knot action 2's from the left one.
 
     Train with ``lerobot-train --policy.type=iim_primitive --dataset.repo_id=... --dataset.root=...`` on the
@@ -81,29 +81,6 @@ class IIMPrimitiveConfig(PreTrainedConfig):
             raise ValueError(f"iim_primitive goal_prior={self.goal_prior} must be a 3-D point")
         if self.goal_scale <= 0 or self.huber_delta <= 0:
             raise ValueError("iim_primitive goal_scale and huber_delta must be positive")
-
-    @property
-    def observation_delta_indices(self) -> None:
-        return None
-
-    @property
-    def action_delta_indices(self) -> None:
-        return None
-
-    @property
-    def reward_delta_indices(self) -> None:
-        return None
-
-    def get_optimizer_preset(self) -> OptimizerConfig:
-        return AdamWConfig(lr=self.lr, weight_decay=self.weight_decay, grad_clip_norm=self.grad_clip_norm)
-
-    def get_scheduler_preset(self) -> LRSchedulerConfig | None:
-        return CosineDecayWithWarmupSchedulerConfig(
-            num_warmup_steps=self.warmup_steps,
-            num_decay_steps=self.decay_steps,
-            peak_lr=self.lr,
-            decay_lr=self.lr * 0.01,
-        )
 
     def validate_features(self) -> None:
         """Both wrist images at ``image_size``; when outputs are declared, the 19-float macro action."""

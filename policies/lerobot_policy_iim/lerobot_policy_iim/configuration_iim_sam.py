@@ -9,16 +9,16 @@ from iim_lerobot.actions import ACTION_DIM
 from iim_lerobot.sim.cameras import TOP_SIZE
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.configs.types import NormalizationMode
-from lerobot.optim.optimizers import AdamWConfig, OptimizerConfig
-from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig, LRSchedulerConfig
 from lerobot.utils.constants import ACTION
+
+from .config_common import SingleFrameAdamWPresets
 
 TOP_IMAGE_KEY = "observation.images.top"
 
 
 @PreTrainedConfig.register_subclass("iim_sam")
 @dataclass
-class IIMSamConfig(PreTrainedConfig):
+class IIMSamConfig(SingleFrameAdamWPresets, PreTrainedConfig):
     """Spatial action maps φ: a fully convolutional network scoring every (pixel, yaw) grasp of I_right.
 
     Train with ``lerobot-train --policy.type=iim_sam --dataset.repo_id=... --dataset.root=...`` on the IIM
@@ -84,29 +84,6 @@ class IIMSamConfig(PreTrainedConfig):
             raise ValueError(f"iim_sam num_rotations={self.num_rotations} must be even (yaw symmetry)")
         if self.channels < 4 or self.num_blocks < 0:
             raise ValueError(f"iim_sam channels={self.channels} must be >= 4, num_blocks >= 0")
-
-    @property
-    def observation_delta_indices(self) -> None:
-        return None
-
-    @property
-    def action_delta_indices(self) -> None:
-        return None
-
-    @property
-    def reward_delta_indices(self) -> None:
-        return None
-
-    def get_optimizer_preset(self) -> OptimizerConfig:
-        return AdamWConfig(lr=self.lr, weight_decay=self.weight_decay, grad_clip_norm=self.grad_clip_norm)
-
-    def get_scheduler_preset(self) -> LRSchedulerConfig | None:
-        return CosineDecayWithWarmupSchedulerConfig(
-            num_warmup_steps=self.warmup_steps,
-            num_decay_steps=self.decay_steps,
-            peak_lr=self.lr,
-            decay_lr=self.lr * 0.01,
-        )
 
     def validate_features(self) -> None:
         """The top-down image at ``image_size`` and, when outputs are declared, the macro action."""

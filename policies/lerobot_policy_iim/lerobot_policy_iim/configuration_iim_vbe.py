@@ -9,10 +9,9 @@ from dataclasses import dataclass, field
 from iim_lerobot.sim.cameras import NUM_SIDE_VIEWS, SIDE_SIZE, TOP_SIZE, side_view_names
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.configs.types import NormalizationMode
-from lerobot.optim.optimizers import AdamWConfig, OptimizerConfig
-from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig, LRSchedulerConfig
 from lerobot.utils.constants import OBS_IMAGES
 
+from .config_common import SingleFrameAdamWPresets
 from .configuration_iim_gcn import CATEGORY_NAMES as CATEGORY_NAMES  # the classes: 0 p1, 1 p2, 2 end
 
 VIEWS = ("side", "top")
@@ -27,7 +26,7 @@ def side_keys(num_views: int = NUM_SIDE_VIEWS) -> list[str]:
 
 @PreTrainedConfig.register_subclass("iim_vbe")
 @dataclass
-class IIMVbeConfig(PreTrainedConfig):
+class IIMVbeConfig(SingleFrameAdamWPresets, PreTrainedConfig):
     """VBE-S (``view="side"``) / VBE-T (``view="top"``): per step, images -> 3 categories.
 
     Train with ``lerobot-train --policy.type=iim_vbe --policy.view=side --dataset.repo_id=...
@@ -90,29 +89,6 @@ class IIMVbeConfig(PreTrainedConfig):
             raise ValueError("iim_vbe num_views must be >= 1")
         if not 0.0 <= self.dropout < 1.0:
             raise ValueError(f"iim_vbe dropout={self.dropout} must be in [0, 1)")
-
-    @property
-    def observation_delta_indices(self) -> None:
-        return None
-
-    @property
-    def action_delta_indices(self) -> None:
-        return None
-
-    @property
-    def reward_delta_indices(self) -> None:
-        return None
-
-    def get_optimizer_preset(self) -> OptimizerConfig:
-        return AdamWConfig(lr=self.lr, weight_decay=self.weight_decay, grad_clip_norm=self.grad_clip_norm)
-
-    def get_scheduler_preset(self) -> LRSchedulerConfig | None:
-        return CosineDecayWithWarmupSchedulerConfig(
-            num_warmup_steps=self.warmup_steps,
-            num_decay_steps=self.decay_steps,
-            peak_lr=self.lr,
-            decay_lr=self.lr * 0.01,
-        )
 
     @property
     def image_keys(self) -> list[str]:

@@ -211,14 +211,17 @@ class IIMPolicy(PreTrainedPolicy):
     def predict_action_chunk(self, batch: dict[str, Tensor], **kwargs: Any) -> Tensor:
         return self.select_action(batch).unsqueeze(1)
 
-    def decide(self, row: dict[str, Tensor], mem: EpisodeMemory) -> tuple[np.ndarray, dict[str, Any]]:
-        """One decision for one observation row -> (action (19,), what was decided and the timings)."""
+    def decide(
+        self, row: dict[str, Tensor], mem: EpisodeMemory, category: int | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        """One decision for one observation row -> (action (19,), what was decided and the timings).
+        ``category`` (0 p1, 1 p2, 2 end) overrides G's answer (the decision-time benchmark times picks)."""
         state = self._need(row, OBS_STATE, "the stage").detach().cpu().double().numpy()
         if state.shape[0] < 8:
             raise ValueError(f"iim: '{OBS_STATE}' must hold at least 8 values (agent_pos), got {state.shape}")
         if state[6] > 0.5 and state[7] > 0.5:
             return self._knot(row, state, mem)
-        return self._adjust(row, mem)
+        return self._adjust(row, mem, category)
 
     def _knot(self, row: dict[str, Tensor], state: np.ndarray, mem: EpisodeMemory) -> tuple[np.ndarray, dict]:
         t0 = time.perf_counter()
@@ -240,7 +243,9 @@ class IIMPolicy(PreTrainedPolicy):
         info = {"kind": kind.name, "goal": goal, "goal_source": source, "ms": {"knot": _ms(t0)}}
         return vec, info
 
-    def _adjust(self, row: dict[str, Tensor], mem: EpisodeMemory) -> tuple[np.ndarray, dict]:
+    def _adjust(
+        self, row: dict[str, Tensor], mem: EpisodeMemory, forced: int | None = None
+    ) -> tuple[np.ndarray, dict]:
         cfg = self.config
         ms: dict[str, float] = {}
         info: dict[str, Any] = {"ms": ms, "grasps_before": mem.grasps}
@@ -262,6 +267,8 @@ class IIMPolicy(PreTrainedPolicy):
             proba = self.parts["gcn"].predict_proba(keypoints.unsqueeze(0))[0]
             category = int(proba.argmax())
         ms["progress"] = _ms(t0)
+        if forced is not None:
+            category = int(forced)
         if mem.grasps >= cfg.max_grasps:
             category = 2
             info["note"] = f"{cfg.max_grasps} grasps used: end"
@@ -314,11 +321,12 @@ class IIMPolicy(PreTrainedPolicy):
         if cfg.depth_source == "fixed":
             z = float(cfg.fixed_grasp_height)
             return lambda xy: z
-        from iim_lerobot.perception.sfm import grasp_depth, sparse_cloud
+        from iim_lerobot.perception.sfm import SFM_PRESETS, grasp_depth, sparse_cloud
 
         t0 = time.perf_counter()
         images = [(v.permute(1, 2, 0).clamp(0, 1) * 255).round().byte().cpu().numpy() for v in views]
-        cloud = sparse_cloud(images, self.calibrations(tuple(views.shape[-2:])), num_threads=cfg.sfm_threads)
+        cals = self.calibrations(tuple(views.shape[-2:]))
+        cloud = sparse_cloud(images, cals, num_threads=cfg.sfm_threads, **SFM_PRESETS[cfg.sfm_preset])
         ms["sfm"] = _ms(t0)
 
         def depth(xy: np.ndarray) -> float:

@@ -75,8 +75,10 @@ class Size:
 
 
 SIZES = {
-    "quick": Size(2, 3, 30, 2, 30, 10, 8, 1, 1, 1),
-    "full": Size(40, 12, 2400, 100, 1500, 1500, 32, 20, 20, 7),
+    "quick": Size(2, 3, 30, 1, 30, 3, 4, 1, 1, 1),
+    # φ's step is the costly one (16 rotated copies of each image through the FCN, ~5 s per batch of 8 on
+    # one core), so it gets fewer, smaller steps than the other parts
+    "full": Size(40, 12, 2400, 100, 1500, 400, 32, 20, 20, 7),
 }
 
 
@@ -305,7 +307,8 @@ def stage_train(out: Path, size: Size, seed: int) -> dict:
         if name == "gcn":
             cols["observation.keypoints"] = cols["observation.keypoints"].reshape(-1, 15, 19, 3)
         policy = cls(cfg)
-        report[name] = train_part(policy, cols, n_steps, size.batch_size, seed)
+        batch = max(2, size.batch_size // 4) if name == "sam" else size.batch_size  # 16 copies per image
+        report[name] = train_part(policy, cols, n_steps, batch, seed)
         _save_policy(policy, path)
         del cols
     return report
@@ -368,13 +371,13 @@ def _snapshot(obs: dict, decision: dict | None = None) -> np.ndarray:
     return np.concatenate([top, side], axis=1)
 
 
-def stage_evaluate(out: Path, size: Size, rows: tuple[str, ...]) -> None:
+def stage_evaluate(out: Path, size: Size, rows: tuple[str, ...], bags: tuple[str, ...]) -> None:
     import gymnasium as gym
 
     (out / "eval").mkdir(parents=True, exist_ok=True)
     jobs = []
     for row in rows:
-        for bag in (*TRAINED_BAGS, HELD_OUT_BAG):
+        for bag in bags:
             n = size.grey_episodes if bag == HELD_OUT_BAG else size.episodes
             jobs += [(row, "full", bag, EVAL_SEED + i) for i in range(n)]
             if row in KNOT_ROWS:
@@ -501,6 +504,13 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--quick", action="store_true", help="CI size: a few demonstrations, steps and episodes")
     ap.add_argument("--keypoint-path", type=Path, default=None, help="a trained iim_keypoint: skip stage 1")
     ap.add_argument("--rows", nargs="+", default=list(ROWS), choices=ROWS)
+    ap.add_argument(
+        "--eval-bags",
+        nargs="+",
+        default=[*TRAINED_BAGS, HELD_OUT_BAG],
+        choices=[*TRAINED_BAGS, HELD_OUT_BAG],
+        help="bags the rows are evaluated on",
+    )
     ap.add_argument("--seed", type=int, default=0)
     for f in Size.__dataclass_fields__:
         ap.add_argument(f"--{f.replace('_', '-')}", type=int, default=None, help=f"override the size's {f}")
@@ -567,7 +577,7 @@ def main(argv: list[str] | None = None) -> int:
     run("annotate", annotate)
     run("train", lambda: stage_train(out, size, args.seed))
     t0 = time.perf_counter()
-    stage_evaluate(out, size, rows)
+    stage_evaluate(out, size, rows, tuple(args.eval_bags))
     stages.data.setdefault("evaluate", {"wall_s": 0.0})["wall_s"] += round(time.perf_counter() - t0, 1)
     stages.mark("evaluate", stages.data["evaluate"]["wall_s"])
     text = write_report(out, rows, stages)

@@ -1,0 +1,111 @@
+"""``iim-benchmark table1 --quick``: the whole pipeline at CI size (PBPose -> f, demonstrations, keypoint
+annotation, training of every part, evaluation of three rows, the report), its resumability, and a
+one-episode ``lerobot-eval`` of a bundle of the parts it trained."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+from lerobot_policy_iim import table1
+
+torch.set_num_threads(1)
+ROWS = ("DI", "IIM", "oracle")
+BAGS = ("white", "grey")
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def quick_run(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("table1")
+    argv = ["--quick", "--output-dir", str(out), "--rows", *ROWS, "--eval-bags", *BAGS]
+    assert table1.main(argv) == 0
+    return out
+
+
+def _episodes(out: Path, row: str) -> list[dict]:
+    return [json.loads(line) for line in (out / "eval" / f"{row}.jsonl").read_text().splitlines()]
+
+
+def test_every_stage_ran_and_the_parts_were_trained(quick_run: Path) -> None:
+    stages = json.loads((quick_run / "stages.json").read_text())
+    assert set(stages) == {"keypoint", "record", "annotate", "train", "evaluate"}
+    assert all(s["wall_s"] >= 0 for s in stages.values())
+    for part in ("keypoint", "gcn", "sam", "primitive", "vbe_s", "vbe_t"):
+        assert (quick_run / "parts" / part / "model.safetensors").stat().st_size > 0, part
+    # one demonstration per trained bag, each a successful whole-task expert episode ending with the knot
+    for bag in table1.TRAINED_BAGS:
+        assert stages["record"][bag]["episodes"] == 1
+    kinds = np.round(table1.load_columns([quick_run / "demos" / "white"], ["action"])["action"][:, 0])
+    assert kinds[-2:].tolist() == [3, 4] and kinds[-3] == 2  # ... end, knot action 1, knot action 2
+    kp = table1.load_columns([quick_run / "demos_kp" / "white"], ["observation.keypoints"])
+    assert kp["observation.keypoints"].shape[1] == 15 * 19 * 3
+
+
+def test_table_counts_are_the_episode_logs(quick_run: Path) -> None:
+    table = json.loads((quick_run / "table1.json").read_text())["sim"]
+    for row in ROWS:
+        eps = _episodes(quick_run, row)
+        full = [e for e in eps if e["task"] == "full"]
+        assert len(full) == len(BAGS)  # one episode per evaluated bag at the quick size
+        for group, bags in (("trained", ("white",)), ("grey", ("grey",))):
+            sel = [e for e in full if e["bag"] in bags]
+            assert table[row][group]["ASR"] == [sum(e["adjusted"] for e in sel), len(sel)]
+            assert table[row][group]["FSR"] == [sum(e["success"] for e in sel), len(sel)]
+            assert table[row][group]["FSR"][0] <= table[row][group]["ASR"][0]  # a knot needs the lift
+        for e in full:
+            assert e["grasps"] <= 10
+    for e in _episodes(quick_run, "DI"):
+        if e["task"] == "full":
+            assert e["steps"][0] == "END" and e["grasps"] == 0  # DI inserts from the first observation
+    knot = [e for e in _episodes(quick_run, "IIM") if e["task"] == "knot"]
+    assert len(knot) == len(BAGS) and all(e["steps"][0] == "KNOT1" for e in knot)
+    assert "KSR" in (quick_run / "table1.md").read_text()
+    oracle = table["oracle"]
+    assert oracle["trained"]["FSR"][0] + oracle["grey"]["FSR"][0] >= 1  # the expert is the upper bound
+
+
+def test_report_figures_are_written(quick_run: Path) -> None:
+    strip = cv2.imread(str(quick_run / "iim_episode.png"))
+    assert strip is not None and strip.shape[0] >= 2 * 240  # at least the drop and one step
+    fig = cv2.imread(str(quick_run / "fig7_progress.png"))
+    assert fig is not None and fig.shape[1] > 300
+
+
+def test_a_rerun_resumes_without_redoing_a_stage(quick_run: Path, capsys) -> None:
+    before = (quick_run / "eval" / "IIM.jsonl").read_text()
+    argv = ["--quick", "--output-dir", str(quick_run), "--rows", *ROWS, "--eval-bags", *BAGS]
+    assert table1.main(argv) == 0
+    printed = capsys.readouterr().out
+    for stage in ("keypoint", "record", "annotate", "train"):
+        assert f"[{stage}] done before" in printed
+    assert (quick_run / "eval" / "IIM.jsonl").read_text() == before  # no episode evaluated twice
+
+
+def test_lerobot_eval_runs_a_bundle_of_the_trained_parts(quick_run: Path, tmp_path: Path) -> None:
+    from lerobot_policy_iim.configuration_iim import IIMConfig
+    from lerobot_policy_iim.modeling_iim import IIMPolicy, save_bundle
+
+    parts = quick_run / "parts"
+    cfg = IIMConfig(**{f"{p}_path": str(parts / p) for p in ("keypoint", "gcn", "sam", "primitive")})
+    bundle = save_bundle(IIMPolicy(cfg), tmp_path / "iim_bundle")
+    exe = Path(sys.executable).parent / "lerobot-eval"
+    out_dir = tmp_path / "eval"
+    cmd = [str(exe) if exe.exists() else shutil.which("lerobot-eval") or "lerobot-eval"]
+    cmd += ["--env.type=plastic_bag", "--env.task=full", f"--policy.path={bundle}", "--eval.n_episodes=1",
+            "--eval.batch_size=1", "--policy.device=cpu", f"--output_dir={out_dir}"]  # fmt: skip
+    env = dict(os.environ, HF_HUB_OFFLINE="1", MUJOCO_GL="egl", OMP_NUM_THREADS="1")
+    env["PYTHONPATH"] = os.pathsep.join(p for p in (str(REPO), env.get("PYTHONPATH", "")) if p)
+    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=1200, cwd=tmp_path)
+    assert proc.returncode == 0, (proc.stdout[-3000:], proc.stderr[-6000:])
+    info = json.loads((out_dir / "eval_info.json").read_text())
+    assert info["overall"]["n_episodes"] == 1
+    assert sorted((out_dir / "videos").rglob("*.mp4"))
