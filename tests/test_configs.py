@@ -1,11 +1,12 @@
 """``configs/``: every lerobot-train and lerobot-eval config parses into LeRobot's pipeline config with the
 policy, baseline and paths its file name and ``iim-benchmark table1``'s output layout say."""
 
+import json
 import sys
 from pathlib import Path
 
+import draccus
 import pytest
-from lerobot.configs import parser
 from lerobot.configs.eval import EvalPipelineConfig
 from lerobot.configs.train import TrainPipelineConfig
 from lerobot.utils.import_utils import register_third_party_plugins
@@ -15,29 +16,16 @@ CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 register_third_party_plugins()
 
 
-_GOT: dict = {}
-
-
-@parser.wrap()
-def _train(cfg: TrainPipelineConfig) -> None:
-    _GOT["cfg"] = cfg
-
-
-@parser.wrap()
-def _eval(cfg: EvalPipelineConfig) -> None:
-    _GOT["cfg"] = cfg
-
-
-def parse(main, path: Path, monkeypatch: pytest.MonkeyPatch):
-    """What lerobot-train / lerobot-eval see for ``--config_path=path`` (the same draccus wrapper)."""
+def parse(cls: type, path: Path, monkeypatch: pytest.MonkeyPatch):
+    """The pipeline config lerobot-train / lerobot-eval build from ``--config_path=path``: the file decoded
+    by draccus into ``cls`` (what their parser does after building its help, which costs ~10 s a call)."""
     monkeypatch.setattr(sys, "argv", ["lerobot", f"--config_path={path}"])
-    main()
-    return _GOT.pop("cfg")
+    return draccus.decode(cls, json.loads(path.read_text()))
 
 
 @pytest.mark.parametrize("path", sorted(CONFIGS.glob("train_*.json")), ids=lambda p: p.stem)
 def test_train_configs_parse(path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    cfg = parse(_train, path, monkeypatch)
+    cfg = parse(TrainPipelineConfig, path, monkeypatch)
     name = path.stem.removeprefix("train_")
     assert cfg.policy.type == ("iim_vbe" if name.startswith("iim_vbe") else name)
     if cfg.policy.type == "iim_vbe":
@@ -47,7 +35,7 @@ def test_train_configs_parse(path: Path, monkeypatch: pytest.MonkeyPatch) -> Non
 
 @pytest.mark.parametrize("path", sorted(CONFIGS.glob("eval_*.json")), ids=lambda p: p.stem)
 def test_eval_configs_parse_and_point_at_the_benchmark_parts(path: Path, monkeypatch) -> None:
-    cfg = parse(_eval, path, monkeypatch)
+    cfg = parse(EvalPipelineConfig, path, monkeypatch)
     row = path.stem.removeprefix("eval_")
     assert cfg.env.type == "plastic_bag" and cfg.env.task == "full"
     if row == "oracle":
