@@ -37,7 +37,7 @@ PART_TYPES: dict[str, str] = {
 }
 VBE_VIEW = {"vbe_s": "side", "vbe_t": "top"}
 DEPTH_SOURCES = ("sfm", "fixed")
-SFM_PRESET_NAMES = ("fast", "exhaustive")  # keys of perception.sfm.SFM_PRESETS (pycolmap loads lazily)
+SFM_PRESET_NAMES = ("fast", "exhaustive")  # sfm.SFM_FAST / SFM_EXHAUSTIVE, see modeling_iim.sfm_settings
 
 
 @PreTrainedConfig.register_subclass("iim")
@@ -75,7 +75,7 @@ class IIMConfig(PreTrainedConfig):
             HKT failures are mostly action 2 too).
         seed: seed of RP's random pixels.
         sfm_preset: ``fast`` (neighbour-only matching at the native image size: the decision's time budget)
-            or ``exhaustive`` (every view pair, upscaled images); ``perception.sfm.SFM_PRESETS``.
+            or ``exhaustive`` (every view pair, upscaled images): ``sfm.SFM_FAST`` / ``SFM_EXHAUSTIVE``.
         sfm_threads: threads of the SfM reconstruction.
     """
 

@@ -50,9 +50,10 @@ def build_policy(parts: Path | None, sfm_preset: str):
 def main(argv: list[str] | None = None) -> int:
     import gymnasium as gym
     import torch
-    from iim_lerobot.perception.sfm import SFM_PRESETS, sparse_cloud
+    from iim_lerobot.perception.sfm import sparse_cloud
 
-    from .modeling_iim import EpisodeMemory
+    from .configuration_iim import SFM_PRESET_NAMES
+    from .modeling_iim import EpisodeMemory, sfm_settings
     from .table1 import obs_to_batch
 
     ap = argparse.ArgumentParser(prog="iim-benchmark decision-time", description=__doc__,
@@ -61,7 +62,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--decisions", type=int, default=5, help="timed decisions (one dropped bag each)")
     ap.add_argument("--bag", default="white")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--sfm-preset", default="fast", choices=sorted(SFM_PRESETS))
+    ap.add_argument("--sfm-preset", default="fast", choices=SFM_PRESET_NAMES)
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
 
@@ -78,7 +79,7 @@ def main(argv: list[str] | None = None) -> int:
         views = policy.side_views(batch)
         images = [(v.permute(1, 2, 0) * 255).round().byte().numpy() for v in views]
         t1 = time.perf_counter()
-        sparse_cloud(images, policy.calibrations(tuple(views.shape[-2:])), **SFM_PRESETS["exhaustive"])
+        sparse_cloud(images, policy.calibrations(tuple(views.shape[-2:])), **sfm_settings("exhaustive"))
         if i > 0:
             rows.append({**info["ms"], "total": total})
             baseline_ms.append((time.perf_counter() - t1) * 1000)

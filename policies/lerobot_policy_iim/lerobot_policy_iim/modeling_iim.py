@@ -321,12 +321,12 @@ class IIMPolicy(PreTrainedPolicy):
         if cfg.depth_source == "fixed":
             z = float(cfg.fixed_grasp_height)
             return lambda xy: z
-        from iim_lerobot.perception.sfm import SFM_PRESETS, grasp_depth, sparse_cloud
+        from iim_lerobot.perception.sfm import grasp_depth, sparse_cloud
 
         t0 = time.perf_counter()
         images = [(v.permute(1, 2, 0).clamp(0, 1) * 255).round().byte().cpu().numpy() for v in views]
         cals = self.calibrations(tuple(views.shape[-2:]))
-        cloud = sparse_cloud(images, cals, num_threads=cfg.sfm_threads, **SFM_PRESETS[cfg.sfm_preset])
+        cloud = sparse_cloud(images, cals, num_threads=cfg.sfm_threads, **sfm_settings(cfg.sfm_preset))
         ms["sfm"] = _ms(t0)
 
         def depth(xy: np.ndarray) -> float:
@@ -387,6 +387,16 @@ class IIMPolicy(PreTrainedPolicy):
         place = placement_side(mask)
         act = MacroAction(choice.kind, R=r_pt, theta_R=choice.R.theta, L=l_pt, theta_L=theta_l, place=place)
         return encode(act), {"choice": choice, "place": place, "R": r_pt, "L": l_pt}
+
+
+def sfm_settings(preset: str) -> dict[str, Any]:
+    """``sparse_cloud`` keyword arguments of an ``IIMConfig.sfm_preset`` (``perception.sfm``'s presets)."""
+    from iim_lerobot.perception import sfm
+
+    presets = {"fast": sfm.SFM_FAST, "exhaustive": sfm.SFM_EXHAUSTIVE}
+    if preset not in presets:
+        raise ValueError(f"iim sfm_preset={preset!r}; choose one of {sorted(presets)}")
+    return dict(presets[preset])
 
 
 def _ms(t0: float) -> float:
