@@ -17,10 +17,19 @@ import pytest
 
 from iim_lerobot.perception import sfm
 from iim_lerobot.perception.measure import sample_grasp_points, surface_height
-from iim_lerobot.perception.sfm import GraspDepth, grasp_depth, sparse_cloud
+from iim_lerobot.perception.sfm import (
+    SFM_FAST,
+    GraspDepth,
+    grasp_depth,
+    neighbour_pairs,
+    segment_side_views,
+    sparse_cloud,
+)
 
 SEED = 0
 TOLERANCE = 0.02  # m; measure.py on the opaque film: median 0.8 mm, p90 5.2 mm (5 drops x 30 grasps)
+# m; SFM_FAST on the opaque film, handle grasps of 16 drops (module docstring): median 1.3 mm, p90 3.9 mm
+FAST_TOLERANCE = 0.01
 
 
 class _RecordingTemporaryDirectory(tempfile.TemporaryDirectory):
@@ -69,6 +78,29 @@ def scene(tmp_path_factory):
         "film_radius": float(world.model.flex_radius[0]),
     }
     world.close()
+
+
+@pytest.fixture(scope="module")
+def fast(scene, tmp_path_factory):
+    """The fast preset on the same views, without the ground-truth masks (it segments the views itself)."""
+    scratch = tmp_path_factory.mktemp("sfm_fast_scratch")
+    old_tempdir, old_cls = tempfile.tempdir, tempfile.TemporaryDirectory
+    _RecordingTemporaryDirectory.made = []
+    tempfile.tempdir, tempfile.TemporaryDirectory = str(scratch), _RecordingTemporaryDirectory
+    timings: dict[str, float] = {}
+    try:
+        t0 = time.perf_counter()
+        cloud = sparse_cloud(scene["images"], scene["cals"], num_threads=1, timings=timings, **SFM_FAST)
+        seconds = time.perf_counter() - t0
+    finally:
+        tempfile.tempdir, tempfile.TemporaryDirectory = old_tempdir, old_cls
+    return {
+        "cloud": cloud,
+        "seconds": seconds,
+        "timings": timings,
+        "scratch": scratch,
+        "made": list(_RecordingTemporaryDirectory.made),
+    }
 
 
 def _flat_grasp_points(vertices, triangles, n):
@@ -146,6 +178,86 @@ def test_grasp_off_the_bag_falls_back_and_says_so(scene):
 def test_cloud_is_reasonably_fast(scene):
     # 15 views at 320 x 240 upscaled twice, one thread: ~8 s on the 2-core CI machine
     assert scene["seconds"] < 45.0
+
+
+# ------------------------------------------------------------------------------------ fast preset
+
+
+def test_fast_grasp_depth_matches_the_film_top(scene, fast):
+    world = scene["world"]
+    xy, z = _flat_grasp_points(scene["vertices"], world.mesh.triangles, 5)
+    truth = z + scene["film_radius"]
+    got = [grasp_depth(fast["cloud"], q) for q in xy]
+    err = np.array([g.z - t for g, t in zip(got, truth, strict=True)])
+    report = [(g.method, round(e * 1e3, 1)) for g, e in zip(got, err, strict=True)]
+    assert all(g.ok for g in got), report
+    assert np.all(np.abs(err) < FAST_TOLERANCE), report
+    assert np.median(np.abs(err)) < 3e-3, report
+    assert sum(g.method == "sfm" for g in got) >= 3, report
+    # and close to the exhaustive pipeline's estimate at the same points
+    slow = np.array([grasp_depth(scene["cloud"], q).z for q in xy])
+    assert np.median(np.abs(np.array([g.z for g in got]) - slow)) < 3e-3, report
+
+
+def test_fast_cloud_is_on_the_bag_and_fast(scene, fast):
+    cloud = fast["cloud"]
+    assert cloud.ndim == 2 and cloud.shape[1] == 3 and len(cloud) > 300, f"only {len(cloud)} points"
+    world = scene["world"]
+    z_top = surface_height(scene["vertices"], world.mesh.triangles, cloud[:, :2]) + scene["film_radius"]
+    on_top = np.abs(cloud[:, 2] - z_top) < 6e-3
+    assert on_top.mean() > 0.6, f"only {on_top.mean():.0%} of the points lie on the film's top surface"
+    t = fast["timings"]
+    assert set(t) == {"segment", "prepare", "sift", "matching", "triangulation", "total", "pairs"}
+    assert t["pairs"] <= 34  # at most the 34 neighbour pairs of 15 views
+    # ~0.5 s on the 2-core CI machine (one thread), against 12-20 s for the exhaustive pipeline
+    assert fast["seconds"] < 5.0, t
+
+
+def test_fast_temporary_folder_is_removed(fast):
+    assert len(fast["made"]) == 1 and not fast["made"][0].exists()
+    assert list(fast["scratch"].iterdir()) == []
+
+
+def test_neighbour_pairs_of_the_side_views():
+    from iim_lerobot.sim.cameras import side_calibrations
+
+    cals = list(side_calibrations().values())
+    pairs = neighbour_pairs(cals, 4)
+    assert len(pairs) == 34 and pairs == sorted(set(pairs)) and all(i < j for i, j in pairs)
+    assert (0, 1) in pairs and (0, 14) in pairs and (0, 7) not in pairs  # azimuth neighbours, not opposite
+    assert all(sum(v in p for p in pairs) >= 4 for v in range(15))
+    assert len(neighbour_pairs(cals, 14)) == 105  # every pair
+    with pytest.raises(ValueError, match="neighbours must be a positive int"):
+        neighbour_pairs(cals, 0)
+
+
+def test_segmented_side_views_cover_the_bag(scene):
+    got = segment_side_views(scene["images"])
+    for i, (m, truth) in enumerate(zip(got, scene["masks"], strict=True)):
+        assert m.shape == truth.shape and m.dtype == bool
+        recall = (m & truth).sum() / truth.sum()
+        near = np.zeros_like(truth)
+        ys, xs = np.nonzero(truth)
+        for dy in (-3, 0, 3):
+            for dx in (-3, 0, 3):
+                near[np.clip(ys + dy, 0, truth.shape[0] - 1), np.clip(xs + dx, 0, truth.shape[1] - 1)] = True
+        precision = (m & near).sum() / max(m.sum(), 1)
+        assert recall > 0.95 and precision > 0.97, (i, recall, precision)
+
+
+def test_bad_options_raise_naming_them(scene):
+    images, cals = scene["images"][:2], scene["cals"][:2]
+    for kwargs, message in (
+        ({"matching": "all"}, "matching must be one of"),
+        ({"extractor": "orb"}, "extractor must be one of"),
+        ({"extractor": "opencv", "first_octave": 0}, "always starts at octave -1"),
+        ({"sift_sigma": 0.0}, "sift_sigma must be a positive number"),
+        ({"epipolar_px": -1.0}, "epipolar_px must be a positive number"),
+        ({"matching": "epipolar", "neighbours": 0}, "neighbours must be a positive int"),
+        ({"max_features": 0}, "max_features must be a positive int"),
+    ):
+        with pytest.raises(ValueError, match=message):
+            sparse_cloud(images, cals, **kwargs)
 
 
 # --------------------------------------------------------------------------------- the rule itself

@@ -375,13 +375,16 @@ def stage_evaluate(out: Path, size: Size, rows: tuple[str, ...], bags: tuple[str
     import gymnasium as gym
 
     (out / "eval").mkdir(parents=True, exist_ok=True)
+    # Interleaved (episode index outermost), so a run stopped early still has every row on every bag.
+    n_full = {bag: size.grey_episodes if bag == HELD_OUT_BAG else size.episodes for bag in bags}
     jobs = []
-    for row in rows:
-        for bag in bags:
-            n = size.grey_episodes if bag == HELD_OUT_BAG else size.episodes
-            jobs += [(row, "full", bag, EVAL_SEED + i) for i in range(n)]
-            if row in KNOT_ROWS:
-                jobs += [(row, "knot", bag, EVAL_SEED + i) for i in range(size.knot_episodes)]
+    for i in range(max([*n_full.values(), size.knot_episodes, 0])):
+        for row in rows:
+            for bag in bags:
+                if i < n_full[bag]:
+                    jobs.append((row, "full", bag, EVAL_SEED + i))
+                if row in KNOT_ROWS and i < size.knot_episodes:
+                    jobs.append((row, "knot", bag, EVAL_SEED + i))
     done = set()
     for row in rows:
         path = out / "eval" / f"{row}.jsonl"
@@ -395,7 +398,7 @@ def stage_evaluate(out: Path, size: Size, rows: tuple[str, ...], bags: tuple[str
     strip_path = out / "iim_episode.png"
     for row, task, bag, seed in tqdm(todo, desc="evaluate", unit="ep"):
         if row not in policies:
-            policies = {row: make_row_policy(row, out)}  # one row's parts in memory at a time
+            policies[row] = make_row_policy(row, out)
         key = (task, bag)
         if key not in envs:
             envs[key] = gym.make("iim/PlasticBag-v0" if task == "full" else "iim/PlasticBagKnot-v0", bag=bag)
