@@ -47,7 +47,8 @@ def test_every_stage_ran_and_the_parts_were_trained(quick_run: Path) -> None:
     kinds = np.round(table1.load_columns([quick_run / "demos" / "white"], ["action"])["action"][:, 0])
     assert kinds[-2:].tolist() == [3, 4] and kinds[-3] == 2  # ... end, knot action 1, knot action 2
     kp = table1.load_columns([quick_run / "demos_kp" / "white"], ["observation.keypoints"])
-    assert kp["observation.keypoints"].shape[1] == 15 * 19 * 3
+    frames = len(kinds)
+    assert kp["observation.keypoints"].reshape(frames, 15, 19, 3)[..., 2].max() <= 1.0  # x, y, confidence
 
 
 def test_table_counts_are_the_episode_logs(quick_run: Path) -> None:

@@ -1,6 +1,8 @@
-"""iim-benchmark (simulation figures for now): wall seconds per primitive and per episode on one core,
-steps per second, render ms per image, the DI rate (a direct insert-and-lift right after the drop, with the
-ground-truth rings) and the expert's ASR per variant. The paper's Table 1 rows come with the policy issue."""
+"""The bag world's figures (``iim-benchmark`` without a subcommand): wall seconds per primitive and per
+episode on one core, steps per second, render ms per image, the DI rate (a direct insert-and-lift right
+after the drop, with the ground-truth rings) and the expert's ASR per variant. ``iim-benchmark`` itself
+lives in the policy plugin (``lerobot_policy_iim.benchmark``), whose ``table1`` and ``decision-time``
+subcommands run the learned policies; this module needs no plugin."""
 
 from __future__ import annotations
 
