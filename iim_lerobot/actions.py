@@ -74,6 +74,9 @@ ACTION_NAMES: tuple[str, ...] = (
 WORKSPACE_LOW = np.array([-0.377, -0.283, 0.0])
 WORKSPACE_HIGH = np.array([0.377, 0.283, 0.70])
 
+# p2's two grasp points must lie at least this far apart (table plane): two 2F-85 jaws cannot close closer.
+MIN_GRASP_SEPARATION = 0.03
+
 _PI = float(np.float32(np.pi))  # float32-representable, so a sampled float32 angle never exceeds it
 _ROUND_MARGIN = 0.49
 

@@ -28,7 +28,7 @@ from iim_lerobot.sim.world import ARMS, BagWorld
 MAX_GRASPS = 10
 TASKS = ("full", "adjust", "knot")
 MAX_STEPS = {"full": MAX_GRASPS + 3, "adjust": MAX_GRASPS + 1, "knot": 2}
-MIN_GRASP_SEPARATION = 0.03  # m between the p2 grasp points: two 2F-85 jaws cannot close closer
+MIN_GRASP_SEPARATION = A.MIN_GRASP_SEPARATION  # re-exported: the env refuses closer p2 grasps
 AGENT_POS_DIM = 8  # right gripper xyz, left gripper xyz, right held, left held
 
 

@@ -36,6 +36,7 @@ import draccus
 import numpy as np
 import torch
 from iim_lerobot.actions import (
+    MIN_GRASP_SEPARATION,
     WORKSPACE_HIGH,
     WORKSPACE_LOW,
     MacroAction,
@@ -383,6 +384,9 @@ class IIMPolicy(PreTrainedPolicy):
         height = float(self.config.fixed_grasp_height)
         r_pt, _ = gs.grasp_point(choice.R.uv, calib, depth_fn, height)
         l_pt = None if choice.L is None else gs.grasp_point(choice.L.uv, calib, depth_fn, height)[0]
+        if l_pt is not None and np.linalg.norm(l_pt[:2] - r_pt[:2]) < MIN_GRASP_SEPARATION:
+            choice = gs.GraspChoice(Primitive.P1, r, p2_refused=True)  # the jaws cannot close that close
+            r_pt, l_pt = gs.grasp_point(r.uv, calib, depth_fn, height)[0], None
         theta_l = 0.0 if choice.L is None else choice.L.theta
         place = placement_side(mask)
         act = MacroAction(choice.kind, R=r_pt, theta_R=choice.R.theta, L=l_pt, theta_L=theta_l, place=place)

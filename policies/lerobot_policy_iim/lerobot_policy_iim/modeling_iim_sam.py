@@ -43,7 +43,18 @@ from typing import Any
 import numpy as np
 import torch
 import torch.nn.functional as F
-from iim_lerobot.actions import ACTION_DIM, KIND, THETA_L, THETA_R, L, MacroAction, Primitive, R, encode
+from iim_lerobot.actions import (
+    ACTION_DIM,
+    KIND,
+    MIN_GRASP_SEPARATION,
+    THETA_L,
+    THETA_R,
+    L,
+    MacroAction,
+    Primitive,
+    R,
+    encode,
+)
 from iim_lerobot.geometry.camera import CameraCalibration
 from iim_lerobot.perception.segmentation import segment_bag
 from iim_lerobot.planning import grasp_selection as gs
@@ -261,6 +272,7 @@ class IIMSamPolicy(PreTrainedPolicy):
         """One frame: the selection rule, the grasp points and the place side -> (action (19,), info)."""
         cfg = self.config
         choice = gs.select_grasps(values, want_p2, cfg.blank_radius_px, cfg.p2_min_value)
+        best = choice.R
         if cfg.right_arm_takes_right:
             choice = gs.assign_arms(choice)
         r_pt, r_ok = gs.grasp_point(choice.R.uv, self.calibration, depth_fn, cfg.placeholder_height)
@@ -268,6 +280,11 @@ class IIMSamPolicy(PreTrainedPolicy):
         if choice.L is not None:
             l_pt, l_ok = gs.grasp_point(choice.L.uv, self.calibration, depth_fn, cfg.placeholder_height)
             theta_l = choice.L.theta
+            if np.linalg.norm(l_pt[:2] - r_pt[:2]) < MIN_GRASP_SEPARATION:
+                # 5 px is 2.4 cm on the table at 160x120, less than two jaws need: the rule's p1 fallback
+                choice = gs.GraspChoice(Primitive.P1, best, p2_refused=True, L_candidate=choice.L)
+                r_pt, r_ok = gs.grasp_point(best.uv, self.calibration, depth_fn, cfg.placeholder_height)
+                l_pt, l_ok, theta_l = None, True, 0.0
         place = placement_side(mask)
         act = MacroAction(choice.kind, R=r_pt, theta_R=choice.R.theta, L=l_pt, theta_L=theta_l, place=place)
         info = {"choice": choice, "depth_ok": bool(r_ok and l_ok), "place": place, "R": r_pt, "L": l_pt}
