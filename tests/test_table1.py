@@ -39,8 +39,11 @@ def test_every_stage_ran_and_the_parts_were_trained(quick_run: Path) -> None:
     stages = json.loads((quick_run / "stages.json").read_text())
     assert set(stages) == {"keypoint", "record", "annotate", "train", "evaluate"}
     assert all(s["wall_s"] >= 0 for s in stages.values())
-    for part in ("keypoint", "gcn", "sam", "primitive", "vbe_s", "vbe_t"):
+    assert table1.parts_for(ROWS) == {"keypoint", "gcn", "sam", "primitive"}  # DI, IIM: no VBE classifier
+    for part in ("keypoint", "gcn", "sam", "primitive"):
         assert (quick_run / "parts" / part / "model.safetensors").stat().st_size > 0, part
+    assert not (quick_run / "parts" / "vbe_s").exists()  # only what the rows run is trained
+    assert table1.parts_for(("VBE-S", "HKT")) == {"keypoint", "vbe_s", "sam", "primitive", "gcn"}
     # one demonstration per trained bag, each a successful whole-task expert episode ending with the knot
     for bag in table1.TRAINED_BAGS:
         assert stages["record"][bag]["episodes"] == 1

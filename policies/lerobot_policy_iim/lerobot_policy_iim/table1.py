@@ -269,7 +269,19 @@ def train_part(policy: Any, cols: dict[str, np.ndarray], steps: int, batch_size:
     }
 
 
-def stage_train(out: Path, size: Size, seed: int) -> dict:
+def parts_for(rows: tuple[str, ...]) -> set[str]:
+    """The trained parts (folder names under ``parts/``) the rows run."""
+    from .configuration_iim import BASELINE_PARTS
+
+    need: set[str] = set()
+    for row in rows:
+        if row in ROW_BASELINE:
+            base = ROW_BASELINE[row]
+            need |= {base if p == "vbe" else p for p in BASELINE_PARTS[base]}
+    return need
+
+
+def stage_train(out: Path, size: Size, seed: int, rows: tuple[str, ...] = ROWS) -> dict:
     import torch
 
     from .configuration_iim_gcn import IIMGcnConfig
@@ -298,9 +310,10 @@ def stage_train(out: Path, size: Size, seed: int) -> dict:
         ("vbe_t", IIMVbePolicy, IIMVbeConfig(view="top"), [top, "action"], kind <= 2, steps),
         ("vbe_s", IIMVbePolicy, IIMVbeConfig(view="side"), [*side, "action"], kind <= 2, steps),
     ]
+    need = parts_for(rows)
     for name, cls, cfg, keys, keep, n_steps in jobs:
         path = out / "parts" / name
-        if (path / "model.safetensors").exists():
+        if name not in need or (path / "model.safetensors").exists():
             continue
         torch.manual_seed(seed)
         cols = {k: v[keep] for k, v in load_columns(roots, keys).items()}
@@ -578,7 +591,7 @@ def main(argv: list[str] | None = None) -> int:
         return res
 
     run("annotate", annotate)
-    run("train", lambda: stage_train(out, size, args.seed))
+    run("train", lambda: stage_train(out, size, args.seed, rows))
     t0 = time.perf_counter()
     stage_evaluate(out, size, rows, tuple(args.eval_bags))
     stages.data.setdefault("evaluate", {"wall_s": 0.0})["wall_s"] += round(time.perf_counter() - t0, 1)
