@@ -93,6 +93,21 @@ def check_keypoints(kp: Any, num_views: int) -> Tensor:
     return kp.float()
 
 
+def category_loss(logits: Tensor, action: Tensor, reduction: str = "mean") -> tuple[Tensor, dict]:
+    """Cross entropy of (B, 3) category logits against the demonstrated category ``action[:, 0]`` (0 p1,
+    1 p2, 2 end); knot frames (kinds 3, 4) are not adjusting steps and count for nothing. Shared by G and
+    the VBE classifiers, which differ only in what they read."""
+    label = torch.round(action[:, KIND].float()).long().to(logits.device)
+    keep = (label >= 0) & (label < NUM_CLASSES)
+    per_frame = F.cross_entropy(logits, label.clamp(0, NUM_CLASSES - 1), reduction="none") * keep
+    if reduction == "none":
+        return per_frame, {}
+    n = int(keep.sum())
+    loss = per_frame.sum() / max(n, 1) if n else logits.sum() * 0.0
+    acc = float((logits.argmax(dim=1) == label)[keep].float().mean()) if n else float("nan")
+    return loss, {"accuracy": acc, "frames": float(n)}
+
+
 class IIMGcnPolicy(PreTrainedPolicy):
     """G as a LeRobot policy: ``forward`` is the training loss; ``predict_proba`` and ``select_action``
     classify."""
@@ -135,15 +150,7 @@ class IIMGcnPolicy(PreTrainedPolicy):
                 f"iim_gcn trains on '{ACTION}' (its [0] is the category); batch has {sorted(batch)}"
             )
         logits = self.model(self.mean_state(kp))
-        label = torch.round(batch[ACTION][:, KIND].float()).long().to(logits.device)
-        keep = (label >= 0) & (label < NUM_CLASSES)  # knot frames are not adjusting steps
-        per_frame = F.cross_entropy(logits, label.clamp(0, NUM_CLASSES - 1), reduction="none") * keep
-        if reduction == "none":
-            return per_frame, {}
-        n = int(keep.sum())
-        loss = per_frame.sum() / max(n, 1) if n else logits.sum() * 0.0
-        acc = float((logits.argmax(dim=1) == label)[keep].float().mean()) if n else float("nan")
-        return loss, {"accuracy": acc, "frames": float(n)}
+        return category_loss(logits, batch[ACTION], reduction)
 
     @torch.no_grad()
     def predict_proba(self, keypoints: Tensor) -> Tensor:

@@ -24,12 +24,12 @@ from typing import Any
 
 import torch
 import torch.nn.functional as F
-from iim_lerobot.actions import KIND
 from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.utils.constants import ACTION
 from torch import Tensor, nn
 
 from .configuration_iim_vbe import CATEGORY_NAMES, IIMVbeConfig
+from .modeling_iim_gcn import category_loss
 
 NUM_CLASSES = len(CATEGORY_NAMES)
 IMAGE_MEAN, IMAGE_STD = 0.45, 0.25  # fixed input scaling; the normalizer is identity
@@ -139,15 +139,7 @@ class IIMVbePolicy(PreTrainedPolicy):
                 f"iim_vbe trains on '{ACTION}' (its [0] is the category); batch has {sorted(batch)}"
             )
         logits = self.model(self.images(batch))
-        label = torch.round(batch[ACTION][:, KIND].float()).long().to(logits.device)
-        keep = (label >= 0) & (label < NUM_CLASSES)  # knot frames are not adjusting steps
-        per_frame = F.cross_entropy(logits, label.clamp(0, NUM_CLASSES - 1), reduction="none") * keep
-        if reduction == "none":
-            return per_frame, {}
-        n = int(keep.sum())
-        loss = per_frame.sum() / max(n, 1) if n else logits.sum() * 0.0
-        acc = float((logits.argmax(dim=1) == label)[keep].float().mean()) if n else float("nan")
-        return loss, {"accuracy": acc, "frames": float(n)}
+        return category_loss(logits, batch[ACTION], reduction)
 
     @torch.no_grad()
     def predict_proba(self, batch: dict[str, Tensor]) -> Tensor:
