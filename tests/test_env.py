@@ -64,8 +64,12 @@ def test_random_picks_do_not_reach_standing():
             v = decode_state(obs["environment_state"]).vertices
             p = np.clip(v[rng.integers(len(v))], A.WORKSPACE_LOW, A.WORKSPACE_HIGH)
             a = A.encode(
-                A.MacroAction(A.Primitive.P1, R=p, theta_R=float(rng.uniform(-np.pi / 2, np.pi / 2)),
-                              place=A.PlaceSide(int(rng.integers(-1, 2))))
+                A.MacroAction(
+                    A.Primitive.P1,
+                    R=p,
+                    theta_R=float(rng.uniform(-np.pi / 2, np.pi / 2)),
+                    place=A.PlaceSide(int(rng.integers(-1, 2))),
+                )
             )
             obs, _, terminated, truncated, info = env.step(a)
             assert not info["standing"], f"a random pick reached the standing pose: {info['standing_reason']}"

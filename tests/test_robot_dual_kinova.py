@@ -6,6 +6,10 @@ from __future__ import annotations
 
 import importlib.util
 import os
+import shutil
+import subprocess
+import threading
+import time
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # before anything imports mujoco
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
@@ -40,8 +44,9 @@ from lerobot_robot_dual_kinova.teleop_iim_click import (
     apply_event,
     pixel_to_table,
     run_events,
+    window_backend,
 )
-from lerobot_robot_dual_kinova.teleop_iim_expert import expert_action_for, fallback_actions
+from lerobot_robot_dual_kinova.teleop_iim_expert import INSERT_CONE_DEG, expert_action_for, fallback_actions
 
 from iim_lerobot import actions as A
 from iim_lerobot.kinematics.ik import DualArmKinematics
@@ -173,6 +178,28 @@ def test_expert_p1_in_sim_moves_the_bag_and_returns_the_plan(sim_robot: DualKino
     lift = next(c for c in out["plan"] if c["label"] == "lift")
     assert lift["tcp_target"]["right"][2] == pytest.approx(0.55, abs=1e-6)
     assert np.allclose([sim_robot.q["right"]], [sim_robot.planner.ready_q["right"]])
+
+
+def test_end_fallbacks_search_a_cone_around_the_insertion_before_the_other_side() -> None:
+    a = A.MacroAction(A.Primitive.END, R=np.array([0.1, 0.05, 0.12]), L=np.array([-0.1, 0.05, 0.12]),
+                      n_R=np.array([-1.0, 0.0, 0.0]), n_L=np.array([0.6, 0.8, 0.0]))  # fmt: skip
+    vec = A.encode(a)
+    alts = fallback_actions(vec)
+    labels = [label for label, _ in alts]
+    cone = [(label, w) for label, w in alts if "turned" in label]
+    assert len(cone) == 2 * len(INSERT_CONE_DEG)
+    other_side = labels.index("insert the right gripper from the other side")
+    assert max(labels.index(c) for c, _ in cone) < other_side
+    for (label, w), (yaw, tilt) in zip(cone, [o for o in INSERT_CONE_DEG for _ in (0, 1)], strict=True):
+        key, other = (A.N_R, A.N_L) if "right" in label else (A.N_L, A.N_R)
+        assert np.allclose(w[A.R], vec[A.R]) and np.allclose(w[A.L], vec[A.L])  # same aim points
+        assert np.allclose(w[other], vec[other])  # one arm at a time
+        n0, n1 = vec[key].astype(float), w[key].astype(float)
+        assert np.linalg.norm(n1) == pytest.approx(1.0, abs=1e-5)
+        # both originals are level, so the turn is exactly the cone offset: yaw about z, pitch down from level
+        assert np.degrees(np.arcsin(-n1[2])) == pytest.approx(tilt, abs=1e-3)
+        turn = np.degrees(np.arctan2(np.cross(n0[:2], n1[:2]), n0[:2] @ n1[:2]))
+        assert turn == pytest.approx(yaw, abs=1e-3)
 
 
 # ------------------------------------------------------------------------------------------- kortex
@@ -356,3 +383,84 @@ def test_click_teleop_on_the_sim_robot_centre_pixel_is_the_table_centre(sim_robo
     assert abs(act["R_x"]) < 0.01 and abs(act["R_y"]) < 0.01
     surface = sim_robot.surface_point((w / 2, h / 2))
     assert act["R_z"] == pytest.approx(max(surface[2] - 0.01, 0.004), abs=1e-6)
+
+
+@pytest.fixture()
+def virtual_display(monkeypatch: pytest.MonkeyPatch):
+    """An Xvfb screen of its own (``.ci/run`` installs xvfb and xdotool)."""
+    if shutil.which("Xvfb") is None or shutil.which("xdotool") is None:
+        pytest.skip("Xvfb and xdotool are not installed (apt-get install xvfb xdotool; .ci/run does)")
+    display = f":{90 + os.getpid() % 100}"
+    server = subprocess.Popen(["Xvfb", display, "-screen", "0", "800x600x24", "-nolisten", "tcp"])
+    try:
+        for _ in range(100):
+            if subprocess.run(["xdotool", "getmouselocation"], env={**os.environ, "DISPLAY": display},
+                              capture_output=True).returncode == 0:  # fmt: skip
+                break
+            time.sleep(0.05)
+        monkeypatch.setenv("DISPLAY", display)
+        yield display
+    finally:
+        server.terminate()
+        server.wait(timeout=10)
+
+
+def _xdotool_script(display: str, steps: list[list[str]]) -> threading.Thread:
+    """Waits for the click window, then runs the xdotool commands in order (a person's clicks and keys)."""
+
+    def run() -> None:
+        env = {**os.environ, "DISPLAY": display}
+        search = ["xdotool", "search", "--sync", "--onlyvisible", "--name", "iim_click"]
+        wid = subprocess.run(search, env=env, capture_output=True, text=True, timeout=60).stdout.split()[0]
+        time.sleep(0.3)  # the first frame is drawn
+        for step in steps:
+            cmd = [a.replace("WID", wid) for a in step]
+            subprocess.run(["xdotool", *cmd], env=env, check=True, timeout=20)
+            time.sleep(0.15)
+
+    t = threading.Thread(target=run, daemon=True)
+    t.start()
+    return t
+
+
+def test_click_window_under_a_virtual_display_turns_clicks_into_the_action(
+    sim_robot: DualKinova, virtual_display: str
+) -> None:
+    assert window_backend() in ("opencv", "tk")
+    teleop = IimClickTeleop(IimClickTeleopConfig(robot_id="test_sim", window_scale=4))
+    teleop.connect()
+    image, cal = sim_robot.top_view()
+    h, w = image.shape[:2]
+
+    def expected(x: int, y: int) -> np.ndarray:  # window pixel -> table point, computed here independently
+        uv = ((x + 0.5) / 4, (y + 0.5) / 4)
+        return pixel_to_table(uv, cal, sim_robot.surface_point, 0.01, 0.02)
+
+    # p1 at the window centre, yaw +22.5 deg, placed right
+    cx, cy = 2 * w, 2 * h
+    t = _xdotool_script(virtual_display, [
+        ["mousemove", "--window", "WID", str(cx), str(cy)], ["click", "1"],
+        ["key", "x"], ["key", "1"], ["key", "d"],
+    ])  # fmt: skip
+    act = teleop.get_action()
+    t.join(timeout=30)
+    assert act["kind"] == 0 and act["place"] == 1
+    assert act["theta_R"] == pytest.approx(np.radians(22.5))
+    assert np.allclose([act["R_x"], act["R_y"], act["R_z"]], expected(cx, cy), atol=1e-9)
+    assert abs(act["R_x"]) < 0.01 and abs(act["R_y"]) < 0.01  # the top camera looks at the table centre
+
+    # p2: two clicks; the one further right in table x goes to the right arm; placed left
+    (x1, y1), (x2, y2) = (w, 2 * h), (3 * w, 2 * h)
+    t = _xdotool_script(virtual_display, [
+        ["mousemove", "--window", "WID", str(x1), str(y1)], ["click", "1"],
+        ["mousemove", "--window", "WID", str(x2), str(y2)], ["click", "1"],
+        ["key", "2"], ["key", "a"],
+    ])  # fmt: skip
+    act = teleop.get_action()
+    t.join(timeout=30)
+    teleop.disconnect()
+    right, left = sorted([expected(x1, y1), expected(x2, y2)], key=lambda p: -p[0])
+    assert act["kind"] == 1 and act["place"] == -1
+    assert np.allclose([act["R_x"], act["R_y"], act["R_z"]], right, atol=1e-9)
+    assert np.allclose([act["L_x"], act["L_y"], act["L_z"]], left, atol=1e-9)
+    assert right[0] - left[0] > 0.15  # half the image width apart on a 75 cm wide view

@@ -23,13 +23,16 @@ render, i.e. the film under the pixel; real robot: the D435i depth of the top vi
 ``grasp_below`` as the expert does; without depth, the ray meets the plane ``z = fallback_grasp_z``.
 
 Event handling is a pure function of scripted events (:func:`apply_event`, :func:`run_events`), so tests and
-scripts drive it without a window (``IimClickTeleop.queue_events``). The window is shown only when a display
-exists and OpenCV has GUI support (the project installs ``opencv-python-headless``, which has none: install
-``opencv-python`` for the window).
+scripts drive it without a window (``IimClickTeleop.queue_events``). With a display (``DISPLAY``, e.g. a
+virtual one from Xvfb) the top image is shown in an OpenCV HighGUI window when this OpenCV build has GUI
+support, else in a Tk window drawn by the same OpenCV code (:func:`render_frame`). The fallback exists because
+LeRobot pins ``opencv-python-headless``, which has no HighGUI, and installing ``opencv-python`` beside it
+overwrites the same ``cv2`` package; Tk ships with Python. Both windows feed the same :func:`apply_event`.
 """
 
 from __future__ import annotations
 
+import importlib.util
 import os
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, replace
@@ -156,18 +159,52 @@ def pixel_to_table(
     return c + t * ray
 
 
-def display_available() -> bool:
-    """True when a display exists and this OpenCV build can open windows."""
+WINDOW_TITLE = "iim_click: click grasp points; 1/2/e kind, a/s/d place, z/x yaw, r reset, q quit"
+
+
+def window_backend() -> str | None:
+    """``"opencv"`` when a display exists and this OpenCV build can open windows, ``"tk"`` when a display
+    exists but OpenCV is headless (the build LeRobot installs) and tkinter is there, else None."""
     if not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
-        return False
+        return None
     try:
         import cv2
 
         cv2.namedWindow("iim_click probe")
         cv2.destroyWindow("iim_click probe")
-        return True
+        return "opencv"
     except Exception:  # noqa: BLE001 - headless OpenCV raises cv2.error
-        return False
+        pass
+    if os.environ.get("DISPLAY") and importlib.util.find_spec("tkinter") is not None:
+        return "tk"
+    return None
+
+
+def display_available() -> bool:
+    """True when a click window can be shown (see :func:`window_backend`)."""
+    return window_backend() is not None
+
+
+def render_frame(image: np.ndarray, state: ClickState, scale: int) -> np.ndarray:
+    """The window's BGR frame: the RGB top image enlarged ``scale`` times (nearest pixel, so a window pixel
+    maps back to one image pixel), the last two clicks circled, and the current choice written on it."""
+    import cv2
+
+    big = cv2.resize(
+        np.ascontiguousarray(image[..., ::-1]), None, fx=scale, fy=scale, interpolation=cv2.INTER_NEAREST
+    )
+    for u, v in state.clicks[-2:]:
+        cv2.circle(big, (int(u * scale), int(v * scale)), 2 * scale, (0, 0, 255), 2)
+    kind = state.kind.name if state.kind is not None else "-"
+    place = state.place.name if state.place is not None else "-"
+    text = f"kind {kind}  place {place}  yaw {np.degrees(state.yaw):.0f}"
+    cv2.putText(big, text, (5, 15), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1)
+    return big
+
+
+def window_click(x: int, y: int, scale: int) -> Event:
+    """The click event of window pixel (x, y): the centre of that window pixel in top-image pixels."""
+    return ("click", (x + 0.5) / scale, (y + 0.5) / scale)
 
 
 @TeleoperatorConfig.register_subclass("iim_click")
@@ -257,41 +294,35 @@ class IimClickTeleop(Teleoperator):
                 raise ValueError(
                     f"iim_click: the scripted events did not complete an action ({self.last_state})"
                 )
-        elif display_available():
-            vec, self.last_state = self._window(image, to_point)
         else:
-            raise RuntimeError(
-                "iim_click needs a display and an OpenCV build with GUI support (pip install opencv-python), "
-                "or scripted events (queue_events)"
-            )
+            backend = window_backend()
+            if backend is None:
+                raise RuntimeError(
+                    "iim_click needs a display (DISPLAY; a virtual one: `Xvfb :99 &` and DISPLAY=:99) "
+                    "or scripted events (queue_events)"
+                )
+            window = self._opencv_window if backend == "opencv" else self._tk_window
+            vec, self.last_state = window(image, to_point)
         return {k: float(vec[i]) for i, k in enumerate(A.ACTION_NAMES)}
 
-    def _window(self, image: np.ndarray, to_point: Callable) -> tuple[np.ndarray, ClickState]:
+    def _opencv_window(self, image: np.ndarray, to_point: Callable) -> tuple[np.ndarray, ClickState]:
         import cv2
 
         scale = max(1, int(self.config.window_scale))
-        title = "iim_click: click grasp points; 1/2/e kind, a/s/d place, z/x yaw, r reset, q quit"
         events: list[Event] = []
 
         def on_mouse(ev: int, x: int, y: int, flags: int, param: Any) -> None:
             if ev == cv2.EVENT_LBUTTONDOWN:
-                events.append(("click", (x + 0.5) / scale, (y + 0.5) / scale))  # window pixel centre
+                events.append(window_click(x, y, scale))
 
-        cv2.namedWindow(title)
-        cv2.setMouseCallback(title, on_mouse)
+        cv2.namedWindow(WINDOW_TITLE)
+        cv2.setMouseCallback(WINDOW_TITLE, on_mouse)
         state = ClickState()
         try:
             while True:
                 while events:
                     state = apply_event(state, events.pop(0), self.config.yaw_step_deg)
-                big = cv2.resize(image[..., ::-1], None, fx=scale, fy=scale, interpolation=cv2.INTER_NEAREST)
-                for u, v in state.clicks[-2:]:
-                    cv2.circle(big, (int(u * scale), int(v * scale)), 2 * scale, (0, 0, 255), 2)
-                kind = state.kind.name if state.kind is not None else "-"
-                place = state.place.name if state.place is not None else "-"
-                text = f"kind {kind}  place {place}  yaw {np.degrees(state.yaw):.0f}"
-                cv2.putText(big, text, (5, 15), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1)
-                cv2.imshow(title, big)
+                cv2.imshow(WINDOW_TITLE, render_frame(image, state, scale))
                 key = cv2.waitKey(30) & 0xFF
                 if key != 255:
                     state = apply_event(
@@ -302,7 +333,53 @@ class IimClickTeleop(Teleoperator):
                 if state.complete:
                     return action_from_state(state, to_point), state
         finally:
-            cv2.destroyWindow(title)
+            cv2.destroyWindow(WINDOW_TITLE)
+
+    def _tk_window(self, image: np.ndarray, to_point: Callable) -> tuple[np.ndarray, ClickState]:
+        import base64
+        import tkinter as tk
+
+        import cv2
+
+        scale = max(1, int(self.config.window_scale))
+        root = tk.Tk()
+        root.title(WINDOW_TITLE)
+        label = tk.Label(root, borderwidth=0, highlightthickness=0)
+        label.pack()
+        box: dict[str, Any] = {"state": ClickState()}
+
+        def show() -> None:
+            ok, png = cv2.imencode(".png", render_frame(image, box["state"], scale))
+            photo = tk.PhotoImage(data=base64.b64encode(png.tobytes()), format="png")
+            label.configure(image=photo)
+            label.image = photo  # Tk drops an image that Python no longer references
+
+        def on_event(ev: Event) -> None:
+            box["state"] = apply_event(box["state"], ev, self.config.yaw_step_deg)
+            if box["state"].aborted or box["state"].complete:
+                root.quit()
+            else:
+                show()
+
+        def on_key(e: Any) -> None:
+            if e.keysym == "Escape":
+                on_event(("key", "esc"))
+            elif e.char:
+                on_event(("key", e.char))
+
+        label.bind("<Button-1>", lambda e: on_event(window_click(e.x, e.y, scale)))
+        root.bind("<Key>", on_key)
+        root.protocol("WM_DELETE_WINDOW", lambda: on_event(("key", "q")))
+        show()
+        root.focus_force()
+        try:
+            root.mainloop()
+        finally:
+            root.destroy()
+        state = box["state"]
+        if state.aborted:
+            raise KeyboardInterrupt("iim_click: aborted by the person")
+        return action_from_state(state, to_point), state
 
     def send_feedback(self, feedback: dict[str, Any]) -> None:
         """No feedback."""
@@ -320,6 +397,9 @@ __all__ = [
     "action_from_state",
     "apply_event",
     "display_available",
+    "render_frame",
+    "window_backend",
+    "window_click",
     "pixel_to_table",
     "run_events",
 ]
