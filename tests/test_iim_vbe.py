@@ -12,7 +12,7 @@ from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.policies.factory import get_policy_class, make_pre_post_processors
 from lerobot.utils.constants import ACTION
 from lerobot_policy_iim.configuration_iim_vbe import TOP_KEY, IIMVbeConfig, side_keys
-from lerobot_policy_iim.modeling_iim_vbe import IIMVbePolicy
+from lerobot_policy_iim.modeling_iim_vbe import IIMVbePolicy, shrink_views
 from lerobot_policy_iim.processor_iim_vbe import make_iim_vbe_pre_post_processors
 
 from iim_lerobot.actions import ACTION_DIM
@@ -111,6 +111,12 @@ def test_default_sizes_channel_concatenation_and_registration() -> None:
     x[side_keys(V)[7]][:] = 0.7
     torch.testing.assert_close(side.images(x)[0, 21:24], torch.full((3, 60, 80), (0.7 - 0.45) / 0.25))
     assert side.predict_proba(x).shape == (1, 3)
+    # views shrunk once beforehand (iim-benchmark table1's training columns) give the model the same input,
+    # also when stored as uint8 (within the 1/255 rounding)
+    shrunk = {k: shrink_views(v, (60, 80)) for k, v in x.items()}
+    torch.testing.assert_close(side.images(shrunk), side.images(x))
+    as_u8 = {k: (v * 255).round().to(torch.uint8) for k, v in shrunk.items()}
+    assert (side.images(as_u8) - side.images(x)).abs().max() <= 0.5 / 255 / 0.25 + 1e-6
     top = IIMVbePolicy(vbe_config("top"))
     xt, _ = synthetic_steps(2, 5, "top", tuple(TOP_SIZE))
     assert top.images(xt).shape == (2, 3, *TOP_SIZE)

@@ -60,16 +60,26 @@ class StageCNN(nn.Module):
         return self.classifier(self.dropout(self.features(x).mean(dim=(2, 3))))
 
 
-def check_image(image: Any, key: str, size: tuple[int, int]) -> Tensor:
-    """(B, 3, H, W) or (3, H, W) float [0, 1] or uint8 at ``size`` -> float (B, 3, H, W); errors name ``key``
-    and the shape."""
+def shrink_views(images: Tensor, size: tuple[int, int]) -> Tensor:
+    """Step 2: (N, 3, H, W) float images -> (N, 3, *size), antialiased bilinear (a no-op at ``size``). The one
+    resize of VBE, also used to shrink a training set once before training (``iim-benchmark table1``)."""
+    if tuple(images.shape[-2:]) == tuple(size):
+        return images
+    return F.interpolate(images, size=tuple(size), mode="bilinear", antialias=True, align_corners=False)
+
+
+def check_image(image: Any, key: str, size: tuple[int, int], shrunk: tuple[int, int] | None = None) -> Tensor:
+    """(B, 3, H, W) or (3, H, W) float [0, 1] or uint8 at ``size`` (or already at ``shrunk`` by
+    :func:`shrink_views`) -> float (B, 3, H, W); errors name ``key`` and the shape."""
     if not isinstance(image, Tensor):
         raise TypeError(f"iim_vbe: '{key}' must be a torch.Tensor, got {type(image).__name__}")
     if image.ndim == 3:
         image = image.unsqueeze(0)
-    if image.ndim != 4 or image.shape[1] != 3 or tuple(image.shape[-2:]) != tuple(size):
+    sizes = {tuple(size), tuple(shrunk or size)}
+    if image.ndim != 4 or image.shape[1] != 3 or tuple(image.shape[-2:]) not in sizes:
+        want = " or ".join(f"(B, 3, {h}, {w})" for h, w in sorted(sizes))
         raise ValueError(
-            f"iim_vbe: '{key}' must have shape (B, 3, {size[0]}, {size[1]}), got {tuple(image.shape)}; set "
+            f"iim_vbe: '{key}' must have shape {want}, got {tuple(image.shape)}; set "
             f"--policy.image_size to the recorded (height, width) if that size is intended"
         )
     if image.dtype == torch.uint8:
@@ -119,18 +129,14 @@ class IIMVbePolicy(PreTrainedPolicy):
                 f"{f' and {len(missing) - 1} more' if len(missing) > 1 else ''}; the batch has keys "
                 f"{sorted(batch)}"
             )
-        size = self.config.resolved_image_size
-        imgs = [check_image(batch[k], k, size) for k in self.config.image_keys]
+        size, out = self.config.resolved_image_size, self.config.resolved_resize
+        imgs = [check_image(batch[k], k, size, out) for k in self.config.image_keys]
         n = {k: int(im.shape[0]) for k, im in zip(self.config.image_keys, imgs, strict=True)}
         if len(set(n.values())) != 1:
             raise ValueError(f"iim_vbe: the image batches differ in size: {n}")
         x = torch.stack(imgs, dim=1).to(self._device)  # (B, V, 3, H, W)
         b, v = x.shape[:2]
-        x = x.flatten(0, 1)
-        out = self.config.resolved_resize
-        if tuple(x.shape[-2:]) != tuple(out):
-            x = F.interpolate(x, size=out, mode="bilinear", antialias=True, align_corners=False)
-        x = x.view(b, v * 3, *out)
+        x = shrink_views(x.flatten(0, 1), out).reshape(b, v * 3, *out)
         return (x - IMAGE_MEAN) / IMAGE_STD
 
     def forward(self, batch: dict[str, Tensor], reduction: str = "mean") -> tuple[Tensor, dict]:

@@ -210,9 +210,24 @@ def record_demos(root: Path, bag: str, n: int, seed: int, max_attempts: int | No
 
 
 # ----------------------------------------------------------------------------------------- stage 4
-def load_columns(roots: list[Path], keys: list[str]) -> dict[str, np.ndarray]:
-    """The named columns of every frame of the datasets, decoded once (images uint8 (N, 3, H, W))."""
+def load_columns(
+    roots: list[Path], keys: list[str], shrink: tuple[int, int] | None = None
+) -> dict[str, np.ndarray]:
+    """The named columns of every frame of the datasets, decoded once (images uint8 (N, 3, H, W)). With
+    ``shrink`` every image is resized once to that (height, width) by VBE's own resize
+    (``modeling_iim_vbe.shrink_views``), so a model that shrinks its input anyway does not resize the 15 side
+    views at every training step (nor hold them at full size: 230 kB each at 240x320)."""
+    import torch
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from .modeling_iim_vbe import shrink_views
+
+    def image(im: Any) -> np.ndarray:
+        a = np.asarray(im.convert("RGB")).transpose(2, 0, 1)
+        if shrink is None:
+            return a
+        x = shrink_views(torch.from_numpy(a).float().unsqueeze(0) / 255.0, shrink)[0]
+        return (x * 255.0).round().clamp(0, 255).to(torch.uint8).numpy()
 
     cols: dict[str, list] = {k: [] for k in keys}
     for root in roots:
@@ -220,7 +235,7 @@ def load_columns(roots: list[Path], keys: list[str]) -> dict[str, np.ndarray]:
         for k in keys:
             values = hf[k]
             if k.startswith("observation.images."):
-                cols[k].append(np.stack([np.asarray(im.convert("RGB")).transpose(2, 0, 1) for im in values]))
+                cols[k].append(np.stack([image(im) for im in values]))
             else:
                 cols[k].append(np.asarray(values, dtype=np.float32))
     return {k: np.concatenate(v) for k, v in cols.items()}
@@ -316,7 +331,8 @@ def stage_train(out: Path, size: Size, seed: int, rows: tuple[str, ...] = ROWS) 
         if name not in need or (path / "model.safetensors").exists():
             continue
         torch.manual_seed(seed)
-        cols = {k: v[keep] for k, v in load_columns(roots, keys).items()}
+        shrink = cfg.resolved_resize if name == "vbe_s" else None  # VBE-S shrinks its 15 views to 60x80
+        cols = {k: v[keep] for k, v in load_columns(roots, keys, shrink).items()}
         if name == "gcn":
             cols["observation.keypoints"] = cols["observation.keypoints"].reshape(-1, 15, 19, 3)
         policy = cls(cfg)
