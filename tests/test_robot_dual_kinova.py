@@ -198,7 +198,7 @@ def test_end_fallbacks_search_a_cone_around_the_insertion_before_the_other_side(
         assert np.linalg.norm(n1) == pytest.approx(1.0, abs=1e-5)
         # both originals are level, so the turn is exactly the cone offset: yaw about z, pitch down from level
         assert np.degrees(np.arcsin(-n1[2])) == pytest.approx(tilt, abs=1e-3)
-        turn = np.degrees(np.arctan2(np.cross(n0[:2], n1[:2]), n0[:2] @ n1[:2]))
+        turn = np.degrees(np.arctan2(n0[0] * n1[1] - n0[1] * n1[0], n0[:2] @ n1[:2]))
         assert turn == pytest.approx(yaw, abs=1e-3)
 
 

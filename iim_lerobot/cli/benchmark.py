@@ -23,14 +23,24 @@ from iim_lerobot.sim.world import ARMS, BagWorld  # noqa: E402
 PROTOTYPE_PICK_PLACE_S = 6.0  # DESIGN.md section 6: the ~240-vertex prototype, one pick-and-place
 
 
-def di_rate(variant: str, drops: int, seed0: int = 1000) -> tuple[int, int]:
+def di_rate(variant: str, drops: int, seed0: int = 1000) -> tuple[int, int, int]:
+    """Over seeded drops: (successes of a direct insert-and-lift along each ring's normal through its centre,
+    successes with the expert's own insertion planned on the dropped bag (``expert.end_action`` without the
+    standing condition: deepest point of each opening, levelled, clear path; no path counts as a failure),
+    drops)."""
+    from iim_lerobot.sim.expert import end_action
+
     w = BagWorld(VARIANTS[variant])
-    ok = 0
+    ok = ok_expert = 0
     for s in tqdm(range(seed0, seed0 + drops), desc=f"DI {variant}", leave=False):
         w.reset(s, pose="drop")
         rings = w.ring_geometry()
         ok += bool(w.insert_and_lift({a: (rings[a]["centre"], -rings[a]["normal"]) for a in ARMS})["success"])
-    return ok, drops
+        w.reset(s, pose="drop")
+        a, _ = end_action(w.vertices, require_standing=False)
+        if a is not None:
+            ok_expert += bool(w.insert_and_lift({"right": (a.R, a.n_R), "left": (a.L, a.n_L)})["success"])
+    return ok, ok_expert, drops
 
 
 def expert_asr(variant: str, episodes: int, seed0: int = 0) -> dict:
@@ -104,9 +114,12 @@ def main(argv: list[str] | None = None) -> None:
     )
     if not args.skip_di:
         for v in args.variants:
-            k, n = di_rate(v, args.drops)
-            flag = "  <- world too easy (> 20%)" if k / n > 0.2 else ""
-            print(f"DI rate {v:6s}: {100 * k / n:5.1f}% ({k}/{n}); paper 4%{flag}")
+            k, k_expert, n = di_rate(v, args.drops)
+            flag = "  <- world too easy (> 20%)" if max(k, k_expert) / n > 0.2 else ""
+            print(
+                f"DI rate {v:6s}: {100 * k / n:5.1f}% ({k}/{n}) along the ring normals, "
+                f"{100 * k_expert / n:5.1f}% ({k_expert}/{n}) with the expert's insertion; paper 4%{flag}"
+            )
     if args.episodes:
         for v in args.variants:
             r = expert_asr(v, args.episodes)

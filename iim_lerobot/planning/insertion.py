@@ -27,6 +27,18 @@ def insertion_direction(outward_normal: np.ndarray) -> np.ndarray:
     return n
 
 
+def turned(n: np.ndarray, yaw: float = 0.0, tilt: float = 0.0) -> np.ndarray:
+    """Unit ``n`` turned by ``yaw`` (rad) about the vertical, then pitched ``tilt`` (rad) further down
+    (negative: up): the neighbours of an insertion direction that still pass through the same aim point."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    m = np.array([c * n[0] - s * n[1], s * n[0] + c * n[1], n[2]], dtype=float)
+    hor = float(np.linalg.norm(m[:2]))
+    if tilt and hor > 1e-6:
+        el = np.arctan2(m[2], hor) - tilt
+        m = np.array([m[0] / hor * np.cos(el), m[1] / hor * np.cos(el), np.sin(el)])
+    return m / np.linalg.norm(m)
+
+
 def end_action_from_skeleton(points19: np.ndarray) -> tuple[MacroAction | None, str]:
     """Insert-and-lift from a 3-D skeleton (19, 3) in the table frame: each ring's TLS plane, its normal
     turned away from the body, the deepest point of its opening as the aim; the right arm takes the ring

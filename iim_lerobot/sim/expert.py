@@ -1,7 +1,12 @@
 """The scripted demonstrator: it reads the ground truth and does what the paper's human did. It always
 grasps a handle (the uncovered handle point highest above the table), uses p1 for ordinary steps and p2
-when both handles lie free and apart, picks the place side with the placement rule, declares the end when
-the bag stands (``standing_pose``), and gives the knot goals on the handle layers the knot needs.
+when both handles lie free and apart (with a single-handle lift in between when dual lifts keep failing),
+and picks the place side with the placement rule. It declares the end as soon as the bag stands upright
+with both handle loops open (``standing_pose``, or the same with a loop that has flopped lower but is still
+clear of the table) and a finger can reach each loop: it aims at the deepest point of each opening inside
+the workspace and inserts as level as the loop allows along a path that no other film crosses. A bag that
+stands where the arms cannot enter its loops is carried back to the middle by both handles when both lie
+free. It gives the knot goals on the handle layers the knot needs.
 """
 
 from __future__ import annotations
@@ -21,18 +26,136 @@ from iim_lerobot.actions import (
     encode,
 )
 from iim_lerobot.envs.state import STAGE_ADJUST, STAGE_KNOT1, STAGE_KNOT2, decode_state
-from iim_lerobot.geometry.planes import ring_aim_point
-from iim_lerobot.planning.insertion import insertion_direction
+from iim_lerobot.geometry.planes import point_in_polygon, ring_aim_point
+from iim_lerobot.planning.insertion import insertion_direction, turned
 from iim_lerobot.planning.placement import placement_side
 from iim_lerobot.sim import cameras as rig
 from iim_lerobot.sim.bag import build_bag_mesh
 from iim_lerobot.sim.variants import BagParams
-from iim_lerobot.sim.world import ring_geometry, standing_pose
+from iim_lerobot.sim.world import (
+    FINGER_RADIUS,
+    INSERT_APPROACH,
+    INSERT_DEPTH,
+    INSERT_MIN_CLEARANCE,
+    PLACE_POINTS,
+    RING_MIN_AREA,
+    ring_geometry,
+    segment_film_hit,
+    standing_pose,
+)
 from iim_lerobot.skeleton import KEYPOINT_INDEX, RINGS
 
 _MESH = build_bag_mesh(BagParams())  # topology only: identical for every bag size
 GRASP_BELOW = 0.01  # the fingertips close this far below the film they aim at
 P2_MIN_SEPARATION = 0.12
+LOW_RING_MIN_Z = 0.04  # a loop that flopped lower than standing_pose's 0.10 m is still entered from the side
+AIM_MIN_CLEARANCE = 0.004  # an aim moved into the workspace keeps this far inside the loop
+WORKSPACE_MARGIN = 0.002
+MIN_PATH_COS = 0.4  # the finger crosses the loop's plane no flatter than this (cosine to its normal)
+LEVEL_MIN_COS = 0.4  # a loop is entered level when the level direction meets its normal at least this well
+
+
+def upright_open(vertices: np.ndarray) -> bool:
+    """``standing_pose`` without its ring-height condition: the bottom seam on the table, the mouth above it,
+    both loops open and apart, and each loop centre at least ``LOW_RING_MIN_Z`` up. A handle that has flopped
+    over on a standing bag is still entered from the side (insert-and-lift decides by executing it)."""
+    kp = vertices[_MESH.keypoint_vertex]
+    bottom_z = vertices[_MESH.bottom, 2].mean()
+    if bottom_z > 0.06 or kp[KEYPOINT_INDEX["mouth_centre"], 2] - bottom_z < 0.08:
+        return False
+    rings = ring_geometry(vertices, _MESH)
+    for h, r in rings.items():
+        if r["centre"][2] < LOW_RING_MIN_Z or r["area"] < RING_MIN_AREA:
+            return False
+        if ring_aim_point(kp[list(RINGS[h])], r)[1] < INSERT_MIN_CLEARANCE:
+            return False
+    return bool(np.linalg.norm(rings["left"]["centre"] - rings["right"]["centre"]) >= 0.10)
+
+
+def aim_in_reach(ring: np.ndarray, plane: dict, grid: int = 24) -> tuple[np.ndarray, float]:
+    """The deepest point of the ring opening (``ring_aim_point``), or, when that lies outside the workspace,
+    the deepest point of the opening inside it; and its clearance (-inf when no point of the opening is in
+    reach). Same grid search as ``ring_aim_point``, refined once around the best cell."""
+    best, clearance = ring_aim_point(ring, plane)
+    lo_ws, hi_ws = WORKSPACE_LOW + WORKSPACE_MARGIN, WORKSPACE_HIGH - WORKSPACE_MARGIN
+    if np.all((best >= lo_ws) & (best <= hi_ws)):
+        return best, clearance
+    _, _, vt = np.linalg.svd(ring - plane["centre"])
+    uv = (ring - plane["centre"]) @ vt[:2].T
+    lo, hi = uv.min(axis=0), uv.max(axis=0)
+    best, clearance = plane["centre"], -np.inf
+    found = False
+    for _ in range(2):
+        for u in np.linspace(lo[0], hi[0], grid):
+            for w in np.linspace(lo[1], hi[1], grid):
+                p = plane["centre"] + u * vt[0] + w * vt[1]
+                if np.any(p < lo_ws) or np.any(p > hi_ws):
+                    continue
+                c = point_in_polygon(p, ring, plane)
+                if c > clearance:
+                    best, clearance, found = p, c, True
+        if not found:
+            break
+        q = (best - plane["centre"]) @ vt[:2].T
+        step = (hi - lo) / grid
+        lo, hi = q - step, q + step
+    return best, float(clearance)
+
+
+def film_crosses(vertices: np.ndarray, a: np.ndarray, b: np.ndarray, exclude: np.ndarray) -> bool:
+    """True when the segment a->b pierces a film triangle with no vertex in ``exclude``."""
+    return segment_film_hit(vertices, _MESH.triangles, a, b, exclude) is not None
+
+
+def insertion_path(
+    vertices: np.ndarray, handle: str, aim: np.ndarray, normal: np.ndarray
+) -> np.ndarray | None:
+    """The direction a careful person pushes a finger through the loop at ``aim``: as level as the loop
+    allows (a steep finger dives through the mouth onto the filler and the lift leaves it behind), else the
+    paper's insertion direction; turned or pitched in steps when other film (the other handle, the body)
+    lies across the approach or the approach would run into the table. None when no such path exists."""
+    inward = -np.asarray(normal, float)
+    base = insertion_direction(normal)
+    level = np.array([inward[0], inward[1], 0.0])
+    if np.linalg.norm(level) >= LEVEL_MIN_COS:
+        base = level / np.linalg.norm(level)
+    steps = [(yaw, tilt) for yaw in (0.0, 0.3, -0.3, 0.6, -0.6) for tilt in (0.0, 0.35, -0.35, 0.7, -0.7)]
+    turns = [turned(base, yaw, tilt) for yaw, tilt in steps]
+    candidates = [base, *sorted([*turns, inward], key=lambda n: -float(n @ base))]
+    own = _MESH.handle_vertices[handle]
+    for n in candidates:
+        if abs(float(n @ normal)) < MIN_PATH_COS:
+            continue
+        start, end = aim - INSERT_APPROACH * n, aim + INSERT_DEPTH * n
+        if min(start[2], end[2]) < FINGER_RADIUS + 0.006:
+            continue
+        if not film_crosses(vertices, start, aim - FINGER_RADIUS * n, own):
+            return n
+    return None
+
+
+def end_action(vertices: np.ndarray, require_standing: bool = True) -> tuple[MacroAction | None, bool]:
+    """Insert-and-lift when the bag stands with both loops open (``standing_pose`` or ``upright_open``) and
+    both can be entered from within the workspace; and whether the bag stands. ``require_standing=False``
+    plans the same insertion in any pose (the benchmark's DI rate with the expert's insertion)."""
+    ok, _ = standing_pose(vertices, _MESH)
+    stands = ok or upright_open(vertices)
+    if require_standing and not stands:
+        return None, False
+    rings = ring_geometry(vertices, _MESH)
+    kp = vertices[_MESH.keypoint_vertex]
+    aim = {}
+    for h, r in rings.items():
+        aim[h], clearance = aim_in_reach(kp[list(RINGS[h])], r)
+        if clearance < min(AIM_MIN_CLEARANCE, ring_aim_point(kp[list(RINGS[h])], r)[1]):
+            return None, stands
+    # the right arm takes the ring on the table's right, so the arms never cross
+    on_right, on_left = sorted(rings, key=lambda h: -aim[h][0])
+    n_R = insertion_path(vertices, on_right, aim[on_right], rings[on_right]["normal"])
+    n_L = insertion_path(vertices, on_left, aim[on_left], rings[on_left]["normal"])
+    if n_R is None or n_L is None:
+        return None, stands
+    return MacroAction(Primitive.END, R=aim[on_right], L=aim[on_left], n_R=n_R, n_L=n_L), stands
 
 
 def covered(points: np.ndarray, vertices: np.ndarray, margin: float = 0.01) -> np.ndarray:
@@ -126,26 +249,21 @@ def expert_action(state_vec: np.ndarray, rng: np.random.Generator | None = None)
         return MacroAction(Primitive.KNOT2, R=np.zeros(3), goal=goal)
     if s.stage != STAGE_ADJUST:
         raise ValueError(f"expert: no action in stage {s.stage} (the episode is over)")
-    ok, _ = standing_pose(v, _MESH)
-    reachable = False
-    if ok:
-        rings = ring_geometry(v, _MESH)
-        kp = v[_MESH.keypoint_vertex]
-        aim = {h: ring_aim_point(kp[list(RINGS[h])], rings[h])[0] for h in rings}
-        reachable = all(np.all((p >= WORKSPACE_LOW) & (p <= WORKSPACE_HIGH)) for p in aim.values())
-        # the right arm takes the ring on the table's right, so the arms never cross
-        on_right, on_left = sorted(rings, key=lambda h: -aim[h][0])
-    if ok and reachable:
-        return MacroAction(
-            Primitive.END,
-            R=aim[on_right],
-            L=aim[on_left],
-            n_R=insertion_direction(rings[on_right]["normal"]),
-            n_L=insertion_direction(rings[on_left]["normal"]),
-        )
+    end, stands = end_action(v)
+    if end is not None:
+        return end
     grasps = {h: handle_grasp(v, h) for h in ("left", "right")}
     free = {h: g for h, g in grasps.items() if g is not None}
     place = placement_side(top_mask(v))
+    if stands and len(free) == 2:
+        # A bag that stands where the fingers cannot enter its loops is carried back to the middle of the
+        # table by both handles: a dual lift from standing leaves the table straight up and sets it down.
+        r, lft = sorted(free.values(), key=lambda g: -g[0][0])
+        if np.linalg.norm(r[0][:2] - lft[0][:2]) >= P2_MIN_SEPARATION:
+            mid = (r[0][:2] + lft[0][:2]) / 2
+            sides = (PlaceSide.LEFT, PlaceSide.RIGHT)
+            back = min(sides, key=lambda p: np.linalg.norm(PLACE_POINTS[int(p)] - mid))
+            return MacroAction(Primitive.P2, R=r[0], theta_R=r[1], L=lft[0], theta_L=lft[1], place=back)
     # A person whose dual lifts keep failing rearranges the bag with a single-handle lift in between.
     rearrange = s.grasps >= 2 and s.grasps % 2 == 0
     apart = len(free) == 2 and np.linalg.norm(free["left"][0][:2] - free["right"][0][:2]) >= P2_MIN_SEPARATION

@@ -555,27 +555,8 @@ class BagWorld:
         return info
 
     def film_on_segment(self, a: np.ndarray, b: np.ndarray, exclude: np.ndarray = ()) -> np.ndarray | None:
-        """First point where the segment a->b pierces a film triangle (Moller-Trumbore), ignoring triangles
-        with a vertex in ``exclude``; None when the segment is free."""
-        v = self.vertices
-        tri = self.mesh.triangles
-        if len(exclude):
-            tri = tri[~np.isin(tri, exclude).any(axis=1)]
-        p0, e1, e2 = v[tri[:, 0]], v[tri[:, 1]] - v[tri[:, 0]], v[tri[:, 2]] - v[tri[:, 0]]
-        dvec = np.asarray(b, float) - np.asarray(a, float)
-        h = np.cross(dvec, e2)
-        det = np.einsum("ij,ij->i", e1, h)
-        ok = np.abs(det) > 1e-12
-        inv = np.where(ok, 1.0 / np.where(ok, det, 1.0), 0.0)
-        s = np.asarray(a, float) - p0
-        u = inv * np.einsum("ij,ij->i", s, h)
-        q = np.cross(s, e1)
-        w = inv * (q @ dvec)
-        t = inv * np.einsum("ij,ij->i", e2, q)
-        hits = ok & (u >= 0) & (w >= 0) & (u + w <= 1) & (t >= 0) & (t <= 1)
-        if not hits.any():
-            return None
-        return np.asarray(a, float) + t[hits].min() * dvec
+        """First point where the segment a->b pierces the film (``segment_film_hit``); None when free."""
+        return segment_film_hit(self.vertices, self.mesh.triangles, a, b, exclude)
 
     # ----------------------------------------------------------------- knot (proxy)
     def knot_layers(self, handle: str, layer: str) -> np.ndarray:
@@ -676,6 +657,33 @@ class BagWorld:
 
     def standing_pose(self) -> tuple[bool, str]:
         return standing_pose(self.vertices, self.mesh)
+
+
+def segment_film_hit(
+    vertices: np.ndarray, triangles: np.ndarray, a: np.ndarray, b: np.ndarray, exclude: np.ndarray = ()
+) -> np.ndarray | None:
+    """First point where the segment a->b pierces a film triangle (Moller-Trumbore, all triangles at once),
+    ignoring triangles with a vertex in ``exclude``; None when the segment is free. The world's insertion
+    check and the expert's path planning share it."""
+    tri = np.asarray(triangles)
+    if len(exclude):
+        tri = tri[~np.isin(tri, exclude).any(axis=1)]
+    v = vertices
+    p0, e1, e2 = v[tri[:, 0]], v[tri[:, 1]] - v[tri[:, 0]], v[tri[:, 2]] - v[tri[:, 0]]
+    dvec = np.asarray(b, float) - np.asarray(a, float)
+    h = np.cross(dvec, e2)
+    det = np.einsum("ij,ij->i", e1, h)
+    ok = np.abs(det) > 1e-12
+    inv = np.where(ok, 1.0 / np.where(ok, det, 1.0), 0.0)
+    s = np.asarray(a, float) - p0
+    u = inv * np.einsum("ij,ij->i", s, h)
+    q = np.cross(s, e1)
+    w = inv * (q @ dvec)
+    t = inv * np.einsum("ij,ij->i", e2, q)
+    hits = ok & (u >= 0) & (w >= 0) & (u + w <= 1) & (t >= 0) & (t <= 1)
+    if not hits.any():
+        return None
+    return np.asarray(a, float) + t[hits].min() * dvec
 
 
 def ring_geometry(vertices: np.ndarray, mesh: BagMesh) -> dict[str, dict]:

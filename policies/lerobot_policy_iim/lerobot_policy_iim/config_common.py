@@ -1,9 +1,19 @@
-"""What the trained iim policy configs share: single-frame inputs and AdamW with a cosine schedule."""
+"""What the iim policy configs share: identity normalization, single-frame inputs and AdamW with a cosine
+schedule."""
 
 from __future__ import annotations
 
+from lerobot.configs.types import NormalizationMode
 from lerobot.optim.optimizers import AdamWConfig, OptimizerConfig
 from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig, LRSchedulerConfig
+
+
+def identity_normalization() -> dict[str, NormalizationMode]:
+    """``normalization_mapping`` of every iim config: identity for every feature type. Each model scales its
+    own images; keypoints are pixels, goals and grasp points metres, the category rides in ``action[0]``,
+    and all must reach the losses and the env unchanged (the normalizer would also cast the label through
+    the stats dtype, and the action stats mix the knot goals with the zeros other kinds write there)."""
+    return {k: NormalizationMode.IDENTITY for k in ("VISUAL", "STATE", "ENV", "ACTION")}
 
 
 class SingleFrameAdamWPresets:

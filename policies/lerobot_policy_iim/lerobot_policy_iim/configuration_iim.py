@@ -16,6 +16,8 @@ from lerobot.optim.optimizers import AdamConfig, OptimizerConfig
 from lerobot.optim.schedulers import LRSchedulerConfig
 from lerobot.utils.constants import ACTION
 
+from .config_common import identity_normalization
+
 # Which trained parts each row of Table 1 runs. DI inserts from the first observation (f for the rings,
 # then the knot primitives); RP replaces φ by a random pixel of the bag mask; VBE-S / VBE-T replace G by
 # the image classifier ``iim_vbe`` on the side views / the top view; HKT replaces the knot primitives by
@@ -97,15 +99,7 @@ class IIMConfig(PreTrainedConfig):
     sfm_preset: str = "fast"
     sfm_threads: int = 1
 
-    normalization_mapping: dict[str, NormalizationMode] = field(
-        default_factory=lambda: {
-            # every part scales its own inputs; actions are metres and radians
-            "VISUAL": NormalizationMode.IDENTITY,
-            "STATE": NormalizationMode.IDENTITY,
-            "ENV": NormalizationMode.IDENTITY,
-            "ACTION": NormalizationMode.IDENTITY,
-        }
-    )
+    normalization_mapping: dict[str, NormalizationMode] = field(default_factory=identity_normalization)
 
     def __post_init__(self) -> None:
         super().__post_init__()

@@ -10,7 +10,7 @@ from iim_lerobot.skeleton import NUM_KEYPOINTS
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.configs.types import FeatureType, NormalizationMode
 
-from .config_common import SingleFrameAdamWPresets
+from .config_common import SingleFrameAdamWPresets, identity_normalization
 
 KEYPOINTS_KEY = "observation.keypoints"
 CATEGORY_NAMES = ("p1", "p2", "end")  # class c is Primitive(c): the demonstrated category is action[0]
@@ -47,16 +47,7 @@ class IIMGcnConfig(SingleFrameAdamWPresets, PreTrainedConfig):
     decay_steps: int = 5_000
     grad_clip_norm: float = 5.0
 
-    normalization_mapping: dict[str, NormalizationMode] = field(
-        default_factory=lambda: {
-            # Keypoints are normalised by the view size inside the model; the label rides in action[0] and
-            # must not be touched by the normalizer (which would also cast it through the stats dtype).
-            "VISUAL": NormalizationMode.IDENTITY,
-            "STATE": NormalizationMode.IDENTITY,
-            "ENV": NormalizationMode.IDENTITY,
-            "ACTION": NormalizationMode.IDENTITY,
-        }
-    )
+    normalization_mapping: dict[str, NormalizationMode] = field(default_factory=identity_normalization)
 
     def __post_init__(self) -> None:
         super().__post_init__()

@@ -9,7 +9,7 @@ from iim_lerobot.skeleton import NUM_KEYPOINTS
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.configs.types import FeatureType, NormalizationMode
 
-from .config_common import SingleFrameAdamWPresets
+from .config_common import SingleFrameAdamWPresets, identity_normalization
 
 BACKBONES = ("resnet10", "resnet18", "resnet34", "resnet50")
 LOSSES = ("rle", "l1")
@@ -63,15 +63,7 @@ class IIMKeypointConfig(SingleFrameAdamWPresets, PreTrainedConfig):
     decay_steps: int = 20_000
     grad_clip_norm: float = 5.0
 
-    normalization_mapping: dict[str, NormalizationMode] = field(
-        default_factory=lambda: {
-            # The model scales its own input; keypoints are pixels and must reach the loss unchanged.
-            "VISUAL": NormalizationMode.IDENTITY,
-            "STATE": NormalizationMode.IDENTITY,
-            "ENV": NormalizationMode.IDENTITY,
-            "ACTION": NormalizationMode.IDENTITY,
-        }
-    )
+    normalization_mapping: dict[str, NormalizationMode] = field(default_factory=identity_normalization)
 
     def __post_init__(self) -> None:
         super().__post_init__()

@@ -11,6 +11,8 @@ from lerobot.optim.optimizers import AdamConfig, OptimizerConfig
 from lerobot.optim.schedulers import LRSchedulerConfig
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE
 
+from .config_common import identity_normalization
+
 
 @PreTrainedConfig.register_subclass("iim_oracle")
 @dataclass
@@ -27,14 +29,7 @@ class IIMOracleConfig(PreTrainedConfig):
             works on the raw state in metres and its actions are metres and radians.
     """
 
-    normalization_mapping: dict[str, NormalizationMode] = field(
-        default_factory=lambda: {
-            "VISUAL": NormalizationMode.IDENTITY,
-            "STATE": NormalizationMode.IDENTITY,
-            "ENV": NormalizationMode.IDENTITY,
-            "ACTION": NormalizationMode.IDENTITY,
-        }
-    )
+    normalization_mapping: dict[str, NormalizationMode] = field(default_factory=identity_normalization)
 
     @property
     def observation_delta_indices(self) -> None:

@@ -11,7 +11,7 @@ from lerobot.configs.policies import PreTrainedConfig
 from lerobot.configs.types import NormalizationMode
 from lerobot.utils.constants import ACTION
 
-from .config_common import SingleFrameAdamWPresets
+from .config_common import SingleFrameAdamWPresets, identity_normalization
 
 WRIST_RIGHT_KEY = "observation.images.wrist_right"
 WRIST_LEFT_KEY = "observation.images.wrist_left"
@@ -55,16 +55,7 @@ class IIMPrimitiveConfig(SingleFrameAdamWPresets, PreTrainedConfig):
     decay_steps: int = 5_000
     grad_clip_norm: float = 5.0
 
-    normalization_mapping: dict[str, NormalizationMode] = field(
-        default_factory=lambda: {
-            # The model scales its images itself; goals must reach the loss in metres (and the action
-            # stats mix the knot goals with the zeros other kinds write there).
-            "VISUAL": NormalizationMode.IDENTITY,
-            "STATE": NormalizationMode.IDENTITY,
-            "ENV": NormalizationMode.IDENTITY,
-            "ACTION": NormalizationMode.IDENTITY,
-        }
-    )
+    normalization_mapping: dict[str, NormalizationMode] = field(default_factory=identity_normalization)
 
     def __post_init__(self) -> None:
         super().__post_init__()

@@ -11,7 +11,7 @@ from lerobot.configs.policies import PreTrainedConfig
 from lerobot.configs.types import NormalizationMode
 from lerobot.utils.constants import ACTION
 
-from .config_common import SingleFrameAdamWPresets
+from .config_common import SingleFrameAdamWPresets, identity_normalization
 
 TOP_IMAGE_KEY = "observation.images.top"
 
@@ -64,16 +64,7 @@ class IIMSamConfig(SingleFrameAdamWPresets, PreTrainedConfig):
     decay_steps: int = 20_000
     grad_clip_norm: float = 10.0
 
-    normalization_mapping: dict[str, NormalizationMode] = field(
-        default_factory=lambda: {
-            # The model segments and scales the raw [0, 1] image itself; actions are metres / radians and
-            # their grasp points must reach the pixel targets unchanged.
-            "VISUAL": NormalizationMode.IDENTITY,
-            "STATE": NormalizationMode.IDENTITY,
-            "ENV": NormalizationMode.IDENTITY,
-            "ACTION": NormalizationMode.IDENTITY,
-        }
-    )
+    normalization_mapping: dict[str, NormalizationMode] = field(default_factory=identity_normalization)
 
     def __post_init__(self) -> None:
         super().__post_init__()

@@ -11,7 +11,7 @@ from lerobot.configs.policies import PreTrainedConfig
 from lerobot.configs.types import NormalizationMode
 from lerobot.utils.constants import OBS_IMAGES
 
-from .config_common import SingleFrameAdamWPresets
+from .config_common import SingleFrameAdamWPresets, identity_normalization
 from .configuration_iim_gcn import CATEGORY_NAMES as CATEGORY_NAMES  # the classes: 0 p1, 1 p2, 2 end
 
 VIEWS = ("side", "top")
@@ -60,16 +60,7 @@ class IIMVbeConfig(SingleFrameAdamWPresets, PreTrainedConfig):
     decay_steps: int = 5_000
     grad_clip_norm: float = 5.0
 
-    normalization_mapping: dict[str, NormalizationMode] = field(
-        default_factory=lambda: {
-            # The model scales its images itself; the label rides in action[0] and must not be touched by
-            # the normalizer (which would also cast it through the stats dtype).
-            "VISUAL": NormalizationMode.IDENTITY,
-            "STATE": NormalizationMode.IDENTITY,
-            "ENV": NormalizationMode.IDENTITY,
-            "ACTION": NormalizationMode.IDENTITY,
-        }
-    )
+    normalization_mapping: dict[str, NormalizationMode] = field(default_factory=identity_normalization)
 
     def __post_init__(self) -> None:
         super().__post_init__()

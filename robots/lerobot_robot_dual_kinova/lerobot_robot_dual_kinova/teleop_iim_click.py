@@ -41,8 +41,8 @@ from typing import Any
 import numpy as np
 from iim_lerobot import actions as A
 from lerobot.teleoperators.config import TeleoperatorConfig
-from lerobot.teleoperators.teleoperator import Teleoperator
-from lerobot.utils.errors import DeviceAlreadyConnectedError, DeviceNotConnectedError
+
+from .teleop_common import MacroActionTeleop
 
 Event = tuple  # ("click", u, v) in top-image pixel coordinates, or ("key", "1")
 KIND_KEYS = {"1": A.Primitive.P1, "2": A.Primitive.P2, "e": A.Primitive.END}
@@ -228,7 +228,7 @@ class IimClickTeleopConfig(TeleoperatorConfig):
     window_scale: int = 4
 
 
-class IimClickTeleop(Teleoperator):
+class IimClickTeleop(MacroActionTeleop):
     """A person clicks the action on the top view; see the module docstring."""
 
     config_class = IimClickTeleopConfig
@@ -236,37 +236,8 @@ class IimClickTeleop(Teleoperator):
 
     def __init__(self, config: IimClickTeleopConfig):
         super().__init__(config)
-        self.config = config
-        self._connected = False
         self._queue: list[Event] = []
         self.last_state = ClickState()
-
-    @property
-    def action_features(self) -> dict[str, type]:
-        return {k: float for k in A.ACTION_NAMES}
-
-    @property
-    def feedback_features(self) -> dict:
-        return {}
-
-    @property
-    def is_connected(self) -> bool:
-        return self._connected
-
-    @property
-    def is_calibrated(self) -> bool:
-        return True
-
-    def connect(self, calibrate: bool = True) -> None:
-        if self._connected:
-            raise DeviceAlreadyConnectedError(f"{self} is already connected")
-        self._connected = True
-
-    def calibrate(self) -> None:
-        """Nothing to calibrate: the robot's top calibration is used."""
-
-    def configure(self) -> None:
-        """Nothing to configure."""
 
     def queue_events(self, events: Iterable[Event]) -> None:
         """Scripted events for the next ``get_action`` calls (used instead of the window while queued)."""
@@ -279,8 +250,7 @@ class IimClickTeleop(Teleoperator):
         )
 
     def get_action(self) -> dict[str, float]:
-        if not self._connected:
-            raise DeviceNotConnectedError(f"{self} is not connected")
+        self.require_connected()
         from .sim_backend import connected_robot
 
         robot = connected_robot(self.config.robot_id)
@@ -303,7 +273,7 @@ class IimClickTeleop(Teleoperator):
                 )
             window = self._opencv_window if backend == "opencv" else self._tk_window
             vec, self.last_state = window(image, to_point)
-        return {k: float(vec[i]) for i, k in enumerate(A.ACTION_NAMES)}
+        return self.as_action(vec)
 
     def _opencv_window(self, image: np.ndarray, to_point: Callable) -> tuple[np.ndarray, ClickState]:
         import cv2
@@ -380,14 +350,6 @@ class IimClickTeleop(Teleoperator):
         if state.aborted:
             raise KeyboardInterrupt("iim_click: aborted by the person")
         return action_from_state(state, to_point), state
-
-    def send_feedback(self, feedback: dict[str, Any]) -> None:
-        """No feedback."""
-
-    def disconnect(self) -> None:
-        if not self._connected:
-            raise DeviceNotConnectedError(f"{self} is not connected")
-        self._connected = False
 
 
 __all__ = [

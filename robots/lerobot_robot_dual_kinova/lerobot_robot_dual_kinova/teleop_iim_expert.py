@@ -9,7 +9,8 @@ some of its actions cannot be executed by them (typically a lift to 0.55 m above
 the table). When the robot would refuse the expert's action (IK or safety, checked without moving), the
 teleoperator tries, in order, the same primitive released in place (no transit to a place point), then p1 on
 each grasp point of a p2 (the right arm takes it; with the chosen place side, then in place), and for the
-insert-and-lift the insertion through a ring from its other side (right, left, both) and finally to keep
+insert-and-lift a cone of insertion directions around the expert's one arm at a time (``INSERT_CONE_DEG``,
+same aim point), the insertion through a ring from its other side (right, left, both) and finally to keep
 adjusting (the paper's standing pose is one that allows a valid insert-and-lift), and returns the first one
 the robot accepts; whether that alternative then works is the simulation's call, as for any action.
 ``last_choice`` says which was taken; when none is accepted the expert's own action is returned and the robot
@@ -23,9 +24,14 @@ from typing import Any
 
 import numpy as np
 from iim_lerobot import actions as A
+from iim_lerobot.planning.insertion import turned
 from lerobot.teleoperators.config import TeleoperatorConfig
-from lerobot.teleoperators.teleoperator import Teleoperator
-from lerobot.utils.errors import DeviceAlreadyConnectedError, DeviceNotConnectedError
+
+from .teleop_common import MacroActionTeleop
+
+# (yaw, pitch) offsets in degrees of the insertion cone searched before entering a ring from its other side,
+# nearest first; 30 deg keeps the finger within the ring's opening for the loops the expert accepts.
+INSERT_CONE_DEG = ((15, 0), (-15, 0), (0, 15), (0, -15), (30, 0), (-30, 0), (15, 15), (-15, 15))
 
 
 def adjusting_action(state: np.ndarray) -> np.ndarray:
@@ -80,6 +86,13 @@ def fallback_actions(vec: np.ndarray, state: np.ndarray | None = None) -> list[t
                 p1s[A.PLACE] = 0.0
                 out.append((f"p1 on the {label} grasp point, released in place", p1s))
     if kind == A.Primitive.END:
+        # A cone of directions around the expert's: the aim point stays, so the finger still crosses the ring
+        # opening there, but the approach pose (0.1 m before it) moves, often back into the arm's reach.
+        for yaw_deg, tilt_deg in INSERT_CONE_DEG:
+            for arm, key in (("right", "N_R"), ("left", "N_L")):
+                n = turned(v[getattr(A, key)], np.radians(yaw_deg), np.radians(tilt_deg))
+                out.append((f"insert the {arm} gripper turned {yaw_deg:+g} deg, pitched {tilt_deg:+g} deg",
+                            variant(**{key: n})))  # fmt: skip
         # A handle ring is a loop: it can be entered from either side. The expert always enters from outside
         # the bag, which often means from the far side of the table, out of the arms' reach.
         out.append(("insert the right gripper from the other side", variant(N_R=-v[A.N_R])))
@@ -124,7 +137,7 @@ class IimExpertTeleopConfig(TeleoperatorConfig):
     fallbacks: bool = True
 
 
-class IimExpertTeleop(Teleoperator):
+class IimExpertTeleop(MacroActionTeleop):
     """The expert of the bag world as a teleoperator; see the module docstring."""
 
     config_class = IimExpertTeleopConfig
@@ -132,53 +145,13 @@ class IimExpertTeleop(Teleoperator):
 
     def __init__(self, config: IimExpertTeleopConfig):
         super().__init__(config)
-        self.config = config
-        self._connected = False
         self.last_choice = ""
 
-    @property
-    def action_features(self) -> dict[str, type]:
-        return {k: float for k in A.ACTION_NAMES}
-
-    @property
-    def feedback_features(self) -> dict:
-        return {}
-
-    @property
-    def is_connected(self) -> bool:
-        return self._connected
-
-    @property
-    def is_calibrated(self) -> bool:
-        return True
-
-    def connect(self, calibrate: bool = True) -> None:
-        # The robot is looked up at each get_action: lerobot-record connects the robot first, but a script
-        # may connect in either order.
-        if self._connected:
-            raise DeviceAlreadyConnectedError(f"{self} is already connected")
-        self._connected = True
-
-    def calibrate(self) -> None:
-        """Nothing to calibrate."""
-
-    def configure(self) -> None:
-        """Nothing to configure."""
-
     def get_action(self) -> dict[str, float]:
-        if not self._connected:
-            raise DeviceNotConnectedError(f"{self} is not connected")
+        self.require_connected()
         from .sim_backend import connected_robot
 
         vec, self.last_choice = expert_action_for(
             connected_robot(self.config.robot_id), self.config.fallbacks
         )
-        return {k: float(vec[i]) for i, k in enumerate(A.ACTION_NAMES)}
-
-    def send_feedback(self, feedback: dict[str, Any]) -> None:
-        """The expert takes no feedback."""
-
-    def disconnect(self) -> None:
-        if not self._connected:
-            raise DeviceNotConnectedError(f"{self} is not connected")
-        self._connected = False
+        return self.as_action(vec)
