@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from iim_lerobot.actions import PlaceSide
-from iim_lerobot.geometry.planes import fit_ring_plane, point_in_polygon
+from iim_lerobot.geometry.planes import fit_ring_plane, point_in_polygon, ring_aim_point
 from iim_lerobot.planning.placement import placement_side
 
 
@@ -81,3 +81,49 @@ def test_fit_ring_plane_rejects_bad_input():
         fit_ring_plane(np.zeros((2, 3)))
     with pytest.raises(ValueError, match="NaN"):
         fit_ring_plane(np.full((6, 3), np.nan))
+
+
+def _circle_ring(centre: np.ndarray, r: float, n: int = 48) -> np.ndarray:
+    """A ring of n points on a circle in the vertical x-z plane (y constant)."""
+    a = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    return centre + r * np.stack([np.cos(a), np.zeros(n), np.sin(a)], axis=1)
+
+
+def test_ring_aim_point_is_the_centre_of_a_circle_and_respects_bounds():
+    c, r = np.array([0.39, 0.0, 0.12]), 0.04
+    ring = _circle_ring(c, r)
+    aim, clear = ring_aim_point(ring)
+    assert np.linalg.norm(aim - c) < 2e-3 and clear == pytest.approx(r * np.cos(np.pi / 48), abs=2e-3)
+    # only x <= 0.375 allowed: the deepest allowed point is on that edge at the centre's height, and its
+    # clearance is the rim distance from there, r - 0.015 on a circle
+    lo, hi = np.array([-1.0, -1.0, 0.0]), np.array([0.375, 1.0, 1.0])
+    aim_b, clear_b = ring_aim_point(ring, bounds=(lo, hi))
+    assert aim_b[0] <= 0.375 and aim_b[0] > 0.37
+    assert abs(aim_b[2] - c[2]) < 3e-3 and abs(aim_b[1]) < 1e-9
+    assert clear_b == pytest.approx(r - 0.015, abs=2e-3)
+    assert clear_b == pytest.approx(point_in_polygon(aim_b, ring, fit_ring_plane(ring)), abs=1e-12)
+    # a box that misses the opening entirely
+    _, none = ring_aim_point(ring, bounds=(np.array([0.5, -1, 0]), np.array([0.6, 1, 1])))
+    assert none == -np.inf
+
+
+def test_expert_aims_inside_the_workspace_and_finds_a_clear_insertion_path():
+    from iim_lerobot.actions import WORKSPACE_HIGH
+    from iim_lerobot.sim.expert import _MESH, aim_in_reach, film_crosses, insertion_path
+
+    ring = _circle_ring(np.array([0.39, 0.0, 0.12]), 0.04)
+    aim, clear = aim_in_reach(ring, fit_ring_plane(ring))
+    assert aim[0] <= WORKSPACE_HIGH[0] and clear > 0.02
+    # a film triangle set across the approach of a level insertion blocks it; the path search turns away
+    verts = np.zeros((_MESH.triangles.max() + 1, 3))
+    verts[:] = [5.0, 5.0, 5.0]  # every film vertex far away ...
+    t = _MESH.triangles[0]
+    aim = np.array([0.0, 0.0, 0.12])
+    verts[t] = aim + np.array([[0.05, -0.03, -0.03], [0.05, 0.03, -0.03], [0.05, 0.0, 0.03]])  # but one
+    normal = np.array([1.0, 0.0, 0.0])  # outward: the level finger comes from +x, through the wall
+    assert film_crosses(verts, aim + 0.1 * normal, aim, np.array([], int))
+    n = insertion_path(verts, "left", aim, normal)
+    assert n is not None and not np.allclose(n, -normal)
+    start = aim - 0.1 * n
+    assert not film_crosses(verts, start, aim, np.array([], int))
+    assert abs(float(n @ normal)) >= 0.4  # still crosses the loop's plane steeply enough

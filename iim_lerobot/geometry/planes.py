@@ -45,26 +45,42 @@ def point_in_polygon(point: np.ndarray, ring: np.ndarray, plane: dict) -> float:
     return float(dist if crossings % 2 else -dist)
 
 
-def ring_aim_point(ring: np.ndarray, plane: dict | None = None, grid: int = 24) -> tuple[np.ndarray, float]:
+def ring_aim_point(
+    ring: np.ndarray,
+    plane: dict | None = None,
+    grid: int = 24,
+    bounds: tuple[np.ndarray, np.ndarray] | None = None,
+) -> tuple[np.ndarray, float]:
     """The point of the ring opening farthest from its rim (on the TLS plane) and that clearance (m).
 
     A crumpled loop is often crescent-shaped, and then its keypoint mean lies outside it; a finger aimed
     at the deepest point of the opening still goes through. Found by a grid search over the polygon's
-    bounding box on the plane, refined once around the best cell."""
+    bounding box on the plane, refined once around the best cell. With ``bounds`` (low, high corners of a
+    box, e.g. the arms' workspace) only points inside the box count; the clearance is -inf when none does."""
     ring = np.asarray(ring, dtype=float)
     plane = fit_ring_plane(ring) if plane is None else plane
     _, _, vt = np.linalg.svd(ring - plane["centre"])
     uv = (ring - plane["centre"]) @ vt[:2].T
     lo, hi = uv.min(axis=0), uv.max(axis=0)
-    best, best_c = plane["centre"], point_in_polygon(plane["centre"], ring, plane)
+
+    def allowed(p: np.ndarray) -> bool:
+        return bounds is None or bool(np.all((p >= bounds[0]) & (p <= bounds[1])))
+
+    best, best_c = plane["centre"], -np.inf
+    if allowed(best):
+        best_c = point_in_polygon(best, ring, plane)
     for _ in range(2):
         us, vs = np.linspace(lo[0], hi[0], grid), np.linspace(lo[1], hi[1], grid)
         for u in us:
             for v in vs:
                 p = plane["centre"] + u * vt[0] + v * vt[1]
+                if not allowed(p):
+                    continue
                 c = point_in_polygon(p, ring, plane)
                 if c > best_c:
                     best, best_c = p, c
+        if not np.isfinite(best_c):
+            break
         q = (best - plane["centre"]) @ vt[:2].T
         step = (hi - lo) / grid
         lo, hi = q - step, q + step

@@ -26,7 +26,7 @@ from iim_lerobot.actions import (
     encode,
 )
 from iim_lerobot.envs.state import STAGE_ADJUST, STAGE_KNOT1, STAGE_KNOT2, decode_state
-from iim_lerobot.geometry.planes import point_in_polygon, ring_aim_point
+from iim_lerobot.geometry.planes import ring_aim_point
 from iim_lerobot.planning.insertion import insertion_direction, turned
 from iim_lerobot.planning.placement import placement_side
 from iim_lerobot.sim import cameras as rig
@@ -72,34 +72,15 @@ def upright_open(vertices: np.ndarray) -> bool:
     return bool(np.linalg.norm(rings["left"]["centre"] - rings["right"]["centre"]) >= 0.10)
 
 
-def aim_in_reach(ring: np.ndarray, plane: dict, grid: int = 24) -> tuple[np.ndarray, float]:
+def aim_in_reach(ring: np.ndarray, plane: dict) -> tuple[np.ndarray, float]:
     """The deepest point of the ring opening (``ring_aim_point``), or, when that lies outside the workspace,
     the deepest point of the opening inside it; and its clearance (-inf when no point of the opening is in
-    reach). Same grid search as ``ring_aim_point``, refined once around the best cell."""
+    reach)."""
     best, clearance = ring_aim_point(ring, plane)
     lo_ws, hi_ws = WORKSPACE_LOW + WORKSPACE_MARGIN, WORKSPACE_HIGH - WORKSPACE_MARGIN
     if np.all((best >= lo_ws) & (best <= hi_ws)):
         return best, clearance
-    _, _, vt = np.linalg.svd(ring - plane["centre"])
-    uv = (ring - plane["centre"]) @ vt[:2].T
-    lo, hi = uv.min(axis=0), uv.max(axis=0)
-    best, clearance = plane["centre"], -np.inf
-    found = False
-    for _ in range(2):
-        for u in np.linspace(lo[0], hi[0], grid):
-            for w in np.linspace(lo[1], hi[1], grid):
-                p = plane["centre"] + u * vt[0] + w * vt[1]
-                if np.any(p < lo_ws) or np.any(p > hi_ws):
-                    continue
-                c = point_in_polygon(p, ring, plane)
-                if c > clearance:
-                    best, clearance, found = p, c, True
-        if not found:
-            break
-        q = (best - plane["centre"]) @ vt[:2].T
-        step = (hi - lo) / grid
-        lo, hi = q - step, q + step
-    return best, float(clearance)
+    return ring_aim_point(ring, plane, bounds=(lo_ws, hi_ws))
 
 
 def film_crosses(vertices: np.ndarray, a: np.ndarray, b: np.ndarray, exclude: np.ndarray) -> bool:
