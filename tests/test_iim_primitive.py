@@ -17,7 +17,7 @@ from lerobot_policy_iim.configuration_iim_primitive import (
     WRIST_RIGHT_KEY,
     IIMPrimitiveConfig,
 )
-from lerobot_policy_iim.modeling_iim_primitive import IIMPrimitivePolicy
+from lerobot_policy_iim.modeling_iim_primitive import IIMPrimitivePolicy, mean_knot_goals
 from lerobot_policy_iim.processor_iim_primitive import make_iim_primitive_pre_post_processors
 
 from iim_lerobot.actions import ACTION_DIM, GOAL, Primitive
@@ -73,7 +73,7 @@ def knot_frames(n: int, seed: int) -> dict[str, torch.Tensor]:
 def test_loss_decreases_and_beats_the_mean_goal_baseline() -> None:
     torch.manual_seed(0)
     train, test = knot_frames(160, 0), knot_frames(80, 1)
-    policy = IIMPrimitivePolicy(prim_config())
+    policy = IIMPrimitivePolicy(prim_config(goal_prior=mean_knot_goals(train[ACTION].numpy())))
     opt = torch.optim.Adam(policy.parameters(), lr=2e-3)
     rng = np.random.default_rng(0)
     losses = []
@@ -93,6 +93,23 @@ def test_loss_decreases_and_beats_the_mean_goal_baseline() -> None:
         baseline = (truth - mean_goal).norm(dim=1).mean()
         err = (policy.predict_goal(test[key][te], kind) - truth).norm(dim=1).mean()
         assert err < 0.5 * baseline, (kind, float(err), float(baseline))
+
+
+def test_the_prior_is_each_actions_mean_goal() -> None:
+    batch = knot_frames(40, 3)
+    prior = mean_knot_goals(batch[ACTION].numpy())
+    kinds = batch[ACTION][:, 0]
+    for j, kind in enumerate((Primitive.KNOT1, Primitive.KNOT2)):
+        want = batch[ACTION][kinds == int(kind)][:, GOAL].double().mean(dim=0).numpy()
+        assert np.allclose(prior[3 * j : 3 * j + 3], want, atol=1e-4)  # other kinds' garbage left out
+    assert abs(prior[0] - prior[3]) > 0.01 or abs(prior[2] - prior[5]) > 0.01  # two different means
+    policy = IIMPrimitivePolicy(prim_config(goal_prior=prior))
+    for j, (kind, key) in enumerate(((Primitive.KNOT1, WRIST_RIGHT_KEY), (Primitive.KNOT2, WRIST_LEFT_KEY))):
+        out = policy.predict_goal(batch[key][:5], kind)  # untrained: the last layer is zero
+        assert torch.allclose(out, torch.tensor(prior[3 * j : 3 * j + 3]).float().expand(5, 3), atol=1e-6)
+    assert IIMPrimitiveConfig(goal_prior=(0.1, 0.2, 0.3)).goal_prior == (0.1, 0.2, 0.3) * 2
+    with pytest.raises(ValueError, match=r"goal_prior"):
+        IIMPrimitiveConfig(goal_prior=(0.1, 0.2))
 
 
 def test_other_kinds_are_masked_out_of_the_loss() -> None:

@@ -11,6 +11,7 @@ import pytest
 from iim_lerobot.kinematics import frames as F
 from iim_lerobot.kinematics.ik import DualArmKinematics, UnreachableError
 from iim_lerobot.kinematics.safety import (
+    DEFAULT_LIMITS,
     SafetyError,
     SafetyLimits,
     check_joint_targets,
@@ -209,6 +210,12 @@ def test_safety_refuses_tcp_outside_the_box_and_too_close():
     ):
         check_tcp_targets({"left": (-0.03, 0.0, 0.2), "right": T})
     check_tcp_targets({"left": (-0.1, 0.0, 0.2), "right": (0.1, 0.0, 0.2)})  # 0.2 m apart: fine
+    # the knot's own inter-gripper limit: one gripper closes on the handle the other holds
+    knot = DEFAULT_LIMITS.for_knot()
+    assert knot.min_tcp_distance == pytest.approx(0.03) and DEFAULT_LIMITS.min_tcp_distance == 0.08
+    check_tcp_targets({"left": (-0.03, 0.0, 0.2), "right": T}, knot)  # 6 cm: fine in the knot
+    with pytest.raises(SafetyError, match=r"0\.0200 m apart, below the minimum 0\.0300 m"):
+        check_tcp_targets({"left": (0.01, 0.0, 0.2), "right": T}, knot)
     paths = {
         "left": np.linspace((-0.3, 0, 0.2), (-0.01, 0, 0.2), 5),
         "right": np.linspace((0.3, 0, 0.2), (0.3, 0, 0.2), 5),

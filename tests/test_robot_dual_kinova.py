@@ -140,6 +140,24 @@ def test_unsafe_targets_are_refused_naming_the_limit(sim_robot: DualKinova) -> N
     _assert_unchanged(before, sim_robot)
 
 
+def test_the_knot_and_the_way_home_from_it_use_the_knot_gripper_distance() -> None:
+    planner = PrimitivePlanner()
+    k = planner.kin
+    # the grippers 5 cm apart, as the knot leaves them: inside the usual 8 cm, outside the knot's 3 cm
+    q = {
+        "right": k.solve("right", k.top_down(0.025, 0.0, 0.30, 0.0), q_init=planner.ready_q["right"]),
+        "left": k.solve("left", k.top_down(-0.025, 0.0, 0.30, np.pi), q_init=planner.ready_q["left"]),
+    }
+    home = planner.plan_home(q)
+    assert planner.limits_for(home).min_tcp_distance == pytest.approx(0.03)
+    planner.check(home)  # refused with the usual limit at its first sample; allowed leaving the knot
+    with pytest.raises(SafetyError, match=r"minimum TCP distance: .* below the minimum 0\.0800 m"):
+        for m in home.moves:
+            planner.check_move(m, q, planner.limits)
+    p1 = planner.plan(_action(A.Primitive.P1, R=np.array([0.1, 0.0, 0.02])), planner.ready_q)
+    assert planner.limits_for(p1) is planner.limits  # every other primitive keeps the usual limit
+
+
 def test_planned_speed_above_the_cap_is_refused() -> None:
     cfg = DualKinovaConfig(joint_speed=0.8)
     planner = PrimitivePlanner(limits=cfg.safety_limits(), joint_speed=cfg.joint_speed)

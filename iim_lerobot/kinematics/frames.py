@@ -115,6 +115,11 @@ TCP_WORKSPACE_HIGH = np.array([0.75, 0.75, 0.95])
 # works close by: in action 2 the left jaws take the handle the right gripper holds, with the right gripper
 # turned 90 degrees (the paper's reason for the turn), which leaves room at 0.08 m.
 MIN_TCP_DISTANCE = 0.08
+# ... except in the knot, whose point is that one gripper closes on the handle the other holds: knot action 1
+# closes the right jaws on the rear layer of the left handle 3-8 cm from the left TCP (the whole layer lies
+# within 9 cm of it). The grippers meet at right angles there (the left finger level through its ring, the
+# right one coming along +y), so the bodies keep apart and the limit is the fingertips' own clearance.
+KNOT_MIN_TCP_DISTANCE = 0.03
 
 
 def rpy_matrix(rpy: tuple[float, float, float] | np.ndarray) -> np.ndarray:

@@ -9,7 +9,7 @@ alone says what was refused and why.
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -43,6 +43,11 @@ class SafetyLimits:
     workspace_low: np.ndarray = _arr(F.TCP_WORKSPACE_LOW)
     workspace_high: np.ndarray = _arr(F.TCP_WORKSPACE_HIGH)
     min_tcp_distance: float = F.MIN_TCP_DISTANCE
+    knot_min_tcp_distance: float = F.KNOT_MIN_TCP_DISTANCE
+
+    def for_knot(self) -> SafetyLimits:
+        """These limits with the knot's inter-gripper distance (``frames.KNOT_MIN_TCP_DISTANCE``)."""
+        return replace(self, min_tcp_distance=min(self.min_tcp_distance, self.knot_min_tcp_distance))
 
     @property
     def speed_bound(self) -> np.ndarray:

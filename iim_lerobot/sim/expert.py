@@ -27,6 +27,7 @@ from iim_lerobot.actions import (
 )
 from iim_lerobot.envs.state import STAGE_ADJUST, STAGE_KNOT1, STAGE_KNOT2, decode_state
 from iim_lerobot.geometry.planes import ring_aim_point
+from iim_lerobot.kinematics.frames import KNOT_MIN_TCP_DISTANCE
 from iim_lerobot.planning.insertion import insertion_direction, turned
 from iim_lerobot.planning.placement import placement_side
 from iim_lerobot.sim import cameras as rig
@@ -37,6 +38,9 @@ from iim_lerobot.sim.world import (
     INSERT_APPROACH,
     INSERT_DEPTH,
     INSERT_MIN_CLEARANCE,
+    KNOT_APPROACH,
+    KNOT_BACK_OFF,
+    KNOT_DRAW,
     PLACE_POINTS,
     RING_MIN_AREA,
     ring_geometry,
@@ -214,6 +218,44 @@ def hooked_handle(vertices: np.ndarray, gripper: np.ndarray) -> str:
     return min(dist, key=dist.get)
 
 
+KNOT_GOAL_CLEARANCE = KNOT_MIN_TCP_DISTANCE + 0.01  # m the knot-1 motions keep from the left gripper
+
+
+def _segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Distance of point(s) p (N, 3) from the segment a->b (a, b (N, 3) or (3,))."""
+    ab = b - a
+    t = np.clip(np.sum((p - a) * ab, axis=-1) / np.maximum(np.sum(ab * ab, axis=-1), 1e-12), 0.0, 1.0)
+    return np.linalg.norm(a + t[..., None] * ab - p, axis=-1)
+
+
+def knot1_clearance(goals: np.ndarray, gripper_left: np.ndarray) -> np.ndarray:
+    """How close (m) knot action 1 at each goal (N, 3) brings the two grippers: the right gripper's approach
+    (``KNOT_APPROACH`` along +y), its close and draw (``KNOT_DRAW``) against the waiting left gripper, then
+    the left gripper's back-off (``KNOT_BACK_OFF``) against the drawn right one."""
+    g = np.atleast_2d(np.asarray(goals, float))
+    gl = np.asarray(gripper_left, float)
+    approach = _segment_distance(gl, g - KNOT_APPROACH * np.array([0.0, 1.0, 0.0]), g)
+    draw = _segment_distance(gl, g, g + KNOT_DRAW)
+    back_off = _segment_distance(g + KNOT_DRAW, gl, gl + KNOT_BACK_OFF)
+    return np.minimum(np.minimum(approach, draw), back_off)
+
+
+def knot1_goal(vertices: np.ndarray, left_ring: str, gripper_left: np.ndarray) -> np.ndarray:
+    """Knot action 1's goal: the rear layer of the handle the left gripper holds, at its back-mid keypoint
+    (the paper's grasp), or, when its approach, close or draw would bring the grippers closer than the
+    robot's knot limit allows (``KNOT_GOAL_CLEARANCE``), the point of that layer nearest to it that keeps
+    it: a person grasps the layer a little lower for the same reason."""
+    nominal = vertices[_MESH.keypoint_vertex[KEYPOINT_INDEX[f"{left_ring}_ring_back_mid"]]]
+    if knot1_clearance(nominal, gripper_left)[0] >= KNOT_GOAL_CLEARANCE:
+        return nominal
+    layer = vertices[_MESH.handle_back[left_ring]]
+    ok = knot1_clearance(layer, gripper_left) >= KNOT_GOAL_CLEARANCE
+    if not ok.any():
+        return nominal
+    cand = layer[ok]
+    return cand[np.argmin(np.linalg.norm(cand - nominal, axis=1))]
+
+
 def expert_action(state_vec: np.ndarray, rng: np.random.Generator | None = None) -> MacroAction:
     s = decode_state(state_vec)
     v = s.vertices
@@ -223,8 +265,7 @@ def expert_action(state_vec: np.ndarray, rng: np.random.Generator | None = None)
         # left handle's rear layer, so its own ring is read off as the other one.
         left_ring = hooked_handle(v, s.gripper_left)
         if s.stage == STAGE_KNOT1:
-            goal = v[_MESH.keypoint_vertex[KEYPOINT_INDEX[f"{left_ring}_ring_back_mid"]]]
-            return MacroAction(Primitive.KNOT1, R=np.zeros(3), goal=goal)
+            return MacroAction(Primitive.KNOT1, R=np.zeros(3), goal=knot1_goal(v, left_ring, s.gripper_left))
         right_ring = "right" if left_ring == "left" else "left"
         goal = v[_MESH.keypoint_vertex[KEYPOINT_INDEX[f"{right_ring}_ring_front_mid"]]]
         return MacroAction(Primitive.KNOT2, R=np.zeros(3), goal=goal)

@@ -48,6 +48,13 @@ KNOT_POINT = (0.0, 0.0)  # table xy under the midpoint of the two grippers after
 JAW_HALF = np.array([0.04, 0.011])  # closing axis, pad width (m)
 JAW_BELOW, JAW_ABOVE = 0.005, 0.035
 KNOT_TOLERANCE = 0.025  # m
+# The knot's motions, shared by the world's proxy, the robot's planner and the expert's choice of goal:
+# the robot's approach before a knot goal (the planner's pre_goal, along +y), knot 1's draw of the right
+# gripper and back-off of the left one, and how far each gripper pulls outwards in knot 2.
+KNOT_APPROACH = 0.06  # m
+KNOT_DRAW = np.array([0.06, 0.0, 0.02])
+KNOT_BACK_OFF = np.array([-0.06, -0.08, 0.0])
+KNOT_PULL = 0.08  # m
 # After the pull the bag must still hang: its lowest film above this (film resting on the table sits at
 # its 3 mm radius; a bag hanging from 0.5 m just clears the table, so 2 cm would fail held bags)
 KNOT_HELD_MIN_Z = 0.008
@@ -591,11 +598,11 @@ class BagWorld:
             if action == 1:
                 self.model.geom_contype[self.finger["left"]] = 0  # the left arm backs off
                 gl = self.gripper_pos("left")
-                self._move({"right": goal + np.array([0.06, 0.0, 0.02])}, speed=0.2)
-                self._move({"left": gl + np.array([-0.06, -0.08, 0.0])}, speed=0.3)
+                self._move({"right": goal + KNOT_DRAW}, speed=0.2)
+                self._move({"left": gl + KNOT_BACK_OFF}, speed=0.3)
             else:
                 pr, pl = self.gripper_pos("right"), self.gripper_pos("left")
-                self._move({"right": pr + [0.08, 0, 0], "left": pl + [-0.08, 0, 0]}, speed=0.2)
+                self._move({"right": pr + [KNOT_PULL, 0, 0], "left": pl - [KNOT_PULL, 0, 0]}, speed=0.2)
             self.step_time(0.5)
             self.check_health()
             info["bag_min_z"] = float(self.vertices[:, 2].min())

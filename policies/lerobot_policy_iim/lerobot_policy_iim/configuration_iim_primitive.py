@@ -15,6 +15,9 @@ from .config_common import SingleFrameAdamWPresets, identity_normalization
 
 WRIST_RIGHT_KEY = "observation.images.wrist_right"
 WRIST_LEFT_KEY = "observation.images.wrist_left"
+# Mean goal (m) of knot action 1 and of knot action 2 over the simulation expert's demonstrations of the
+# white, red and black bags (20 each; spread 6 cm for action 1, 22 cm for action 2).
+SIM_MEAN_KNOT_GOALS = (-0.142, 0.001, 0.48, -0.12, -0.054, 0.323)
 
 
 @PreTrainedConfig.register_subclass("iim_primitive")
@@ -32,8 +35,13 @@ class IIMPrimitiveConfig(SingleFrameAdamWPresets, PreTrainedConfig):
         channels: output channels of the 4 convolution layers (3x3, stride 2); the paper gives "4 layers,
             hidden size 256", read here as a 256-wide last layer and a 256-unit hidden layer of the head.
         hidden_dim: the head's hidden layer.
-        goal_prior: (x, y, z) m, the output when the network's correction is 0 (near where knot goals lie:
-            under the two lifted grippers); the network regresses the offset from it.
+        goal_prior: the output when the network's correction is 0, per knot action: (x1, y1, z1, x2, y2, z2)
+            m (three values: the same prior for both). The network regresses the offset from it, so the
+            prior should be the mean demonstrated goal of each action: the default is that mean over the
+            simulation expert's demonstrations of the three trained bags (60 per action), and
+            ``iim-benchmark table1`` sets it from its own training frames (``mean_knot_goals``). A prior
+            far from the goals (10 ``goal_scale`` units) leaves a short training on the Huber loss's
+            linear part, which moves the output by a constant step: it then misses the goals.
         goal_scale: m per unit of the network's output and of the Huber loss: the loss is quadratic for
             errors below ``huber_delta * goal_scale`` (2 cm by default) and linear beyond, so a few frames
             whose handle hangs far off (the paper's Figure 5(b)) do not dominate.
@@ -46,7 +54,7 @@ class IIMPrimitiveConfig(SingleFrameAdamWPresets, PreTrainedConfig):
     image_size: tuple[int, int] = WRIST_SIZE
     channels: tuple[int, int, int, int] = (32, 64, 128, 256)
     hidden_dim: int = 256
-    goal_prior: tuple[float, float, float] = (0.0, 0.0, 0.35)
+    goal_prior: tuple[float, ...] = SIM_MEAN_KNOT_GOALS
     goal_scale: float = 0.02
     huber_delta: float = 1.0
     lr: float = 1e-3
@@ -68,8 +76,13 @@ class IIMPrimitiveConfig(SingleFrameAdamWPresets, PreTrainedConfig):
             )
         if len(self.channels) != 4 or min(self.channels) < 1:
             raise ValueError(f"iim_primitive channels={self.channels} must be 4 positive widths (4 layers)")
-        if len(self.goal_prior) != 3:
-            raise ValueError(f"iim_primitive goal_prior={self.goal_prior} must be a 3-D point")
+        if len(self.goal_prior) == 3:
+            self.goal_prior = self.goal_prior * 2
+        if len(self.goal_prior) != 6:
+            raise ValueError(
+                f"iim_primitive goal_prior={self.goal_prior} must be 6 values (action 1 xyz, action 2 xyz) "
+                f"or 3 (one point for both)"
+            )
         if self.goal_scale <= 0 or self.huber_delta <= 0:
             raise ValueError("iim_primitive goal_scale and huber_delta must be positive")
 

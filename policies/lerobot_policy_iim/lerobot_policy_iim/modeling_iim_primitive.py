@@ -10,7 +10,8 @@ From data to loss, in the order ``forward`` runs it:
    channel means, then a 256-unit hidden layer and 3 outputs. Position features, because where the
    handle hangs in the wrist view is what moves the goal; flattening the map instead would cost ~5 M
    weights for a hundred demonstrations, and average pooling alone throws the position away.
-4. goal = ``goal_prior`` + ``goal_scale`` * output (the last layer starts at zero: the prior).
+4. goal = the action's ``goal_prior`` (its mean demonstrated goal) + ``goal_scale`` * output (the last
+   layer starts at zero: the prior).
 5. Loss: Huber on (goal - demonstrated goal ``action[10:13]``) / ``goal_scale``, summed over x, y, z and
    averaged over the knot frames of the batch (the paper's Huber loss; quadratic within 2 cm, linear
    beyond, so a few odd hangs do not dominate).
@@ -67,6 +68,23 @@ class KnotCNN(nn.Module):
         return self.head(torch.cat([self.soft_argmax(f), f.mean(dim=(2, 3))], dim=1))
 
 
+def mean_knot_goals(actions: Any) -> tuple[float, ...]:
+    """``goal_prior`` from demonstrations: the mean goal ``action[10:13]`` of the knot action 1 frames and of
+    the knot action 2 frames of (N, 19) actions; an action without frames keeps the default prior."""
+    import numpy as np
+
+    from .configuration_iim_primitive import SIM_MEAN_KNOT_GOALS
+
+    a = np.asarray(actions, dtype=np.float64)
+    kind = np.round(a[:, KIND]).astype(int)
+    out = list(SIM_MEAN_KNOT_GOALS)
+    for j, prim in enumerate(KNOT_ACTIONS):
+        sel = kind == int(prim)
+        if sel.any():
+            out[3 * j : 3 * j + 3] = a[sel][:, GOAL].mean(axis=0).round(4).tolist()
+    return tuple(float(v) for v in out)
+
+
 def check_wrist_images(images: Any, key: str, size: tuple[int, int]) -> Tensor:
     """(B, 3, H, W) or (3, H, W) float [0, 1] or uint8 at ``size`` -> float (B, 3, H, W); errors name
     ``key``."""
@@ -103,7 +121,8 @@ class IIMPrimitivePolicy(PreTrainedPolicy):
         config.validate_features()
         self.config = config
         self.nets = nn.ModuleList(KnotCNN(config.channels, config.hidden_dim) for _ in KNOT_ACTIONS)
-        self.register_buffer("prior", torch.tensor(config.goal_prior, dtype=torch.float32), persistent=False)
+        prior = torch.tensor(config.goal_prior, dtype=torch.float32).view(len(KNOT_ACTIONS), 3)
+        self.register_buffer("prior", prior, persistent=False)
         self._next = 0  # select_action without knot_action: knot action 1 first, then 2 (the knot's order)
 
     def get_optim_params(self) -> Any:
@@ -119,7 +138,7 @@ class IIMPrimitivePolicy(PreTrainedPolicy):
     def _goal(self, j: int, images: Tensor) -> Tensor:
         """Steps 2-4 for knot action j + 1: (N, 3, H, W) [0, 1] -> (N, 3) goals in metres."""
         x = (images.to(self.prior.device) - IMAGE_MEAN) / IMAGE_STD
-        return self.prior + self.config.goal_scale * self.nets[j](x)
+        return self.prior[j] + self.config.goal_scale * self.nets[j](x)
 
     def forward(self, batch: dict[str, Tensor], reduction: str = "mean") -> tuple[Tensor, dict]:
         if ACTION not in batch:

@@ -304,7 +304,7 @@ def stage_train(out: Path, size: Size, seed: int, rows: tuple[str, ...] = ROWS) 
     from .configuration_iim_sam import IIMSamConfig
     from .configuration_iim_vbe import IIMVbeConfig
     from .modeling_iim_gcn import IIMGcnPolicy
-    from .modeling_iim_primitive import IIMPrimitivePolicy
+    from .modeling_iim_primitive import IIMPrimitivePolicy, mean_knot_goals
     from .modeling_iim_sam import IIMSamPolicy
     from .modeling_iim_vbe import IIMVbePolicy
 
@@ -335,6 +335,8 @@ def stage_train(out: Path, size: Size, seed: int, rows: tuple[str, ...] = ROWS) 
         cols = {k: v[keep] for k, v in load_columns(roots, keys, shrink).items()}
         if name == "gcn":
             cols["observation.keypoints"] = cols["observation.keypoints"].reshape(-1, 15, 19, 3)
+        if name == "primitive":
+            cfg.goal_prior = mean_knot_goals(cols["action"])  # the regression starts at the mean goals
         policy = cls(cfg)
         batch = max(2, size.batch_size // 4) if name == "sam" else size.batch_size  # 16 copies per image
         report[name] = train_part(policy, cols, n_steps, batch, seed)

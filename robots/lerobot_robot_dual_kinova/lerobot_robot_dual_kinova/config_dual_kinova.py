@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
 import numpy as np
-from iim_lerobot.kinematics.frames import MIN_TCP_DISTANCE
+from iim_lerobot.kinematics.frames import KNOT_MIN_TCP_DISTANCE, MIN_TCP_DISTANCE
 from iim_lerobot.sim.cameras import NUM_SIDE_VIEWS, SIDE_SIZE, SIDE_TARGET, TOP_SIZE, WRIST_SIZE
 from lerobot.cameras import CameraConfig
 from lerobot.robots.config import RobotConfig
@@ -97,7 +97,9 @@ class DualKinovaConfig(RobotConfig):
             point is the fingertips and the expert closes 4 mm above the table on flat film; 2 mm keeps
             those grasps and still refuses a TCP into the table.
         workspace_low, workspace_high: the TCP box (x, y; z from ``tcp_floor`` up), table frame, m.
-        max_joint_speed: software joint speed cap (rad/s); min_tcp_distance: between the two TCPs (m).
+        max_joint_speed: software joint speed cap (rad/s); min_tcp_distance: between the two TCPs (m);
+            knot_min_tcp_distance: the same during the knot primitives, where one gripper closes on the
+            handle the other holds (``iim_lerobot.kinematics.frames.KNOT_MIN_TCP_DISTANCE``).
         right_ip, left_ip, port, username, password: kortex only: the arms' addresses and the Kortex session
             (the factory defaults; change them on a shared network).
         action_timeout_s: kortex only: how long one arm or gripper command may take before the arm is stopped.
@@ -129,6 +131,7 @@ class DualKinovaConfig(RobotConfig):
     workspace_high: list[float] = field(default_factory=lambda: [0.75, 0.75, 0.95])
     max_joint_speed: float = 0.5
     min_tcp_distance: float = MIN_TCP_DISTANCE
+    knot_min_tcp_distance: float = KNOT_MIN_TCP_DISTANCE
     right_ip: str = "192.168.1.10"
     left_ip: str = "192.168.1.11"
     port: int = 10000
@@ -184,6 +187,7 @@ class DualKinovaConfig(RobotConfig):
             workspace_low=np.array([*self.workspace_low, self.tcp_floor], dtype=float),
             workspace_high=np.array(self.workspace_high, dtype=float),
             min_tcp_distance=float(self.min_tcp_distance),
+            knot_min_tcp_distance=float(self.knot_min_tcp_distance),
         )
 
     def camera_sizes(self) -> dict[str, tuple[int, int]]:

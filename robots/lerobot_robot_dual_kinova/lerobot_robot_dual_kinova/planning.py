@@ -64,7 +64,11 @@ from iim_lerobot.sim.world import (
     INSERT_DEPTH,
     INSERT_LIFT_HEIGHT,
     INSERT_SPACING,
+    KNOT_APPROACH,
+    KNOT_BACK_OFF,
+    KNOT_DRAW,
     KNOT_POINT,
+    KNOT_PULL,
     LIFT_HEIGHT,
     PLACE_POINTS,
     RELEASE_HEIGHT,
@@ -82,10 +86,6 @@ READY_TCP: dict[str, tuple[float, float, float]] = {
 }
 APPROACH = 0.10  # m above a grasp (pre-grasp) and above a release (retreat)
 INSERT_RISE = 0.05  # m, the world's rise after the insertion, before the lift
-KNOT_APPROACH = 0.06  # m before a knot goal
-KNOT_DRAW = np.array([0.06, 0.0, 0.02])  # the world's knot-1 draw of the right gripper
-KNOT_BACK_OFF = np.array([-0.06, -0.08, 0.0])  # the world's knot-1 back-off of the left gripper
-KNOT_PULL = 0.08  # m each gripper moves outwards in knot 2
 CARTESIAN_STEP = 0.01  # m between IK samples on straight TCP segments
 TILT_STEP_DEG = 5.0
 MAX_TILT_DEG = 25.0  # grasp waypoints (pre-grasp, grasp): the jaws still close round the grasp point
@@ -586,9 +586,10 @@ class PrimitivePlanner:
         trajectory sample respects the joint limits, the speed bound, the workspace box and the minimum TCP
         distance (the idle arm counted where it stands), and each move starts where the arm is."""
         q = {a: np.asarray(v, float) for a, v in plan.q_start.items()}
+        limits = self.limits_for(plan)
         for m in plan.moves:
             try:
-                self.check_move(m, q)
+                self.check_move(m, q, limits)
             except SafetyError as e:
                 raise SafetyError(
                     e.limit, e.arm, e.value, e.bound, f"{e.detail} (waypoint '{m.label}')"
@@ -598,8 +599,22 @@ class PrimitivePlanner:
         plan.checked = True
         return plan
 
-    def check_move(self, m: ArmMove, q: Mapping[str, np.ndarray]) -> None:
-        """The checks of :meth:`check` for one move, from the joints ``q`` of both arms."""
+    def limits_for(self, plan: Plan) -> SafetyLimits:
+        """The knot primitives, and the way home from a knot that left the grippers closer than the usual
+        limit, are checked with the knot's inter-gripper distance (``SafetyLimits.for_knot``); everything
+        else with the planner's limits."""
+        if plan.kind.startswith("knot"):
+            return self.limits.for_knot()
+        if plan.kind == "home" and all(arm in plan.q_start for arm in ARMS):
+            tcp = [self.fk(arm, plan.q_start[arm])[:3, 3] for arm in ARMS]
+            if float(np.linalg.norm(tcp[0] - tcp[1])) < self.limits.min_tcp_distance:
+                return self.limits.for_knot()
+        return self.limits
+
+    def check_move(self, m: ArmMove, q: Mapping[str, np.ndarray], limits: SafetyLimits | None = None) -> None:
+        """The checks of :meth:`check` for one move, from the joints ``q`` of both arms (``limits``: the
+        planner's own unless given, e.g. the knot's)."""
+        limits = self.limits if limits is None else limits
         for arm, traj in m.trajectories.items():
             if np.max(np.abs(traj[0] - q[arm])) > 1e-6:
                 raise SafetyError(
@@ -609,8 +624,8 @@ class PrimitivePlanner:
                     np.asarray(q[arm]).tolist(),
                     "trajectory does not start at the arm's current joints",
                 )
-            check_joint_targets({arm: traj[-1]}, self.limits)
-            check_joint_trajectory(arm, traj, m.dt, self.limits)
+            check_joint_targets({arm: traj[-1]}, limits)
+            check_joint_trajectory(arm, traj, m.dt, limits)
         n = len(next(iter(m.trajectories.values())))
         paths = {}
         for arm in ARMS:
@@ -618,7 +633,7 @@ class PrimitivePlanner:
                 paths[arm] = np.array([self.fk(arm, qk)[:3, 3] for qk in m.trajectories[arm]])
             else:
                 paths[arm] = np.repeat(self.fk(arm, q[arm])[:3, 3][None], n, axis=0)
-        check_tcp_paths(paths, self.limits)
+        check_tcp_paths(paths, limits)
 
     def free_move(
         self,
