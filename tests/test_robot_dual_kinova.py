@@ -151,6 +151,10 @@ def test_the_knot_and_the_way_home_from_it_use_the_knot_gripper_distance() -> No
     home = planner.plan_home(q)
     assert planner.limits_for(home).min_tcp_distance == pytest.approx(0.03)
     planner.check(home)  # refused with the usual limit at its first sample; allowed leaving the knot
+    part = home.moves[0]
+    assert part.label == "part" and [m.label for m in home.moves[1:]] == ["ready", "ready"]  # one at a time
+    ends = {arm: planner.fk(arm, part.trajectories[arm][-1])[:3, 3] for arm in ("right", "left")}
+    assert np.linalg.norm(ends["right"] - ends["left"]) == pytest.approx(0.05 + 2 * 0.05, abs=2e-3)
     with pytest.raises(SafetyError, match=r"minimum TCP distance: .* below the minimum 0\.0800 m"):
         for m in home.moves:
             planner.check_move(m, q, planner.limits)

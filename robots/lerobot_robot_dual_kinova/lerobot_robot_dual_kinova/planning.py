@@ -85,6 +85,7 @@ READY_TCP: dict[str, tuple[float, float, float]] = {
     "left": (-0.42, -0.25, 0.40),
 }
 APPROACH = 0.10  # m above a grasp (pre-grasp) and above a release (retreat)
+HOME_PART = 0.05  # m each gripper backs away from the other before going home from close by (the knot)
 INSERT_RISE = 0.05  # m, the world's rise after the insertion, before the lift
 CARTESIAN_STEP = 0.01  # m between IK samples on straight TCP segments
 TILT_STEP_DEG = 5.0
@@ -556,7 +557,17 @@ class PrimitivePlanner:
         b = _Builder(self, q_now, gripper_now)
         for arm in ARMS:
             b.grip("open", arm, GRIPPER_OPEN)
-        b.joint_q("ready", {arm: self.ready_q[arm] for arm in ARMS})
+        tcp = {arm: self.fk(arm, b.q[arm])[:3, 3] for arm in ARMS}
+        gap = tcp["right"] - tcp["left"]
+        if float(np.linalg.norm(gap)) < self.limits.min_tcp_distance + HOME_PART:
+            # after the knot the grippers sit a few cm apart: part them in a straight line, then bring
+            # them home one at a time, so that two joint moves never swing the jaws across each other
+            u = gap / max(float(np.linalg.norm(gap)), 1e-9)
+            b.line_keep("part", {"right": tcp["right"] + HOME_PART * u, "left": tcp["left"] - HOME_PART * u})
+            for arm in ARMS:
+                b.joint_q("ready", {arm: self.ready_q[arm]})
+        else:
+            b.joint_q("ready", {arm: self.ready_q[arm] for arm in ARMS})
         return b.plan("home", None)
 
     def plan_views(
