@@ -15,9 +15,9 @@ from .config_common import SingleFrameAdamWPresets, identity_normalization
 
 WRIST_RIGHT_KEY = "observation.images.wrist_right"
 WRIST_LEFT_KEY = "observation.images.wrist_left"
-# Mean goal (m) of knot action 1 and of knot action 2 over the simulation expert's demonstrations of the
-# white, red and black bags (20 each; spread 6 cm for action 1, 22 cm for action 2).
-SIM_MEAN_KNOT_GOALS = (-0.142, 0.001, 0.48, -0.12, -0.054, 0.323)
+# Mean goal (m) of knot action 1 and of knot action 2 of the simulation expert over 180 in-air starts (60 of
+# each trained bag; spread 1.7 cm for action 1, 10 cm for action 2).
+SIM_MEAN_KNOT_GOALS = (-0.151, -0.023, 0.548, -0.094, 0.173, 0.326)
 
 
 @PreTrainedConfig.register_subclass("iim_primitive")
@@ -38,7 +38,7 @@ class IIMPrimitiveConfig(SingleFrameAdamWPresets, PreTrainedConfig):
         goal_prior: the output when the network's correction is 0, per knot action: (x1, y1, z1, x2, y2, z2)
             m (three values: the same prior for both). The network regresses the offset from it, so the
             prior should be the mean demonstrated goal of each action: the default is that mean over the
-            simulation expert's demonstrations of the three trained bags (60 per action), and
+            simulation expert's in-air starts of the three trained bags (180 per action), and
             ``iim-benchmark table1`` sets it from its own training frames (``mean_knot_goals``). A prior
             far from the goals (10 ``goal_scale`` units) leaves a short training on the Huber loss's
             linear part, which moves the output by a constant step: it then misses the goals.

@@ -560,14 +560,15 @@ class PrimitivePlanner:
         tcp = {arm: self.fk(arm, b.q[arm])[:3, 3] for arm in ARMS}
         gap = tcp["right"] - tcp["left"]
         if float(np.linalg.norm(gap)) < self.limits.min_tcp_distance + HOME_PART:
-            # after the knot the grippers sit a few cm apart: part them in a straight line, then bring
-            # them home one at a time, so that two joint moves never swing the jaws across each other
+            # after the knot the grippers sit a few cm apart: part them in a straight line first
             u = gap / max(float(np.linalg.norm(gap)), 1e-9)
             b.line_keep("part", {"right": tcp["right"] + HOME_PART * u, "left": tcp["left"] - HOME_PART * u})
-            for arm in ARMS:
-                b.joint_q("ready", {arm: self.ready_q[arm]})
-        else:
-            b.joint_q("ready", {arm: self.ready_q[arm] for arm in ARMS})
+        # one arm at a time, along a straight line where IK follows it: a joint move from a lift or knot
+        # pose can swing the wrist above the workspace box or the jaws across the other arm's
+        for arm in ARMS:
+            q = self.ready_q[arm]
+            if np.max(np.abs(b.q[arm] - q)) > 1e-6:
+                b.line_or_free("ready", {arm: (q, self.fk(arm, q), 0.0)})
         return b.plan("home", None)
 
     def plan_views(
