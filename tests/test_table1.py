@@ -52,6 +52,15 @@ def test_every_stage_ran_and_the_parts_were_trained(quick_run: Path) -> None:
     kp = table1.load_columns([quick_run / "demos_kp" / "white"], ["observation.keypoints"])
     frames = len(kinds)
     assert kp["observation.keypoints"].reshape(frames, 15, 19, 3)[..., 2].max() <= 1.0  # x, y, confidence
+    # one extra knot demonstration per bag from the in-air start (knot action 1, knot action 2), which the
+    # primitive trains on beside the whole-task demonstrations' knot frames
+    knot = {
+        b: table1.load_columns([quick_run / "knot_demos" / b], ["action"])["action"]
+        for b in table1.TRAINED_BAGS
+    }
+    assert all(np.round(a[:, 0]).tolist() == [3, 4] for a in knot.values())
+    whole = table1.load_columns([quick_run / "demos" / b for b in table1.TRAINED_BAGS], ["action"])["action"]
+    assert stages["train"]["primitive"]["frames"] == int((np.round(whole[:, 0]) >= 3).sum()) + 2 * 3
 
 
 def test_table_counts_are_the_episode_logs(quick_run: Path) -> None:

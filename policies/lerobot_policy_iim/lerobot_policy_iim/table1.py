@@ -6,7 +6,9 @@ its wall time; delete a stage's folder to redo it):
 1. ``keypoint``: generate a PBPose dataset and train the RLE detector f (or take ``--keypoint-path``).
 2. ``record``: expert demonstrations of the whole task for ``white``, ``red`` and ``black`` (the paper's
    human demonstrations), through the env with ``iim_oracle``; only successful episodes are kept, as a
-   person would not hand in a failed demonstration. LeRobot datasets under ``demos/<bag>``.
+   person would not hand in a failed demonstration. LeRobot datasets under ``demos/<bag>``; with
+   ``--knot-demos N`` also N knot episodes per bag from the in-air start under ``knot_demos/<bag>``, which
+   only ``iim_primitive`` trains on (more knot frames than the whole-task demonstrations of a small run).
 3. ``annotate``: ``iim-annotate-keypoints``'s ``annotate`` writes ``demos_kp/<bag>`` with
    ``observation.keypoints`` from f, so G trains on what the detector sees.
 4. ``train``: G (``iim_gcn``), φ (``iim_sam``), the knot primitives (``iim_primitive``) and the VBE
@@ -72,13 +74,17 @@ class Size:
     episodes: int  # whole-task episodes per trained bag and row
     grey_episodes: int
     knot_episodes: int  # knot-task episodes per bag (trained and grey) for the knot rows
+    # Extra expert knot episodes from the in-air start per trained bag, for iim_primitive only. The paper's
+    # 100 demonstrations give 300 knot frames per action; a smaller run overfits its few (60 frames: test
+    # error above the mean goal's), and a knot episode costs a fraction of a whole demonstration.
+    knot_demos: int = 0
 
 
 SIZES = {
-    "quick": Size(2, 3, 30, 1, 30, 3, 4, 1, 1, 1),
+    "quick": Size(2, 3, 30, 1, 30, 3, 4, 1, 1, 1, 1),
     # φ's step is the costly one (16 rotated copies of each image through the FCN, ~5 s per batch of 8 on
     # one core), so it gets fewer, smaller steps than the other parts
-    "full": Size(40, 12, 2400, 100, 1500, 400, 32, 20, 20, 7),
+    "full": Size(40, 12, 2400, 100, 1500, 400, 32, 20, 20, 7, 0),
 }
 
 
@@ -168,15 +174,19 @@ def demo_features(env: Any) -> dict[str, dict]:
     return feats
 
 
-def record_demos(root: Path, bag: str, n: int, seed: int, max_attempts: int | None = None) -> dict:
-    """``n`` successful expert demonstrations of the whole task on ``bag`` into a LeRobot dataset."""
+def record_demos(
+    root: Path, bag: str, n: int, seed: int, max_attempts: int | None = None, task: str = "full"
+) -> dict:
+    """``n`` successful expert demonstrations of ``task`` (``full``: the whole task; ``knot``: the knot from
+    the in-air start) on ``bag`` into a LeRobot dataset."""
     import gymnasium as gym
     from iim_lerobot.sim.expert import expert_action_from_state
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    env = gym.make("iim/PlasticBag-v0", bag=bag)
+    env = gym.make({"full": "iim/PlasticBag-v0", "knot": "iim/PlasticBagKnot-v0"}[task], bag=bag)
     feats = demo_features(env.unwrapped)
-    ds = LeRobotDataset.create(f"local/iim_demos_{bag}", fps=1, root=root, features=feats, use_videos=False)
+    name = f"local/iim_demos_{bag}" if task == "full" else f"local/iim_knot_demos_{bag}"
+    ds = LeRobotDataset.create(name, fps=1, root=root, features=feats, use_videos=False)
     kept, tried = 0, 0
     max_attempts = max_attempts or 3 * n
     try:
@@ -333,6 +343,10 @@ def stage_train(out: Path, size: Size, seed: int, rows: tuple[str, ...] = ROWS) 
         torch.manual_seed(seed)
         shrink = cfg.resolved_resize if name == "vbe_s" else None  # VBE-S shrinks its 15 views to 60x80
         cols = {k: v[keep] for k, v in load_columns(roots, keys, shrink).items()}
+        knot_roots = [out / "knot_demos" / bag for bag in TRAINED_BAGS]
+        if name == "primitive" and all((r / "meta" / "info.json").exists() for r in knot_roots):
+            extra = load_columns(knot_roots, keys)
+            cols = {k: np.concatenate([v, extra[k]]) for k, v in cols.items()}
         if name == "gcn":
             cols["observation.keypoints"] = cols["observation.keypoints"].reshape(-1, 15, 19, 3)
         if name == "primitive":
@@ -589,6 +603,11 @@ def main(argv: list[str] | None = None) -> int:
             root = out / "demos" / bag
             if not (root / "meta" / "info.json").exists():
                 res[bag] = record_demos(root, bag, size.demos, seed=args.seed + 1000 * i)
+            knot_root = out / "knot_demos" / bag
+            if size.knot_demos and not (knot_root / "meta" / "info.json").exists():
+                res[f"{bag}_knot"] = record_demos(
+                    knot_root, bag, size.knot_demos, seed=args.seed + 1000 * i + 500, task="knot"
+                )
         return res
 
     run("record", record)
