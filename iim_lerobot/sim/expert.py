@@ -256,6 +256,22 @@ def knot1_goal(vertices: np.ndarray, left_ring: str, gripper_left: np.ndarray) -
     return cand[np.argmin(np.linalg.norm(cand - nominal, axis=1))]
 
 
+def carry_back(vertices: np.ndarray) -> MacroAction | None:
+    """A standing bag whose loops cannot be entered where it stands, carried back towards the middle by both
+    handles: a dual lift from standing leaves the table straight up and sets it down at the nearer placing
+    point. None unless both handles are free and apart. Also the robot's fallback when the arms cannot
+    reach the insertion (``iim_expert``)."""
+    free = [g for h in ("left", "right") if (g := handle_grasp(vertices, h)) is not None]
+    if len(free) < 2:
+        return None
+    r, lft = sorted(free, key=lambda g: -g[0][0])  # the right arm takes the handle on the right
+    if np.linalg.norm(r[0][:2] - lft[0][:2]) < P2_MIN_SEPARATION:
+        return None
+    mid = (r[0][:2] + lft[0][:2]) / 2
+    back = min((PlaceSide.LEFT, PlaceSide.RIGHT), key=lambda p: np.linalg.norm(PLACE_POINTS[int(p)] - mid))
+    return MacroAction(Primitive.P2, R=r[0], theta_R=r[1], L=lft[0], theta_L=lft[1], place=back)
+
+
 def expert_action(state_vec: np.ndarray, rng: np.random.Generator | None = None) -> MacroAction:
     s = decode_state(state_vec)
     v = s.vertices
@@ -277,15 +293,8 @@ def expert_action(state_vec: np.ndarray, rng: np.random.Generator | None = None)
     grasps = {h: handle_grasp(v, h) for h in ("left", "right")}
     free = {h: g for h, g in grasps.items() if g is not None}
     place = placement_side(top_mask(v))
-    if stands and len(free) == 2:
-        # A bag that stands where the fingers cannot enter its loops is carried back to the middle of the
-        # table by both handles: a dual lift from standing leaves the table straight up and sets it down.
-        r, lft = sorted(free.values(), key=lambda g: -g[0][0])
-        if np.linalg.norm(r[0][:2] - lft[0][:2]) >= P2_MIN_SEPARATION:
-            mid = (r[0][:2] + lft[0][:2]) / 2
-            sides = (PlaceSide.LEFT, PlaceSide.RIGHT)
-            back = min(sides, key=lambda p: np.linalg.norm(PLACE_POINTS[int(p)] - mid))
-            return MacroAction(Primitive.P2, R=r[0], theta_R=r[1], L=lft[0], theta_L=lft[1], place=back)
+    if stands and (back := carry_back(v)) is not None:
+        return back
     # A person whose dual lifts keep failing rearranges the bag with a single-handle lift in between.
     rearrange = s.grasps >= 2 and s.grasps % 2 == 0
     apart = len(free) == 2 and np.linalg.norm(free["left"][0][:2] - free["right"][0][:2]) >= P2_MIN_SEPARATION

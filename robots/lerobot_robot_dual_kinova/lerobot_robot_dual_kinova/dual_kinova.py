@@ -158,7 +158,18 @@ class DualKinova(Robot):
         """Bring both arms home (open, ready: a checked plan) and, in sim, drop a new bag (seed ``seed`` or
         ``config.seed + episode``). On the real robot a person resets the bag."""
         planner = self._require()
-        self._run(planner.check(planner.plan_home(self.q, self.gripper)))
+        try:
+            self._run(planner.check(planner.plan_home(self.q, self.gripper)))
+        except (SafetyError, UnreachableError) as e:
+            if self.config.backend != "sim":
+                raise  # a real arm that cannot go home safely waits for a person to jog it
+            # The simulated arms are kinematic and the next episode drops a new bag: a way home the
+            # checks refuse (a joint move from a knot pose can swing the wrist above the box) is logged,
+            # and the arms are put at their ready pose directly.
+            logger.warning("the way home is refused (%s); the sim puts both arms at their ready pose", e)
+            self.q = {arm: planner.ready_q[arm].copy() for arm in self.q}
+            self.gripper = {arm: GRIPPER_OPEN for arm in self.gripper}
+            self._plan_cache = None
         if self.config.backend == "sim":
             self.backend.reset(seed)
 

@@ -10,7 +10,8 @@ the table). When the robot would refuse the expert's action (IK or safety, check
 teleoperator tries, in order, the same primitive released in place (no transit to a place point), then p1 on
 each grasp point of a p2 (the right arm takes it; with the chosen place side, then in place), and for the
 insert-and-lift a cone of insertion directions around the expert's one arm at a time (``INSERT_CONE_DEG``,
-same aim point), the insertion through a ring from its other side (right, left, both) and finally to keep
+same aim point), the insertion through a ring from its other side (right, left, both), carrying the
+standing bag back to the nearer placing point by both handles (``expert.carry_back``) and finally to keep
 adjusting (the paper's standing pose is one that allows a valid insert-and-lift), and returns the first one
 the robot accepts; whether that alternative then works is the simulation's call, as for any action.
 ``last_choice`` says which was taken; when none is accepted the expert's own action is returned and the robot
@@ -99,6 +100,14 @@ def fallback_actions(vec: np.ndarray, state: np.ndarray | None = None) -> list[t
         out.append(("insert the left gripper from the other side", variant(N_L=-v[A.N_L])))
         out.append(("insert both grippers from the other side", variant(N_R=-v[A.N_R], N_L=-v[A.N_L])))
         if state is not None:
+            from iim_lerobot.envs.state import decode_state
+            from iim_lerobot.sim.expert import carry_back
+
+            back = carry_back(decode_state(state).vertices)
+            if back is not None:
+                carry = A.encode(back)
+                out.append(("carry the standing bag back by both handles", carry))
+                out += [(f"carry back: {label}", alt) for label, alt in fallback_actions(carry)]
             adjust = adjusting_action(state)
             out.append(("keep adjusting", adjust))
             out += [(f"keep adjusting: {label}", alt) for label, alt in fallback_actions(adjust)]
