@@ -162,6 +162,29 @@ def test_the_knot_and_the_way_home_from_it_use_the_knot_gripper_distance() -> No
     assert planner.limits_for(p1) is planner.limits  # every other primitive keeps the usual limit
 
 
+def test_a_refused_way_home_in_sim_puts_the_arms_at_ready(monkeypatch: pytest.MonkeyPatch) -> None:
+    robot = DualKinova(DualKinovaConfig(id="test_home", seed=5, **SMALL))
+    robot.connect()
+    try:
+        bent = {arm: q + 0.2 for arm, q in robot.q.items()}
+        robot.q = {arm: q.copy() for arm, q in bent.items()}
+
+        def refuse(*args, **kwargs):
+            raise SafetyError("workspace box", "left", 0.96, 0.95, "TCP z above the box (test)")
+
+        monkeypatch.setattr(robot.planner, "check", refuse)
+        robot.reset_episode(6)  # logged; the kinematic sim arms go to ready, a new bag is dropped
+        for arm in ("right", "left"):
+            assert np.allclose(robot.q[arm], robot.planner.ready_q[arm])
+        robot.config.backend = "kortex"  # a real arm raises instead: a person jogs it
+        robot.q = bent
+        with pytest.raises(SafetyError, match="workspace box"):
+            robot.reset_episode(7)
+        robot.config.backend = "sim"
+    finally:
+        robot.disconnect()
+
+
 def test_planned_speed_above_the_cap_is_refused() -> None:
     cfg = DualKinovaConfig(joint_speed=0.8)
     planner = PrimitivePlanner(limits=cfg.safety_limits(), joint_speed=cfg.joint_speed)
