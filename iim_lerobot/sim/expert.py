@@ -5,8 +5,8 @@ and picks the place side with the placement rule. It declares the end as soon as
 with both handle loops open (``standing_pose``, or the same with a loop that has flopped lower but is still
 clear of the table) and a finger can reach each loop: it aims at the deepest point of each opening inside
 the workspace and inserts as level as the loop allows along a path that no other film crosses. A bag that
-stands where the arms cannot enter its loops is carried back to the middle by both handles when both lie
-free. It gives the knot goals on the handle layers the knot needs.
+stands where the arms cannot enter its loops is carried back towards the middle, to the nearer placing
+point, by both handles when both lie free. It gives the knot goals on the handle layers the knot needs.
 """
 
 from __future__ import annotations
@@ -76,15 +76,16 @@ def upright_open(vertices: np.ndarray) -> bool:
     return bool(np.linalg.norm(rings["left"]["centre"] - rings["right"]["centre"]) >= 0.10)
 
 
-def aim_in_reach(ring: np.ndarray, plane: dict) -> tuple[np.ndarray, float]:
+def aim_in_reach(ring: np.ndarray, plane: dict) -> tuple[np.ndarray, float, float]:
     """The deepest point of the ring opening (``ring_aim_point``), or, when that lies outside the workspace,
-    the deepest point of the opening inside it; and its clearance (-inf when no point of the opening is in
-    reach)."""
-    best, clearance = ring_aim_point(ring, plane)
+    the deepest point of the opening inside it; its clearance (-inf when no point of the opening is in
+    reach); and the clearance of the deepest point of the whole opening."""
+    best, deepest = ring_aim_point(ring, plane)
     lo_ws, hi_ws = WORKSPACE_LOW + WORKSPACE_MARGIN, WORKSPACE_HIGH - WORKSPACE_MARGIN
     if np.all((best >= lo_ws) & (best <= hi_ws)):
-        return best, clearance
-    return ring_aim_point(ring, plane, bounds=(lo_ws, hi_ws))
+        return best, deepest, deepest
+    aim, clearance = ring_aim_point(ring, plane, bounds=(lo_ws, hi_ws))
+    return aim, clearance, deepest
 
 
 def film_crosses(vertices: np.ndarray, a: np.ndarray, b: np.ndarray, exclude: np.ndarray) -> bool:
@@ -131,8 +132,8 @@ def end_action(vertices: np.ndarray, require_standing: bool = True) -> tuple[Mac
     kp = vertices[_MESH.keypoint_vertex]
     aim = {}
     for h, r in rings.items():
-        aim[h], clearance = aim_in_reach(kp[list(RINGS[h])], r)
-        if clearance < min(AIM_MIN_CLEARANCE, ring_aim_point(kp[list(RINGS[h])], r)[1]):
+        aim[h], clearance, deepest = aim_in_reach(kp[list(RINGS[h])], r)
+        if clearance < min(AIM_MIN_CLEARANCE, deepest):
             return None, stands
     # the right arm takes the ring on the table's right, so the arms never cross
     on_right, on_left = sorted(rings, key=lambda h: -aim[h][0])
