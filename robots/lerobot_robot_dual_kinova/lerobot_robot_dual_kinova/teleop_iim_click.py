@@ -180,11 +180,6 @@ def window_backend() -> str | None:
     return None
 
 
-def display_available() -> bool:
-    """True when a click window can be shown (see :func:`window_backend`)."""
-    return window_backend() is not None
-
-
 def render_frame(image: np.ndarray, state: ClickState, scale: int) -> np.ndarray:
     """The window's BGR frame: the RGB top image enlarged ``scale`` times (nearest pixel, so a window pixel
     maps back to one image pixel), the last two clicks circled, and the current choice written on it."""
@@ -358,7 +353,6 @@ __all__ = [
     "IimClickTeleopConfig",
     "action_from_state",
     "apply_event",
-    "display_available",
     "render_frame",
     "window_backend",
     "window_click",
