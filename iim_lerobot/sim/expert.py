@@ -53,7 +53,6 @@ _MESH = build_bag_mesh(BagParams())  # topology only: identical for every bag si
 GRASP_BELOW = 0.01  # the fingertips close this far below the film they aim at
 P2_MIN_SEPARATION = 0.12
 LOW_RING_MIN_Z = 0.04  # a loop that flopped lower than standing_pose's 0.10 m is still entered from the side
-AIM_MIN_CLEARANCE = 0.004  # an aim moved into the workspace keeps this far inside the loop
 WORKSPACE_MARGIN = 0.002
 MIN_PATH_COS = 0.4  # the finger crosses the loop's plane no flatter than this (cosine to its normal)
 LEVEL_MIN_COS = 0.4  # a loop is entered level when the level direction meets its normal at least this well
@@ -133,7 +132,7 @@ def end_action(vertices: np.ndarray, require_standing: bool = True) -> tuple[Mac
     aim = {}
     for h, r in rings.items():
         aim[h], clearance, deepest = aim_in_reach(kp[list(RINGS[h])], r)
-        if clearance < min(AIM_MIN_CLEARANCE, deepest):
+        if clearance < INSERT_MIN_CLEARANCE:  # the finger does not fit: keep adjusting
             return None, stands
     # the right arm takes the ring on the table's right, so the arms never cross
     on_right, on_left = sorted(rings, key=lambda h: -aim[h][0])

@@ -60,10 +60,12 @@ KNOT_PULL = 0.08  # m
 KNOT_HELD_MIN_Z = 0.008
 FINGER_RADIUS = 0.008
 RING_MIN_AREA = 8e-4  # m^2 of ring opening on its plane: below this the loop has collapsed flat
-# Film is limp: a closed finger whose path crosses a collapsed loop between its two layers spreads them
-# and goes through, so the hook asks for a crossing this far inside the ring polygon, not a finger-wide
-# hole. A loop pressed flat (area below RING_MIN_AREA) or a crossing outside it still fails.
-INSERT_MIN_CLEARANCE = 0.002
+# The closed finger enters a loop only where the opening admits it: its path must cross the ring polygon
+# at least a finger radius (plus 2 mm) inside the rim. Our film is far stiffer than a real bag's 15-20 um,
+# so a dropped loop stays propped 1-3 cm open where a real one lies flat, and with the earlier 2 mm rule
+# (limp layers spread for the finger) a privileged insert-and-lift right after the drop succeeded in
+# 26-45% of drops against the paper's DI 4%. A loop pressed flat (area below RING_MIN_AREA) fails too.
+INSERT_MIN_CLEARANCE = FINGER_RADIUS + 0.002
 FINGER_LENGTH = 0.09
 POOL = 24  # equality constraints per gripper
 HOME = {"right": np.array([0.45, -0.45, 0.65]), "left": np.array([-0.45, -0.45, 0.65])}
@@ -480,7 +482,7 @@ class BagWorld:
         """Each arm maps to (ring centre c, insertion direction n). The closed gripper starts 0.1 m before c
         (at c - 0.1 n) and travels along n to c + INSERT_DEPTH n. It is on the ring when its path crosses the
         plane of the six simulated ring points inside the ring polygon (``INSERT_MIN_CLEARANCE`` from its
-        rim: limp film layers part for the finger) and no other film lies across the path (a ring flattened
+        rim: the opening admits the finger) and no other film lies across the path (a ring flattened
         under the body, or a path that misses it, fails here); the ring's top film is then tied to the
         finger. Both grippers then go 0.25 m apart and lift to ``lift_height`` in simulation, and the result
         is read off: success when the whole bag and its filler hang clear of the table on both grippers.
