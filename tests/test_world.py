@@ -145,3 +145,38 @@ def test_jaw_capture_misses_above_film_and_catches_below_a_vertex(white_world):
         assert k in set(got.tolist()), f"closing 1 cm below vertex {k} did not capture it"
         # everything captured lies near the jaw box, not across the bag
         assert np.linalg.norm(v[got, :2] - v[k, :2], axis=1).max() < 0.15
+
+
+def test_insert_and_lift_needs_an_opening_that_admits_the_finger(white_world):
+    """The same standing loop is entered at its deepest point and refused at a crossing 6 mm inside its rim,
+    which the closed finger (radius 8 mm) cannot pass without pushing the loop aside."""
+    from iim_lerobot.geometry.planes import fit_ring_plane, point_in_polygon
+    from iim_lerobot.sim.expert import end_action
+    from iim_lerobot.sim.world import FINGER_RADIUS, INSERT_MIN_CLEARANCE, RINGS
+
+    assert INSERT_MIN_CLEARANCE >= FINGER_RADIUS
+    w = white_world
+    w.reset(0, pose="upright")
+    a, stands = end_action(w.vertices)
+    assert stands and a is not None, "a bag set upright must stand with both loops open"
+    kp = w.keypoints_3d()
+    handle = min(RINGS, key=lambda h: float(np.linalg.norm(kp[list(RINGS[h])].mean(axis=0) - a.R)))
+    ring = kp[list(RINGS[handle])]
+    plane = fit_ring_plane(ring)
+    assert point_in_polygon(a.R, ring, plane) > INSERT_MIN_CLEARANCE
+    # bisect along the plane from the aim towards a rim point for a crossing 6 mm inside the rim
+    rim = ring[0] - np.dot(ring[0] - plane["centre"], plane["normal"]) * plane["normal"]
+    lo, hi = 0.0, 1.0
+    for _ in range(40):
+        mid = (lo + hi) / 2
+        if point_in_polygon(a.R + mid * (rim - a.R), ring, plane) > 0.006:
+            lo = mid
+        else:
+            hi = mid
+    narrow = a.R + lo * (rim - a.R)
+    assert abs(point_in_polygon(narrow, ring, plane) - 0.006) < 5e-4
+    refused = w.insert_and_lift({"right": (narrow, a.n_R), "left": (a.L, a.n_L)})
+    assert not refused["success"] and "misses the ring opening" in refused["reason"], refused
+    w.reset(0, pose="upright")
+    lifted = w.insert_and_lift({"right": (a.R, a.n_R), "left": (a.L, a.n_L)})
+    assert lifted["success"], lifted
