@@ -112,7 +112,8 @@ def test_expert_aims_inside_the_workspace_and_finds_a_clear_insertion_path():
     from iim_lerobot.sim.expert import _MESH, aim_in_reach, film_crosses, insertion_path
 
     ring = _circle_ring(np.array([0.39, 0.0, 0.12]), 0.04)
-    aim, clear, deepest = aim_in_reach(ring, fit_ring_plane(ring))
+    aim, clear = aim_in_reach(ring, fit_ring_plane(ring))
+    _, deepest = ring_aim_point(ring, fit_ring_plane(ring))  # the whole opening, workspace or not
     assert aim[0] <= WORKSPACE_HIGH[0] and clear > 0.02
     assert deepest == pytest.approx(0.04 * np.cos(np.pi / 48), abs=2e-3) and deepest > clear  # the centre
     # a film triangle set across the approach of a level insertion blocks it; the path search turns away

@@ -75,16 +75,15 @@ def upright_open(vertices: np.ndarray) -> bool:
     return bool(np.linalg.norm(rings["left"]["centre"] - rings["right"]["centre"]) >= 0.10)
 
 
-def aim_in_reach(ring: np.ndarray, plane: dict) -> tuple[np.ndarray, float, float]:
+def aim_in_reach(ring: np.ndarray, plane: dict) -> tuple[np.ndarray, float]:
     """The deepest point of the ring opening (``ring_aim_point``), or, when that lies outside the workspace,
-    the deepest point of the opening inside it; its clearance (-inf when no point of the opening is in
-    reach); and the clearance of the deepest point of the whole opening."""
+    the deepest point of the opening inside it; and its clearance (-inf when no point of the opening is in
+    reach)."""
     best, deepest = ring_aim_point(ring, plane)
     lo_ws, hi_ws = WORKSPACE_LOW + WORKSPACE_MARGIN, WORKSPACE_HIGH - WORKSPACE_MARGIN
     if np.all((best >= lo_ws) & (best <= hi_ws)):
-        return best, deepest, deepest
-    aim, clearance = ring_aim_point(ring, plane, bounds=(lo_ws, hi_ws))
-    return aim, clearance, deepest
+        return best, deepest
+    return ring_aim_point(ring, plane, bounds=(lo_ws, hi_ws))
 
 
 def film_crosses(vertices: np.ndarray, a: np.ndarray, b: np.ndarray, exclude: np.ndarray) -> bool:
@@ -131,7 +130,7 @@ def end_action(vertices: np.ndarray, require_standing: bool = True) -> tuple[Mac
     kp = vertices[_MESH.keypoint_vertex]
     aim = {}
     for h, r in rings.items():
-        aim[h], clearance, deepest = aim_in_reach(kp[list(RINGS[h])], r)
+        aim[h], clearance = aim_in_reach(kp[list(RINGS[h])], r)
         if clearance < INSERT_MIN_CLEARANCE:  # the finger does not fit: keep adjusting
             return None, stands
     # the right arm takes the ring on the table's right, so the arms never cross
