@@ -152,7 +152,7 @@ def test_insert_and_lift_needs_an_opening_that_admits_the_finger(white_world):
     which the closed finger (radius 8 mm) cannot pass without pushing the loop aside."""
     from iim_lerobot.geometry.planes import fit_ring_plane, point_in_polygon
     from iim_lerobot.sim.expert import end_action
-    from iim_lerobot.sim.world import FINGER_RADIUS, INSERT_MIN_CLEARANCE, RINGS
+    from iim_lerobot.sim.world import FINGER_RADIUS, INSERT_MIN_CLEARANCE, RINGS, aimed_ring
 
     assert INSERT_MIN_CLEARANCE >= FINGER_RADIUS
     w = white_world
@@ -160,8 +160,7 @@ def test_insert_and_lift_needs_an_opening_that_admits_the_finger(white_world):
     a, stands = end_action(w.vertices)
     assert stands and a is not None, "a bag set upright must stand with both loops open"
     kp = w.keypoints_3d()
-    handle = min(RINGS, key=lambda h: float(np.linalg.norm(kp[list(RINGS[h])].mean(axis=0) - a.R)))
-    ring = kp[list(RINGS[handle])]
+    ring = kp[list(RINGS[aimed_ring(kp, a.R)])]
     plane = fit_ring_plane(ring)
     assert point_in_polygon(a.R, ring, plane) > INSERT_MIN_CLEARANCE
     # bisect along the plane from the aim towards a rim point for a crossing 6 mm inside the rim

@@ -503,7 +503,7 @@ class BagWorld:
                     return info
             # Each gripper hooks the ring it is aimed at, whichever handle that is (a bag standing turned
             # round presents its "left" handle to the right arm).
-            handle = min(RINGS, key=lambda h: float(np.linalg.norm(kp[list(RINGS[h])].mean(axis=0) - c)))
+            handle = aimed_ring(kp, c)
             ring = kp[list(RINGS[handle])]
             plane = fit_ring_plane(ring)
             denom = float(np.dot(end - start, plane["normal"]))
@@ -693,6 +693,11 @@ def segment_film_hit(
     if not hits.any():
         return None
     return np.asarray(a, float) + t[hits].min() * dvec
+
+
+def aimed_ring(keypoints: np.ndarray, aim: np.ndarray) -> str:
+    """The handle ring whose keypoint mean is nearest ``aim``: the one a gripper aimed there hooks."""
+    return min(RINGS, key=lambda h: float(np.linalg.norm(keypoints[list(RINGS[h])].mean(axis=0) - aim)))
 
 
 def ring_geometry(vertices: np.ndarray, mesh: BagMesh) -> dict[str, dict]:
