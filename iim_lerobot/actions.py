@@ -127,6 +127,17 @@ class MacroAction:
     n_R: np.ndarray | None = None
     n_L: np.ndarray | None = None
 
+    def grasps(self) -> dict[str, tuple[np.ndarray, float]]:
+        """Arm -> (grasp point, yaw) of a pick-and-place: what ``BagWorld.pick_and_place`` takes."""
+        out = {"right": (self.R, self.theta_R)}
+        if self.kind is Primitive.P2:
+            out["left"] = (self.L, self.theta_L)
+        return out
+
+    def rings(self) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+        """Arm -> (ring aim point, insertion direction) of the end step: what ``insert_and_lift`` takes."""
+        return {"right": (self.R, self.n_R), "left": (self.L, self.n_L)}
+
 
 def encode(a: MacroAction) -> np.ndarray:
     v = np.zeros(ACTION_DIM, dtype=np.float32)

@@ -41,6 +41,27 @@ def test_expert_solves_the_full_task():
     )
 
 
+def test_the_stretched_black_bag_still_hangs_after_the_knot():
+    """The adjusted black bag hangs lowest. On seed 2000 (one grasp) the paper's 0.5 m knot height left its
+    lowest film 2 mm above the table after the knot (the held check failed); at INSERT_LIFT_HEIGHT it
+    ties with a margin."""
+    env = gym.make(
+        "iim/PlasticBag-v0",
+        bag="black",
+        side_views=1,
+        top_size=(24, 32),
+        side_size=(24, 32),
+        wrist_size=(24, 32),
+    )
+    try:
+        info = _run_expert(env, 2000)
+    finally:
+        env.close()
+    knot = info.get("knot") or {}
+    assert info["is_success"], f"stage={info['stage']} lift={info.get('insert_and_lift')} knot={knot}"
+    assert knot["bag_min_z"] > 0.012, knot
+
+
 def test_expert_actions_are_accepted_by_the_env():
     """Every action the expert emits must be valid for the env (seed 2 once hit a rejected p2 at step 3)."""
     env = gym.make("iim/PlasticBag-v0", bag="white", **SMALL)

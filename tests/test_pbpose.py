@@ -16,6 +16,7 @@ import pytest
 
 from iim_lerobot.perception import coco
 from iim_lerobot.perception.pbpose import (
+    FILLER_NAMES,
     KNOT_STATES,
     PLACEMENTS,
     VARIANT_NAMES,
@@ -150,6 +151,41 @@ def test_scene_is_deterministic_per_seed(tiny_frames) -> None:
     finally:
         other.close()
     assert not np.array_equal(diff[0]["observation.keypoints"], again[0]["observation.keypoints"])
+
+
+def test_adjusted_scene_shows_the_bag_the_expert_adjusted_and_lifted() -> None:
+    """A dropped scene the expert adjusts: its pick-and-place steps run, it declares the end, and its own
+    end step lifts the bag: the states the detector meets in the IIM loop. Seed 1 ends after one step."""
+    cfg = PBPoseConfig(
+        variants=("white",),
+        scenes_per_variant=1,
+        views_per_scene=1,
+        image_size=(60, 80),
+        seed=1,
+        p_standing=0.0,
+        p_in_air=1.0,
+        p_adjusted=1.0,
+        max_adjust_steps=3,
+    )
+    plan = scene_plans(cfg)[0]
+    gen = SceneGenerator(cfg)
+    try:
+        f = gen.scene(plan)[0]
+        w = gen.world("white", FILLER_NAMES[int(f["label.filler"][0])])
+        assert int(f["label.adjust_steps"][0]) == 1
+        assert KNOT_STATES[int(f["label.knot_state"][0])] == "initial_stage"
+        assert PLACEMENTS[int(f["label.placement"][0])] == "in_air"
+        assert w.vertices[:, 2].min() > 0.02  # hanging clear of the table on both grippers
+        # the same scene without adjusting is the plain drop, which the expert does not end on
+        plain = SceneGenerator(PBPoseConfig(**{**cfg.to_dict(), "p_adjusted": 0.0}))
+        try:
+            g = plain.scene(plan)[0]
+        finally:
+            plain.close()
+        assert int(g["label.adjust_steps"][0]) == 0
+        assert PLACEMENTS[int(g["label.placement"][0])] == "lying"
+    finally:
+        gen.close()
 
 
 def test_splits_by_seed_and_grey_held_out() -> None:

@@ -177,5 +177,5 @@ def test_insert_and_lift_needs_an_opening_that_admits_the_finger(white_world):
     refused = w.insert_and_lift({"right": (narrow, a.n_R), "left": (a.L, a.n_L)})
     assert not refused["success"] and "misses the ring opening" in refused["reason"], refused
     w.reset(0, pose="upright")
-    lifted = w.insert_and_lift({"right": (a.R, a.n_R), "left": (a.L, a.n_L)})
+    lifted = w.insert_and_lift(a.rings())
     assert lifted["success"], lifted

@@ -39,7 +39,7 @@ def di_rate(variant: str, drops: int, seed0: int = 1000) -> tuple[int, int, int]
         w.reset(s, pose="drop")
         a, _ = end_action(w.vertices, require_standing=False)
         if a is not None:
-            ok_expert += bool(w.insert_and_lift({"right": (a.R, a.n_R), "left": (a.L, a.n_L)})["success"])
+            ok_expert += bool(w.insert_and_lift(a.rings())["success"])
     return ok, ok_expert, drops
 
 

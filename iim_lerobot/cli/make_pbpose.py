@@ -46,6 +46,10 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--seed", type=int, default=d.seed)
     ap.add_argument("--p-standing", type=float, default=d.p_standing)
     ap.add_argument("--p-in-air", type=float, default=d.p_in_air)
+    ap.add_argument(
+        "--p-adjusted", type=float, default=d.p_adjusted, help="share of dropped scenes the expert adjusts"
+    )
+    ap.add_argument("--max-adjust-steps", type=int, default=d.max_adjust_steps)
     ap.add_argument("--fillers", nargs="+", default=list(d.fillers), choices=list(FILLER_NAMES))
     ap.add_argument("--workers", type=int, default=1, help="render scenes in this many processes")
     ap.add_argument("--coco", default=None, help="also export COCO keypoints JSON + PNGs into this folder")
@@ -74,6 +78,8 @@ def main(argv: list[str] | None = None) -> int:
             seed=args.seed,
             p_standing=args.p_standing,
             p_in_air=args.p_in_air,
+            p_adjusted=args.p_adjusted,
+            max_adjust_steps=args.max_adjust_steps,
             fillers=tuple(args.fillers),
         ).validate()
         t0 = time.perf_counter()

@@ -20,6 +20,7 @@ from iim_lerobot.envs.state import (
     STATE_DIM,
     EnvState,
     encode_state,
+    world_state,
 )
 from iim_lerobot.sim import cameras as rig
 from iim_lerobot.sim.variants import BagParams, resolve_bag
@@ -71,16 +72,7 @@ class PlasticBagEnv(gym.Env):
 
     # ------------------------------------------------------------------ observations
     def _state(self) -> EnvState:
-        w = self.world
-        return EnvState(
-            stage=self.stage,
-            grasps=self.grasps,
-            gripper_right=w.gripper_pos("right"),
-            gripper_left=w.gripper_pos("left"),
-            filler_pose=w.filler_pose(),
-            keypoints=w.keypoints_3d(),
-            vertices=w.vertices,
-        )
+        return world_state(self.world, self.stage, self.grasps)
 
     def environment_state(self) -> np.ndarray:
         """The privileged ``environment_state`` row (layout in ``iim_lerobot.envs.state``) of the current
@@ -157,15 +149,12 @@ class PlasticBagEnv(gym.Env):
         success, terminated = False, False
         if self.stage == STAGE_ADJUST:
             if a.kind in (A.Primitive.P1, A.Primitive.P2):
-                grasps = {"right": (a.R, a.theta_R)}
-                if a.kind is A.Primitive.P2:
-                    grasps["left"] = (a.L, a.theta_L)
-                extra.update(w.pick_and_place(grasps, int(a.place)))
+                extra.update(w.pick_and_place(a.grasps(), int(a.place)))
                 self.grasps += 1
                 if self.grasps >= MAX_GRASPS:
                     terminated = True
             else:
-                res = w.insert_and_lift({"right": (a.R, a.n_R), "left": (a.L, a.n_L)})
+                res = w.insert_and_lift(a.rings())
                 extra["insert_and_lift"] = res
                 if self.task == "adjust" or not res["success"]:
                     success, terminated = res["success"], True

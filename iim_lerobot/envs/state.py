@@ -41,6 +41,20 @@ class EnvState:
     vertices: np.ndarray
 
 
+def world_state(world, stage: int = STAGE_ADJUST, grasps: int = 0) -> EnvState:
+    """The ground truth of a ``BagWorld`` as the env reports it (the env and the PBPose generator, which
+    runs the expert outside any env, share it)."""
+    return EnvState(
+        stage=stage,
+        grasps=grasps,
+        gripper_right=world.gripper_pos("right"),
+        gripper_left=world.gripper_pos("left"),
+        filler_pose=world.filler_pose(),
+        keypoints=world.keypoints_3d(),
+        vertices=world.vertices,
+    )
+
+
 def encode_state(s: EnvState) -> np.ndarray:
     return np.concatenate(
         [

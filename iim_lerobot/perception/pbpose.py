@@ -102,6 +102,12 @@ class PBPoseConfig:
         seed: everything (physics, factors, views, splits) follows from it and the scene index.
         p_standing: probability that a scene is set down upright (else dropped from the air).
         p_in_air: probability that a standing scene is then lifted on both grippers (knot initial stage).
+        p_adjusted: probability that a dropped scene is then adjusted by the simulation expert (up to
+            ``max_adjust_steps`` pick-and-place steps, fewer when it declares the end): the partly adjusted
+            and adjusted standing bags the detector meets inside the IIM loop. A bag set upright is not
+            one of them: p2 leaves its handles stretched apart and the body pulled long. An adjusted bag
+            the expert ended on is lifted like a standing one (``p_in_air``), by the expert's end step.
+        max_adjust_steps: the most expert steps of an adjusted scene (drawn uniformly from 1 to this).
         fillers: filled states to draw from (``FILLERS``).
         split_fractions: train / val / test share of the scenes of each variant.
     """
@@ -113,6 +119,8 @@ class PBPoseConfig:
     seed: int = 0
     p_standing: float = 0.5
     p_in_air: float = 0.3
+    p_adjusted: float = 0.5
+    max_adjust_steps: int = 6
     fillers: tuple[str, ...] = FILLER_NAMES
     split_fractions: tuple[float, float, float] = (0.8, 0.1, 0.1)
 
@@ -134,7 +142,9 @@ class PBPoseConfig:
         h, w = self.image_size
         if not (16 <= h <= 480 and 16 <= w <= 640):
             raise ValueError(f"PBPoseConfig.image_size={self.image_size} must lie within 16x16 .. 480x640")
-        for name in ("p_standing", "p_in_air"):
+        if self.max_adjust_steps < 1:
+            raise ValueError(f"PBPoseConfig.max_adjust_steps={self.max_adjust_steps} must be >= 1")
+        for name in ("p_standing", "p_in_air", "p_adjusted"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"PBPoseConfig.{name}={getattr(self, name)} must lie in [0, 1]")
         fr = self.split_fractions
@@ -342,8 +352,14 @@ class SceneGenerator:
         w = self.world(plan.variant, filler)
         want_upright = bool(rng.random() < cfg.p_standing)
         want_air = want_upright and bool(rng.random() < cfg.p_in_air)
+        # Adjusting draws from a stream of its own, so that p_adjusted = 0 gives the scenes made before it
+        adj_rng = np.random.default_rng([cfg.seed, plan.index, 1])
+        adjust_steps = 0
+        if not want_upright and adj_rng.random() < cfg.p_adjusted:
+            adjust_steps = int(adj_rng.integers(1, cfg.max_adjust_steps + 1))
+            want_air = bool(adj_rng.random() < cfg.p_in_air)
         perms = self._perms[(plan.variant, filler)]
-        knot = self._make_state(w, rng, want_upright, want_air)
+        knot, adjusted = self._make_state(w, rng, want_upright, want_air, adjust_steps)
         placement = self._placement(w, knot)
         background = self._set_background(w, rng)
         const = {
@@ -354,6 +370,7 @@ class SceneGenerator:
             "label.background": background,
             "label.split": SPLITS.index(plan.split),
             "label.scene": plan.index,
+            "label.adjust_steps": adjusted,
         }
         frames = []
         for _ in range(cfg.views_per_scene):
@@ -363,8 +380,12 @@ class SceneGenerator:
             frames.append(frame)
         return frames
 
-    def _make_state(self, w: Any, rng: np.random.Generator, upright: bool, air: bool) -> int:
-        """Reset (retrying seeds drawn from ``rng`` while the world reports a failure), optionally lift."""
+    def _make_state(
+        self, w: Any, rng: np.random.Generator, upright: bool, air: bool, adjust_steps: int = 0
+    ) -> tuple[int, int]:
+        """Reset (retrying seeds drawn from ``rng`` while the world reports a failure), optionally adjust
+        (at most ``adjust_steps`` expert steps), optionally lift. Returns the knot state and the number of
+        expert pick-and-place steps executed."""
         from iim_lerobot.geometry.planes import ring_aim_point
         from iim_lerobot.sim.world import ring_geometry
 
@@ -373,6 +394,16 @@ class SceneGenerator:
             w.reset(physics_seed, pose="upright" if upright else "drop")
             if not w.health.ok:
                 continue
+            if adjust_steps:
+                done, end = self._adjust(w, adjust_steps)
+                if not w.health.ok:
+                    continue
+                if air and end is not None:
+                    info = w.insert_and_lift(end.rings())
+                    if not (info["success"] and w.health.ok):
+                        continue  # a failed lift leaves a half-moved bag: draw this scene's state again
+                    return KNOT_STATES.index("initial_stage"), done
+                return KNOT_STATES.index("untied"), done
             if air and w.standing_pose()[0]:
                 v = w.vertices
                 rings = ring_geometry(v, w.mesh)
@@ -380,15 +411,34 @@ class SceneGenerator:
                 aims = {h: ring_aim_point(kp[list(RINGS[h])], rings[h])[0] for h in rings}
                 info = w.insert_and_lift({h: (aims[h], -rings[h]["normal"]) for h in rings})
                 if info["success"] and w.health.ok:
-                    return KNOT_STATES.index("initial_stage")
+                    return KNOT_STATES.index("initial_stage"), 0
                 # a failed lift leaves a half-moved bag: start this scene's state over, on the table
                 w.reset(physics_seed, pose="upright")
                 if not w.health.ok:
                     continue
-            return KNOT_STATES.index("untied")
+            return KNOT_STATES.index("untied"), 0
         raise RuntimeError(
             f"bag world kept failing to reset ({w.health.notes[-3:]}); last seed {physics_seed}"
         )
+
+    @staticmethod
+    def _adjust(w: Any, max_steps: int) -> tuple[int, Any]:
+        """The simulation expert's pick-and-place steps on the world's bag, at most ``max_steps``; returns
+        the steps executed and the expert's end action (None when it had not declared the end)."""
+        from iim_lerobot.actions import Primitive, decode
+        from iim_lerobot.envs.state import encode_state, world_state
+        from iim_lerobot.sim.expert import expert_action_from_state
+
+        for k in range(max_steps + 1):
+            a = decode(expert_action_from_state(encode_state(world_state(w, grasps=k))))
+            if a.kind is Primitive.END:
+                return k, a
+            if k == max_steps:
+                break
+            w.pick_and_place(a.grasps(), int(a.place))
+            if not w.health.ok:
+                return k + 1, None
+        return max_steps, None
 
     @staticmethod
     def _placement(w: Any, knot: int) -> int:
@@ -513,6 +563,7 @@ def dataset_features(cfg: PBPoseConfig) -> dict[str, dict]:
         "label.background": label(BACKGROUNDS),
         "label.split": label(SPLITS),
         "label.scene": {"dtype": "int64", "shape": (1,), "names": None},
+        "label.adjust_steps": {"dtype": "int64", "shape": (1,), "names": None},
         "label.area": floats(("mask_pixels",)),
         "label.illumination": floats(ILLUMINATION_NAMES),
         "label.view": floats(VIEW_NAMES),
@@ -593,6 +644,10 @@ def write_dataset(
             ):
                 c = counts.setdefault(key, {})
                 name = names[int(frames[0][f"label.{key}"][0])]
+                c[name] = c.get(name, 0) + 1
+            if frames[0]["label.adjust_steps"][0] > 0:
+                c = counts.setdefault("adjusted", {})
+                name = PLACEMENTS[int(frames[0]["label.placement"][0])]
                 c[name] = c.get(name, 0) + 1
             if progress:
                 done = plan.index + 1

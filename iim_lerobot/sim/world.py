@@ -43,7 +43,11 @@ PLACE_POINTS = {-1: np.array([-0.15, 0.0]), 1: np.array([0.15, 0.0])}
 INSERT_APPROACH = 0.10  # m, start of the insertion before the ring centre (paper)
 INSERT_DEPTH = 0.05  # m, how far past the ring centre the gripper goes
 INSERT_SPACING = 0.25  # m, gripper distance while lifting (paper)
-INSERT_LIFT_HEIGHT = 0.50  # m (paper); a parameter of insert_and_lift
+# The knot's working height, a parameter of insert_and_lift. The paper lifts to 0.5 m; here the longest,
+# most stretched bag (black, after adjusting) then hangs 2-3 cm above the table, and knot action 1's draw
+# lowers it onto the table (expert full-task FSR 5/12 on black, all failures the held check). At 0.55 m,
+# the p1 / p2 lift height, the same episodes tie 11/12 and both arms still reach every knot pose.
+INSERT_LIFT_HEIGHT = 0.55  # m
 KNOT_POINT = (0.0, 0.0)  # table xy under the midpoint of the two grippers after insert-and-lift
 JAW_HALF = np.array([0.04, 0.011])  # closing axis, pad width (m)
 JAW_BELOW, JAW_ABOVE = 0.005, 0.035
@@ -56,7 +60,8 @@ KNOT_DRAW = np.array([0.06, 0.0, 0.02])
 KNOT_BACK_OFF = np.array([-0.06, -0.08, 0.0])
 KNOT_PULL = 0.08  # m
 # After the pull the bag must still hang: its lowest film above this (film resting on the table sits at
-# its 3 mm radius; a bag hanging from 0.5 m just clears the table, so 2 cm would fail held bags)
+# its 3 mm radius; a long bag hanging from the knot height just clears the table, so 2 cm would fail held
+# bags)
 KNOT_HELD_MIN_Z = 0.008
 FINGER_RADIUS = 0.008
 RING_MIN_AREA = 8e-4  # m^2 of ring opening on its plane: below this the loop has collapsed flat
@@ -486,7 +491,8 @@ class BagWorld:
         under the body, or a path that misses it, fails here); the ring's top film is then tied to the
         finger. Both grippers then go 0.25 m apart and lift to ``lift_height`` in simulation, and the result
         is read off: success when the whole bag and its filler hang clear of the table on both grippers.
-        The paper's 0.5 m lifts every variant here clear of the table, so it is the default."""
+        The default is ``INSERT_LIFT_HEIGHT`` (0.55 m; the paper's 0.5 m leaves a stretched black bag too low
+        for the knot, see there)."""
         from iim_lerobot.geometry.planes import fit_ring_plane, point_in_polygon
 
         d = self.data

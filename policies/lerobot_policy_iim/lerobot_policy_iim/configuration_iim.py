@@ -94,7 +94,7 @@ class IIMConfig(PreTrainedConfig):
     fixed_grasp_height: float = 0.03
     grasp_below_surface: float = GRASP_BELOW
     calibration_file: str | None = None
-    hkt_goal_offsets: tuple[float, ...] = (-0.026, -0.023, 0.048, -0.003, 0.196, -0.242)
+    hkt_goal_offsets: tuple[float, ...] = (-0.026, -0.023, 0.048, -0.002, 0.195, -0.240)
     seed: int = 0
     sfm_preset: str = "fast"
     sfm_threads: int = 1

@@ -17,7 +17,7 @@ WRIST_RIGHT_KEY = "observation.images.wrist_right"
 WRIST_LEFT_KEY = "observation.images.wrist_left"
 # Mean goal (m) of knot action 1 and of knot action 2 of the simulation expert over 180 in-air starts (60 of
 # each trained bag; spread 1.7 cm for action 1, 10 cm for action 2).
-SIM_MEAN_KNOT_GOALS = (-0.151, -0.023, 0.548, -0.094, 0.173, 0.326)
+SIM_MEAN_KNOT_GOALS = (-0.151, -0.023, 0.598, -0.093, 0.172, 0.378)
 
 
 @PreTrainedConfig.register_subclass("iim_primitive")
