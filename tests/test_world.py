@@ -53,6 +53,31 @@ def test_drop_is_deterministic_per_seed(white_world):
     assert np.abs(a - c).max() > 1e-3
 
 
+def test_snapshot_restores_the_bag_across_filler_models(white_world):
+    """restore puts the bag back even after a reset switched to the other filler's model, and the same
+    pick-and-place from the restored state ends where it ended the first time."""
+    from iim_lerobot.sim.expert import expert_action
+
+    w = white_world
+    seeds = [s for s in range(20) if np.random.default_rng(s).integers(len(w.params.fillers)) == 0][:1]
+    other = [s for s in range(20) if np.random.default_rng(s).integers(len(w.params.fillers)) == 1][:1]
+    w.reset(seeds[0])
+    before = w.vertices
+    snap = w.snapshot()
+    from iim_lerobot.envs.state import encode_state, world_state
+
+    a = expert_action(encode_state(world_state(w)))
+    w.pick_and_place(a.grasps(), int(a.place))
+    first = w.vertices
+    assert np.abs(first - before).max() > 0.05  # the bag was moved
+    w.reset(other[0])
+    assert w.filler_index != snap.filler_index
+    w.restore(snap)
+    np.testing.assert_array_equal(w.vertices, before)
+    w.pick_and_place(a.grasps(), int(a.place))
+    np.testing.assert_array_equal(w.vertices, first)
+
+
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_drop_is_healthy(white_world, seed):
     w = white_world

@@ -70,6 +70,49 @@ def expert_asr(variant: str, episodes: int, seed0: int = 0) -> dict:
     }
 
 
+END_NOISE_SIGMAS_MM = (0.0, 5.0, 10.0, 20.0, 30.0)
+
+
+def end_step_noise(
+    variant: str, episodes: int, sigmas_mm: tuple[float, ...] = END_NOISE_SIGMAS_MM, draws: int = 4
+) -> dict[float, tuple[int, int]]:
+    """How good the learned end step's skeleton must be. At each state where the expert declares the end
+    (adjust task, seeds 0..episodes-1), the paper's end step (``planning.insertion``: TLS ring planes,
+    deepest point) is planned from the ground-truth 3-D keypoints plus Gaussian noise of sigma per
+    coordinate and executed, ``draws`` times per sigma from one snapshot. Returns sigma -> (lifted, tried)."""
+    from iim_lerobot.actions import Primitive, decode
+    from iim_lerobot.envs.plastic_bag import PlasticBagEnv
+    from iim_lerobot.planning.insertion import end_action_from_skeleton
+    from iim_lerobot.sim.expert import expert_action_from_state
+
+    tiny = (24, 32)
+    env = PlasticBagEnv(
+        task="adjust", bag=variant, side_views=1, top_size=tiny, side_size=tiny, wrist_size=tiny
+    )
+    w, rng = env.world, np.random.default_rng(0)
+    tally = {s: [0, 0] for s in sigmas_mm}
+    for seed in tqdm(range(episodes), desc=f"end noise {variant}", leave=False):
+        obs, _ = env.reset(seed=seed)
+        done = False
+        while not done:
+            vec = expert_action_from_state(obs["environment_state"])
+            if decode(vec).kind is Primitive.END:
+                break
+            obs, _, term, trunc, _ = env.step(vec)
+            done = term or trunc
+        if done:
+            continue  # the expert did not stand this bag within the grasp limit
+        snap, kp = w.snapshot(), w.keypoints_3d()
+        for s in sigmas_mm:
+            for _ in range(draws if s > 0 else 1):
+                w.restore(snap)
+                act, _ = end_action_from_skeleton(kp + rng.normal(0.0, s / 1000.0, kp.shape))
+                tally[s][0] += bool(act is not None and w.insert_and_lift(act.rings())["success"])
+                tally[s][1] += 1
+    env.close()
+    return {s: (k, n) for s, (k, n) in tally.items()}
+
+
 def speed(variant: str = "white", n: int = 3) -> dict:
     from iim_lerobot.envs.plastic_bag import PlasticBagEnv
     from iim_lerobot.sim.expert import expert_action
@@ -100,6 +143,13 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--variants", nargs="+", default=list(VARIANTS))
     ap.add_argument("--skip-di", action="store_true")
     ap.add_argument("--episodes", type=int, default=0, help="expert adjust-task episodes per variant (ASR)")
+    ap.add_argument(
+        "--end-noise",
+        type=int,
+        default=0,
+        metavar="N",
+        help="N expert end states per variant: lift rate of the paper's end step from noisy true keypoints",
+    )
     args = ap.parse_args(argv)
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     print(f"mujoco {mujoco.__version__}, one thread")
@@ -129,6 +179,11 @@ def main(argv: list[str] | None = None) -> None:
                 f"grasps mean {r['grasps_mean']:.1f} median {r['grasps_median']:.0f} (paper ~4), "
                 f"{r['episode_s']:.1f} s/episode{flag}"
             )
+    if args.end_noise:
+        for v in args.variants:
+            res = end_step_noise(v, args.end_noise)
+            cells = ", ".join(f"{s:g} mm {100 * k / max(n, 1):.0f}% ({k}/{n})" for s, (k, n) in res.items())
+            print(f"end step from true keypoints + noise (sigma per coordinate), {v:6s}: {cells}")
 
 
 if __name__ == "__main__":

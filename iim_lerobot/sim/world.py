@@ -93,6 +93,23 @@ class Health:
         return not (self.unstable or self.filler_out or self.off_table)
 
 
+@dataclass(frozen=True)
+class WorldSnapshot:
+    """Everything ``BagWorld.restore`` needs to put the world back: the active filler's model, MuJoCo's
+    integration state, and the model fields the primitives rewrite (finger contacts, the hold anchors)."""
+
+    filler_index: int
+    state: np.ndarray
+    geom_contype: np.ndarray
+    geom_conaffinity: np.ndarray
+    eq_obj2id: np.ndarray
+    eq_data: np.ndarray
+    flexvert_xpos: np.ndarray
+    held: dict
+    hooked: dict
+    health: Health
+
+
 def _fmt(a) -> str:
     return " ".join(f"{v:.6g}" for v in np.ravel(a))
 
@@ -238,6 +255,48 @@ class BagWorld:
     def _set_vertices(self, world_pos: np.ndarray) -> None:
         for k in range(3):
             self.data.qpos[self.vert_qadr + k] = world_pos[:, k] - self.vert_pos0[:, k]
+
+    # ----------------------------------------------------------------- snapshots
+    _STATE = mujoco.mjtState.mjSTATE_INTEGRATION
+
+    def snapshot(self) -> WorldSnapshot:
+        """The current state, to try several actions from one bag state (e.g. one end step from several
+        skeletons). The world keeps one model per filler, so a raw ``mj_getState`` of a model fetched
+        before a ``reset`` may belong to another filler: use this instead."""
+        import copy
+
+        m, d = self.model, self.data
+        st = np.empty(mujoco.mj_stateSize(m, self._STATE))
+        mujoco.mj_getState(m, d, st, self._STATE)
+        return WorldSnapshot(
+            self.filler_index,
+            st,
+            m.geom_contype.copy(),
+            m.geom_conaffinity.copy(),
+            m.eq_obj2id.copy(),
+            m.eq_data.copy(),
+            d.flexvert_xpos.copy(),
+            {a: v.copy() for a, v in self.held.items()},
+            dict(self.hooked),
+            copy.deepcopy(self.health),
+        )
+
+    def restore(self, snap: WorldSnapshot) -> None:
+        import copy
+
+        self._use(snap.filler_index)
+        m, d = self.model, self.data
+        m.geom_contype[:], m.geom_conaffinity[:] = snap.geom_contype, snap.geom_conaffinity
+        m.eq_obj2id[:], m.eq_data[:] = snap.eq_obj2id, snap.eq_data
+        mujoco.mj_setState(m, d, snap.state, self._STATE)
+        mujoco.mj_forward(m, d)
+        # Between steps the world reads the vertex positions MuJoCo computed at the start of the last step
+        # (one step behind qpos); the grasp capture reads them, so they are put back as they were, or a
+        # replayed primitive would capture a slightly different film and drift off.
+        d.flexvert_xpos[:] = snap.flexvert_xpos
+        self.held = {a: v.copy() for a, v in snap.held.items()}
+        self.hooked = dict(snap.hooked)
+        self.health = copy.deepcopy(snap.health)
 
     # ----------------------------------------------------------------- reset
     def reset(self, seed: int, pose: str = "drop") -> None:
