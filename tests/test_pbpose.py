@@ -6,6 +6,7 @@ import json
 import os
 import subprocess
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -156,17 +157,10 @@ def test_scene_is_deterministic_per_seed(tiny_frames) -> None:
 def test_adjusted_scene_shows_the_bag_the_expert_adjusted_and_lifted() -> None:
     """A dropped scene the expert adjusts: its pick-and-place steps run, it declares the end, and its own
     end step lifts the bag: the states the detector meets in the IIM loop. Seed 1 ends after one step."""
-    cfg = PBPoseConfig(
-        variants=("white",),
-        scenes_per_variant=1,
-        views_per_scene=1,
-        image_size=(60, 80),
-        seed=1,
-        p_standing=0.0,
-        p_in_air=1.0,
-        p_adjusted=1.0,
-        max_adjust_steps=3,
-    )
+    cfg = replace(
+        TINY, variants=("white",), scenes_per_variant=1, views_per_scene=1, seed=1, p_standing=0.0,
+        p_adjusted=1.0, max_adjust_steps=3,
+    )  # fmt: skip
     plan = scene_plans(cfg)[0]
     gen = SceneGenerator(cfg)
     try:
