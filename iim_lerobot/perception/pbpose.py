@@ -359,7 +359,7 @@ class SceneGenerator:
             adjust_steps = int(adj_rng.integers(1, cfg.max_adjust_steps + 1))
             want_air = bool(adj_rng.random() < cfg.p_in_air)
         perms = self._perms[(plan.variant, filler)]
-        knot, adjusted = self._make_state(w, rng, want_upright, want_air, adjust_steps)
+        knot, steps_run = self._make_state(w, rng, want_upright, want_air, adjust_steps)
         placement = self._placement(w, knot)
         background = self._set_background(w, rng)
         const = {
@@ -370,7 +370,7 @@ class SceneGenerator:
             "label.background": background,
             "label.split": SPLITS.index(plan.split),
             "label.scene": plan.index,
-            "label.adjust_steps": adjusted,
+            "label.adjust_steps": steps_run,
         }
         frames = []
         for _ in range(cfg.views_per_scene):
