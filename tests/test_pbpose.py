@@ -171,7 +171,7 @@ def test_adjusted_scene_shows_the_bag_the_expert_adjusted_and_lifted() -> None:
         assert PLACEMENTS[int(f["label.placement"][0])] == "in_air"
         assert w.vertices[:, 2].min() > 0.02  # hanging clear of the table on both grippers
         # the same scene without adjusting is the plain drop, which the expert does not end on
-        plain = SceneGenerator(PBPoseConfig(**{**cfg.to_dict(), "p_adjusted": 0.0}))
+        plain = SceneGenerator(replace(cfg, p_adjusted=0.0))
         try:
             g = plain.scene(plan)[0]
         finally:

@@ -56,21 +56,20 @@ def test_drop_is_deterministic_per_seed(white_world):
 def test_snapshot_restores_the_bag_across_filler_models(white_world):
     """restore puts the bag back even after a reset switched to the other filler's model, and the same
     pick-and-place from the restored state ends where it ended the first time."""
+    from iim_lerobot.envs.state import encode_state, world_state
     from iim_lerobot.sim.expert import expert_action
 
     w = white_world
-    seeds = [s for s in range(20) if np.random.default_rng(s).integers(len(w.params.fillers)) == 0][:1]
-    other = [s for s in range(20) if np.random.default_rng(s).integers(len(w.params.fillers)) == 1][:1]
-    w.reset(seeds[0])
+    # reset draws the seed's filler first: one seed per filler model
+    seed_of = {int(np.random.default_rng(s).integers(len(w.params.fillers))): s for s in range(20, -1, -1)}
+    w.reset(seed_of[0])
     before = w.vertices
     snap = w.snapshot()
-    from iim_lerobot.envs.state import encode_state, world_state
-
     a = expert_action(encode_state(world_state(w)))
     w.pick_and_place(a.grasps(), int(a.place))
     first = w.vertices
     assert np.abs(first - before).max() > 0.05  # the bag was moved
-    w.reset(other[0])
+    w.reset(seed_of[1])
     assert w.filler_index != snap.filler_index
     w.restore(snap)
     np.testing.assert_array_equal(w.vertices, before)

@@ -16,6 +16,7 @@ Physical versus modelled, stated plainly:
 
 from __future__ import annotations
 
+import copy
 import os
 from dataclasses import dataclass, field
 
@@ -263,8 +264,6 @@ class BagWorld:
         """The current state, to try several actions from one bag state (e.g. one end step from several
         skeletons). The world keeps one model per filler, so a raw ``mj_getState`` of a model fetched
         before a ``reset`` may belong to another filler: use this instead."""
-        import copy
-
         m, d = self.model, self.data
         st = np.empty(mujoco.mj_stateSize(m, self._STATE))
         mujoco.mj_getState(m, d, st, self._STATE)
@@ -282,8 +281,6 @@ class BagWorld:
         )
 
     def restore(self, snap: WorldSnapshot) -> None:
-        import copy
-
         self._use(snap.filler_index)
         m, d = self.model, self.data
         m.geom_contype[:], m.geom_conaffinity[:] = snap.geom_contype, snap.geom_conaffinity
