@@ -139,6 +139,8 @@ def test_errors_name_what_is_wrong() -> None:
         IIMPolicy(IIMConfig(baseline="iim", parts={k: v for k, v in tiny_parts().items() if k != "gcn"}))
     with pytest.raises(ValueError, match="baseline"):
         IIMConfig(baseline="vbe")
+    with pytest.raises(ValueError, match="insert_normal='pca'"):
+        IIMConfig(insert_normal="pca")
     with pytest.raises(ValueError, match="view='top'"):
         IIMPolicy(IIMConfig(baseline="vbe_t", parts=tiny_parts("side"), depth_source="fixed"))
     pol = make_policy("iim")
@@ -194,6 +196,16 @@ def test_end_step_from_exact_detections_is_the_experts_insertion(white_world) ->
         assert np.degrees(np.arccos(np.clip(np.dot(got / np.linalg.norm(got), ref), -1, 1))) < 2.0
     res = w.insert_and_lift({"right": (a[R], a[13:16]), "left": (a[L], a[16:19])})
     assert res["success"], res
+    # --policy.insert_normal=ring_axis: the same aims, each arm entering along the line to the other ring
+    pol.config.insert_normal = "ring_axis"
+    pol.reset()
+    b = pol.select_action(obs)[0].numpy()
+    np.testing.assert_allclose(b[R], a[R], atol=1e-9)
+    np.testing.assert_allclose(b[16:19], -b[13:16], atol=1e-6)
+    assert b[15] == 0.0
+    # along the ring centres' line, which runs within a few degrees of the line between the aims
+    across = np.array([*(b[L] - b[R])[:2], 0.0])
+    assert np.degrees(np.arccos(np.dot(b[13:16], across) / np.linalg.norm(across))) < 3.0
 
 
 @pytest.mark.parametrize(("gap_px", "kind"), [(6, Primitive.P1), (20, Primitive.P2)])

@@ -129,3 +129,51 @@ def test_expert_aims_inside_the_workspace_and_finds_a_clear_insertion_path():
     start = aim - 0.1 * n
     assert not film_crosses(verts, start, aim, np.array([], int))
     assert abs(float(n @ normal)) >= 0.4  # still crosses the loop's plane steeply enough
+
+
+def _narrow_skeleton() -> np.ndarray:
+    """Two handle loops standing in the planes x = -0.12 and x = +0.12 (their normals along x, as at a
+    standing bag's end state): tall (8 cm) and narrow (2.4 cm across), the body between them."""
+    from iim_lerobot.skeleton import BODY, NUM_KEYPOINTS, RINGS
+
+    pts = np.zeros((NUM_KEYPOINTS, 3))
+    loop = np.array(
+        [[-0.012, 0.00], [-0.012, 0.05], [-0.006, 0.08], [0.006, 0.08], [0.012, 0.05], [0.012, 0.0]]
+    )
+    for x0, ring in ((-0.12, RINGS["left"]), (0.12, RINGS["right"])):
+        pts[list(ring)] = np.column_stack([np.full(6, x0), loop[:, 0], 0.30 + loop[:, 1]])
+    pts[list(BODY)] = np.column_stack(
+        [np.linspace(-0.1, 0.1, len(BODY)), np.zeros(len(BODY)), np.full(len(BODY), 0.15)]
+    )
+    return pts
+
+
+def _angle_deg(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.degrees(np.arccos(np.clip(a @ b / np.linalg.norm(a) / np.linalg.norm(b), -1.0, 1.0))))
+
+
+def test_ring_axis_insertion_is_steady_where_the_tls_normal_of_a_narrow_loop_is_not():
+    from iim_lerobot.planning.insertion import end_action_from_skeleton
+
+    exact = _narrow_skeleton()
+    tls, _ = end_action_from_skeleton(exact)
+    axis, _ = end_action_from_skeleton(exact, normal="ring_axis")
+    # exact points: both enter each loop along x, towards the other loop, at the same aim points
+    np.testing.assert_allclose(tls.n_R, [-1.0, 0.0, 0.0], atol=1e-6)
+    np.testing.assert_allclose(tls.n_L, [1.0, 0.0, 0.0], atol=1e-6)
+    np.testing.assert_allclose(axis.n_R, tls.n_R, atol=1e-9)
+    np.testing.assert_allclose(axis.n_L, tls.n_L, atol=1e-9)
+    np.testing.assert_allclose(axis.R, tls.R, atol=1e-9)
+    # 1 cm noise per coordinate, about what a triangulated learned skeleton carries
+    rng = np.random.default_rng(0)
+    err = {"tls": [], "ring_axis": []}
+    for _ in range(50):
+        noisy = exact + rng.normal(0.0, 0.01, exact.shape)
+        for how in err:
+            act, why = end_action_from_skeleton(noisy, normal=how)
+            assert act is not None, why
+            err[how].append((_angle_deg(act.n_R, tls.n_R) + _angle_deg(act.n_L, tls.n_L)) / 2)
+    tls_err, axis_err = float(np.mean(err["tls"])), float(np.mean(err["ring_axis"]))
+    assert axis_err < 6.0 and tls_err > 3 * axis_err, (tls_err, axis_err)
+    with pytest.raises(ValueError, match="normal='pca'"):
+        end_action_from_skeleton(exact, normal="pca")

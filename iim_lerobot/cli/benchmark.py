@@ -17,6 +17,7 @@ import numpy as np  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
 from iim_lerobot.envs.plastic_bag import MAX_GRASPS  # noqa: E402
+from iim_lerobot.planning.insertion import INSERT_NORMALS  # noqa: E402
 from iim_lerobot.sim.variants import VARIANTS  # noqa: E402
 from iim_lerobot.sim.world import ARMS, BagWorld  # noqa: E402
 
@@ -74,12 +75,18 @@ END_NOISE_SIGMAS_MM = (0.0, 5.0, 10.0, 20.0, 30.0)
 
 
 def end_step_noise(
-    variant: str, episodes: int, sigmas_mm: tuple[float, ...] = END_NOISE_SIGMAS_MM, draws: int = 4
-) -> dict[float, tuple[int, int]]:
+    variant: str,
+    episodes: int,
+    sigmas_mm: tuple[float, ...] = END_NOISE_SIGMAS_MM,
+    draws: int = 4,
+    normals: tuple[str, ...] = ("tls",),
+) -> dict[tuple[str, float], tuple[int, int]]:
     """How good the learned end step's skeleton must be. At each state where the expert declares the end
     (adjust task, seeds 0..episodes-1), the paper's end step (``planning.insertion``: TLS ring planes,
     deepest point) is planned from the ground-truth 3-D keypoints plus Gaussian noise of sigma per
-    coordinate and executed, ``draws`` times per sigma from one snapshot. Returns sigma -> (lifted, tried)."""
+    coordinate and executed, ``draws`` times per sigma from one snapshot, once per insertion ``normals``
+    (``planning.insertion.INSERT_NORMALS``) on the same noisy skeleton. Returns (normal, sigma) -> (lifted,
+    tried)."""
     from iim_lerobot.actions import Primitive, decode
     from iim_lerobot.envs.plastic_bag import PlasticBagEnv
     from iim_lerobot.planning.insertion import end_action_from_skeleton
@@ -90,7 +97,7 @@ def end_step_noise(
         task="adjust", bag=variant, side_views=1, top_size=tiny, side_size=tiny, wrist_size=tiny
     )
     w, rng = env.world, np.random.default_rng(0)
-    tally = {s: [0, 0] for s in sigmas_mm}
+    tally = {(h, s): [0, 0] for h in normals for s in sigmas_mm}
     for seed in tqdm(range(episodes), desc=f"end noise {variant}", leave=False):
         obs, _ = env.reset(seed=seed)
         done = False
@@ -105,12 +112,14 @@ def end_step_noise(
         snap, kp = w.snapshot(), w.keypoints_3d()
         for s in sigmas_mm:
             for _ in range(draws if s > 0 else 1):
-                w.restore(snap)
-                act, _ = end_action_from_skeleton(kp + rng.normal(0.0, s / 1000.0, kp.shape))
-                tally[s][0] += bool(act is not None and w.insert_and_lift(act.rings())["success"])
-                tally[s][1] += 1
+                noisy = kp + rng.normal(0.0, s / 1000.0, kp.shape)
+                for h in normals:
+                    w.restore(snap)
+                    act, _ = end_action_from_skeleton(noisy, normal=h)
+                    tally[h, s][0] += bool(act is not None and w.insert_and_lift(act.rings())["success"])
+                    tally[h, s][1] += 1
     env.close()
-    return {s: (k, n) for s, (k, n) in tally.items()}
+    return {key: (k, n) for key, (k, n) in tally.items()}
 
 
 def speed(variant: str = "white", n: int = 3) -> dict:
@@ -181,9 +190,12 @@ def main(argv: list[str] | None = None) -> None:
             )
     if args.end_noise:
         for v in args.variants:
-            res = end_step_noise(v, args.end_noise)
-            cells = ", ".join(f"{s:g} mm {100 * k / max(n, 1):.0f}% ({k}/{n})" for s, (k, n) in res.items())
-            print(f"end step from true keypoints + noise (sigma per coordinate), {v:6s}: {cells}")
+            res = end_step_noise(v, args.end_noise, normals=INSERT_NORMALS)
+            for h in INSERT_NORMALS:
+                rates = {s: kn for (g, s), kn in res.items() if g == h}
+                cells = [f"{s:g} mm {100 * k / max(n, 1):.0f}% ({k}/{n})" for s, (k, n) in rates.items()]
+                print(f"end step from true keypoints + noise (sigma per coord.), {v}, {h} normal:", end=" ")
+                print(", ".join(cells))
 
 
 if __name__ == "__main__":

@@ -12,6 +12,13 @@ from iim_lerobot.geometry.planes import fit_ring_plane, ring_aim_point
 from iim_lerobot.skeleton import BODY, NUM_KEYPOINTS, RINGS
 
 MAX_INSERT_TILT_DEG = 45.0
+# How the learned end step orients each insertion. "tls": the paper's TLS-plane normal. "ring_axis": the
+# horizontal line through the two ring centres, each ring entered from its outer side; it keeps the TLS
+# plane's deepest point as the aim. Why the choice: a learned skeleton's rings come out collapsed towards a
+# line (middle singular value 10-40 mm, the true rings' 30-80 mm), which fixes a ring's centre far better
+# than its plane: at the expert's end states their TLS normals were 20-90 degrees off, the ring axis 10-60.
+# From exact keypoints the TLS normal is the better one (README, "Table 1 in simulation").
+INSERT_NORMALS = ("tls", "ring_axis")
 
 
 def insertion_direction(outward_normal: np.ndarray) -> np.ndarray:
@@ -39,13 +46,16 @@ def turned(n: np.ndarray, yaw: float = 0.0, tilt: float = 0.0) -> np.ndarray:
     return m / np.linalg.norm(m)
 
 
-def end_action_from_skeleton(points19: np.ndarray) -> tuple[MacroAction | None, str]:
+def end_action_from_skeleton(points19: np.ndarray, normal: str = "tls") -> tuple[MacroAction | None, str]:
     """Insert-and-lift from a 3-D skeleton (19, 3) in the table frame: each ring's TLS plane, its normal
     turned away from the body, the deepest point of its opening as the aim; the right arm takes the ring
-    on the table's right (larger x) so the arms never cross.
+    on the table's right (larger x) so the arms never cross. ``normal`` (one of ``INSERT_NORMALS``) picks
+    the insertion direction: the TLS normal (the paper; default) or the ring axis (see there).
 
     Returns the action, or None and the reason when a ring has fewer than 3 finite points, a degenerate
     plane, or an aim point outside the workspace."""
+    if normal not in INSERT_NORMALS:
+        raise ValueError(f"end_action_from_skeleton: normal={normal!r} must be one of {INSERT_NORMALS}")
     pts = np.asarray(points19, dtype=float)
     if pts.shape != (NUM_KEYPOINTS, 3):
         raise ValueError(f"end_action_from_skeleton: points19 must be ({NUM_KEYPOINTS}, 3), got {pts.shape}")
@@ -54,7 +64,7 @@ def end_action_from_skeleton(points19: np.ndarray) -> tuple[MacroAction | None, 
     if len(body) == 0:
         return None, "no finite body keypoint to orient the ring normals"
     away = body.mean(axis=0)
-    aims, normals = {}, {}
+    aims, normals, centres = {}, {}, {}
     for name, idx in RINGS.items():
         ring = pts[list(idx)]
         ring = ring[np.all(np.isfinite(ring), axis=1)]
@@ -62,9 +72,16 @@ def end_action_from_skeleton(points19: np.ndarray) -> tuple[MacroAction | None, 
             return None, f"{name} ring: only {len(ring)} finite keypoints (3 needed for a plane)"
         plane = fit_ring_plane(ring, away_from=away)
         aims[name], _ = ring_aim_point(ring, plane)
-        normals[name] = plane["normal"]
+        normals[name], centres[name] = plane["normal"], plane["centre"]
         if not np.all((aims[name] >= WORKSPACE_LOW) & (aims[name] <= WORKSPACE_HIGH)):
             return None, f"{name} ring aim point {np.round(aims[name], 3).tolist()} is outside the workspace"
+    if normal == "ring_axis":
+        axis = centres["left"] - centres["right"]
+        axis[2] = 0.0
+        if np.linalg.norm(axis) < 0.05:
+            return None, f"ring centres {np.linalg.norm(axis) * 100:.1f} cm apart: no axis to insert along"
+        axis /= np.linalg.norm(axis)
+        normals = {"left": axis, "right": -axis}  # outward: away from the other ring
     on_right, on_left = sorted(aims, key=lambda h: -aims[h][0])
     act = MacroAction(
         Primitive.END,

@@ -8,6 +8,7 @@ from typing import Any
 
 from iim_lerobot.actions import ACTION_DIM
 from iim_lerobot.envs.plastic_bag import MAX_GRASPS
+from iim_lerobot.planning.insertion import INSERT_NORMALS
 from iim_lerobot.sim.cameras import NUM_SIDE_VIEWS
 from iim_lerobot.sim.expert import GRASP_BELOW
 from lerobot.configs.policies import PreTrainedConfig
@@ -79,6 +80,10 @@ class IIMConfig(PreTrainedConfig):
         sfm_preset: ``fast`` (neighbour-only matching at the native image size: the decision's time budget)
             or ``exhaustive`` (every view pair, upscaled images): ``sfm.SFM_FAST`` / ``SFM_EXHAUSTIVE``.
         sfm_threads: threads of the SfM reconstruction.
+        insert_normal: how the end step orients each insertion (``planning.insertion.INSERT_NORMALS``):
+            ``tls`` (the paper: each ring's TLS-plane normal) or ``ring_axis`` (the horizontal line through
+            the two ring centres; same aim points). Why the second exists: from a learned skeleton the
+            TLS normal of six noisy ring points is unreliable (README, "Table 1 in simulation").
     """
 
     baseline: str = "iim"
@@ -98,6 +103,7 @@ class IIMConfig(PreTrainedConfig):
     seed: int = 0
     sfm_preset: str = "fast"
     sfm_threads: int = 1
+    insert_normal: str = "tls"
 
     normalization_mapping: dict[str, NormalizationMode] = field(default_factory=identity_normalization)
 
@@ -109,6 +115,8 @@ class IIMConfig(PreTrainedConfig):
             raise ValueError(f"iim depth_source={self.depth_source!r}; choose one of {DEPTH_SOURCES}")
         if self.sfm_preset not in SFM_PRESET_NAMES:
             raise ValueError(f"iim sfm_preset={self.sfm_preset!r}; choose one of {SFM_PRESET_NAMES}")
+        if self.insert_normal not in INSERT_NORMALS:
+            raise ValueError(f"iim insert_normal={self.insert_normal!r}; choose one of {INSERT_NORMALS}")
         self.hkt_goal_offsets = tuple(float(v) for v in self.hkt_goal_offsets)
         if len(self.hkt_goal_offsets) != 6:
             raise ValueError(f"iim hkt_goal_offsets must hold 6 numbers, got {len(self.hkt_goal_offsets)}")

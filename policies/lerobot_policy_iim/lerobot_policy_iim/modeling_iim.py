@@ -300,7 +300,7 @@ class IIMPolicy(PreTrainedPolicy):
         cals = self.calibrations(tuple(views.shape[-2:]))
         skel = skeleton_from_detections(keypoints[..., :2], keypoints[..., 2], cals)
         ms["triangulation"] = _ms(t0)
-        act, reason = end_action_from_skeleton(skel.points)
+        act, reason = end_action_from_skeleton(skel.points, normal=self.config.insert_normal)
         info = {"points": skel.points, "end_reason": reason}
         return (None if act is None else encode(act)), info
 
