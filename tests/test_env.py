@@ -62,6 +62,39 @@ def test_the_stretched_black_bag_still_hangs_after_the_knot():
     assert knot["bag_min_z"] > 0.012, knot
 
 
+def test_the_knot_task_starts_where_the_whole_task_knots():
+    """The knot task's in-air stage is the whole task's: the same drop, adjusted by the expert and lifted by
+    its insertion (not a bag set upright by hand, whose loops flop outwards and hang otherwise). And each
+    loop hangs on its finger: the sealed top rests on the upper side of the level, outward-pointing finger
+    where the path crossed the ring (INSERT_DEPTH back from the tip), not where the finger met the loop."""
+    from iim_lerobot.envs.state import STAGE_KNOT1
+    from iim_lerobot.sim.world import FILM_RADIUS, FINGER_RADIUS, INSERT_DEPTH, _quat_matrix
+
+    tiny = {"side_views": 1, "top_size": (24, 32), "side_size": (24, 32), "wrist_size": (24, 32)}
+    knot = PlasticBagEnv(task="knot", bag="white", **tiny)
+    full = PlasticBagEnv(task="full", bag="white", **tiny)
+    try:
+        obs, _ = knot.reset(seed=0)  # sub-seed 0 of knot seed 0 is drop seed 0
+        full_obs, _ = full.reset(seed=0)
+        while full.stage != STAGE_KNOT1:
+            full_obs, _, terminated, _, info = full.step(
+                expert_action_from_state(full_obs["environment_state"])
+            )
+            assert not terminated, f"the expert failed drop seed 0: {info}"
+        np.testing.assert_allclose(knot.world.vertices, full.world.vertices, atol=1e-9)
+        w = knot.world
+        for arm, handle in w.hooked.items():
+            axis = -_quat_matrix(w.data.mocap_quat[w.mocap[arm]])[:, 2]  # where the finger tip points
+            outwards = np.array([1.0 if arm == "right" else -1.0, 0.0, 0.0])  # the knot pose
+            assert np.linalg.norm(axis - outwards) < 1e-3, f"{arm} finger points {axis}, not {outwards}"
+            rest = w.gripper_pos(arm) - INSERT_DEPTH * axis + [0.0, 0.0, FINGER_RADIUS + FILM_RADIUS]
+            top = w.vertices[w.mesh.apex[handle]].mean(axis=0)
+            assert np.linalg.norm(top - rest) < 0.01, (arm, top - rest)
+    finally:
+        knot.close()
+        full.close()
+
+
 def test_expert_actions_are_accepted_by_the_env():
     """Every action the expert emits must be valid for the env (seed 2 once hit a rejected p2 at step 3)."""
     env = gym.make("iim/PlasticBag-v0", bag="white", **SMALL)

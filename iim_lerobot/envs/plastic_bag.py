@@ -118,19 +118,27 @@ class PlasticBagEnv(gym.Env):
         return self._obs(), self._info(False)
 
     def _reset_in_air(self, seed: int) -> None:
-        """The knot task starts from the in-air initial stage: a bag set upright, lifted by the paper's
-        insert-and-lift using the ground-truth rings. Sub-seeds are tried until one lifts cleanly."""
+        """The knot task starts from the in-air initial stage the whole task reaches: a dropped bag adjusted
+        by the expert and lifted by its insert-and-lift. A bag set upright by hand and lifted is not that
+        stage: its loops flop outwards and are entered from above, where an adjusted bag's stand and are
+        entered level, so its handles hang differently. Sub-seeds are tried until the expert lifts one
+        cleanly."""
+        from iim_lerobot.sim.expert import expert_action_from_state  # it reads this env's state layout
+
         w = self.world
         for k in range(20):
-            w.reset(seed * 31 + k, pose="upright")
-            ok, _ = w.standing_pose()
-            if not ok:
-                continue
-            rings = w.ring_geometry()
-            res = w.insert_and_lift({a: (rings[a]["centre"], -rings[a]["normal"]) for a in ARMS})
-            if res["success"]:
-                self.stage = STAGE_KNOT1
-                return
+            w.reset(seed * 31 + k, pose="drop")
+            self.stage, self.grasps = STAGE_ADJUST, 0
+            while self.grasps < MAX_GRASPS and w.health.ok:
+                a = A.decode(expert_action_from_state(self.environment_state()))
+                if a.kind is not A.Primitive.END:
+                    w.pick_and_place(a.grasps(), int(a.place))
+                    self.grasps += 1
+                    continue
+                if w.insert_and_lift(a.rings())["success"] and w.health.ok:
+                    self.stage, self.grasps = STAGE_KNOT1, 0
+                    return
+                break
         raise RuntimeError(f"knot reset: no sub-seed of seed {seed} reached the in-air initial stage")
 
     def step(self, action):

@@ -255,6 +255,20 @@ def knot1_goal(vertices: np.ndarray, left_ring: str, gripper_left: np.ndarray) -
     return cand[np.argmin(np.linalg.norm(cand - nominal, axis=1))]
 
 
+def knot2_goal(vertices: np.ndarray, right_ring: str) -> np.ndarray:
+    """Knot action 2's goal: the front layer of the handle the right gripper holds, at its front-mid keypoint,
+    or, when that hangs outside the workspace, the point of that layer inside it nearest to the keypoint."""
+    nominal = vertices[_MESH.keypoint_vertex[KEYPOINT_INDEX[f"{right_ring}_ring_front_mid"]]]
+    if np.all((nominal >= WORKSPACE_LOW) & (nominal <= WORKSPACE_HIGH)):
+        return nominal
+    layer = vertices[_MESH.handle_front[right_ring]]
+    inside = np.all((layer >= WORKSPACE_LOW) & (layer <= WORKSPACE_HIGH), axis=1)
+    if not inside.any():
+        return nominal
+    cand = layer[inside]
+    return cand[np.argmin(np.linalg.norm(cand - nominal, axis=1))]
+
+
 def carry_back(vertices: np.ndarray) -> MacroAction | None:
     """A standing bag whose loops cannot be entered where it stands, carried back towards the middle by both
     handles: a dual lift from standing leaves the table straight up and sets it down at the nearer placing
@@ -282,8 +296,7 @@ def expert_action(state_vec: np.ndarray, rng: np.random.Generator | None = None)
         if s.stage == STAGE_KNOT1:
             return MacroAction(Primitive.KNOT1, R=np.zeros(3), goal=knot1_goal(v, left_ring, s.gripper_left))
         right_ring = "right" if left_ring == "left" else "left"
-        goal = v[_MESH.keypoint_vertex[KEYPOINT_INDEX[f"{right_ring}_ring_front_mid"]]]
-        return MacroAction(Primitive.KNOT2, R=np.zeros(3), goal=goal)
+        return MacroAction(Primitive.KNOT2, R=np.zeros(3), goal=knot2_goal(v, right_ring))
     if s.stage != STAGE_ADJUST:
         raise ValueError(f"expert: no action in stage {s.stage} (the episode is over)")
     end, stands = end_action(v)

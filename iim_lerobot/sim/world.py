@@ -8,8 +8,10 @@ Physical versus modelled, stated plainly:
   closing axis, 2.2 cm pad width, from 0.5 cm below the fingertips to 3.5 cm above). Closing above the film
   holds nothing (a miss); closing too deep holds every layer inside the box, the body under a handle included.
   The held film is tied to the gripper by equality constraints and everything after that is physics.
-- Insert-and-lift is physical: each closed gripper is a capsule that collides with the film; it travels along
-  the ring normal through the ring and lifts. Success is read off the result (see ``insert_and_lift``).
+- Insert-and-lift: whether the closed finger enters a loop is a rule (its path crosses the ring polygon at
+  least ``INSERT_MIN_CLEARANCE`` inside the rim, and no other film lies across the approach); the loop's
+  sealed top is then tied to the finger, slides onto it and hangs there while the finger turns level, and
+  the lift is physics. Success is read off the result (see ``insert_and_lift``).
 - The knot is a proxy (see ``knot_action``): each action succeeds when its goal closes on the right layer of
   the right handle in the simulated hanging state, within ``KNOT_TOLERANCE``.
 """
@@ -24,7 +26,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
-from scipy.spatial.transform import Rotation  # noqa: E402
+from scipy.spatial.transform import Rotation, Slerp  # noqa: E402
 
 from iim_lerobot.geometry.camera import CameraCalibration, from_mujoco_camera  # noqa: E402
 from iim_lerobot.sim import cameras as rig  # noqa: E402
@@ -50,6 +52,11 @@ INSERT_SPACING = 0.25  # m, gripper distance while lifting (paper)
 # the p1 / p2 lift height, the same episodes tie 11/12 and both arms still reach every knot pose.
 INSERT_LIFT_HEIGHT = 0.55  # m
 KNOT_POINT = (0.0, 0.0)  # table xy under the midpoint of the two grippers after insert-and-lift
+# The knot pose: on the way up from the insertion each finger turns level, its tip pointing outwards (away
+# from the other gripper), whatever side its loop was entered from. A finger whose tip points down would let
+# the loop slide off; and one pose for every bag keeps the loops INSERT_DEPTH inward of the two TCPs. Turned
+# level along each insertion's own direction instead, the knot-1 goal relative to the left gripper spread
+# 6.4 cm (rms, 45 in-air starts), as the loops hung 5 cm in front of or behind the TCP.
 JAW_HALF = np.array([0.04, 0.011])  # closing axis, pad width (m)
 JAW_BELOW, JAW_ABOVE = 0.005, 0.035
 KNOT_TOLERANCE = 0.025  # m
@@ -65,6 +72,7 @@ KNOT_PULL = 0.08  # m
 # bags)
 KNOT_HELD_MIN_Z = 0.008
 FINGER_RADIUS = 0.008
+FILM_RADIUS = 0.003  # the flex's collision radius (``radius`` in the scene XML)
 RING_MIN_AREA = 8e-4  # m^2 of ring opening on its plane: below this the loop has collapsed flat
 # The closed finger enters a loop only where the opening admits it: its path must cross the ring polygon
 # at least a finger radius (plus 2 mm) inside the rim. Our film is far stiffer than a real bag's 15-20 um,
@@ -170,7 +178,7 @@ def build_scene_xml(p: BagParams, mesh: BagMesh, filler: Filler, side_views: int
 <body name="filler" pos="0 0 0.1"><freejoint/>{fgeom}</body>
 {"".join(grippers)}
 <flexcomp name="bag" type="direct" dim="2" point="{_fmt(mesh.points)}" element="{_fmt(mesh.triangles)}"
- texcoord="{_fmt(mesh.texcoord)}" radius="0.003" mass="{p.mass}" material="film">
+ texcoord="{_fmt(mesh.texcoord)}" radius="{FILM_RADIUS}" mass="{p.mass}" material="film">
 <contact selfcollide="auto" priority="1" condim="3" friction="{p.friction}" solref="0.005 1"/>
 <elasticity young="{p.young}" poisson="0.3" thickness="{p.thickness}" damping="0.001" elastic2d="both"
  yield="{ys} {yb}"/>
@@ -422,7 +430,11 @@ class BagWorld:
             self.health.off_table = True
         return self.health
 
-    def _move(self, targets: dict[str, np.ndarray], speed: float, min_time: float = 0.15) -> None:
+    def _move(
+        self, targets: dict[str, np.ndarray], speed: float, min_time: float = 0.15, during=None
+    ) -> None:
+        """Move the grippers to ``targets`` on a smooth-step profile; ``during(s)``, when given, is called
+        with the progress s in [0, 1] before every physics step."""
         d = self.data
         start = {a: d.mocap_pos[self.mocap[a]].copy() for a in targets}
         dist = max(np.linalg.norm(targets[a] - start[a]) for a in targets)
@@ -434,8 +446,38 @@ class BagWorld:
             s = s * s * (3 - 2 * s)
             for a in targets:
                 d.mocap_pos[self.mocap[a]] = start[a] + (targets[a] - start[a]) * s
+            if during is not None:
+                during(s)
 
         self.step_time(T, ctrl)
+
+    def _hang_on_fingers(self, hang: dict[str, tuple[float, np.ndarray]], turn: dict | None = None):
+        """A ``_move`` callback for the hooked loops of insert-and-lift. ``hang[arm]`` is (distance from the
+        finger tip to where the path crossed the ring, the held vertices' offsets from the loop's sealed
+        top). Without ``turn`` the held film slides over the move from where it was taken to hang on the
+        finger there (the sealed top resting on the finger's upper side); with ``turn`` (arm -> quaternion)
+        the gripper turns to that orientation over the move and the loop stays hung on the same point of
+        the finger."""
+        m, d = self.model, self.data
+        q0, q1, o0 = {}, {}, {}
+        for arm in hang:
+            q0[arm] = d.mocap_quat[self.mocap[arm]].copy()
+            q1[arm] = np.asarray(turn[arm], float) if turn is not None else q0[arm]
+            e0, k = self.eq0[arm], len(self.held[arm])
+            o0[arm] = m.eq_data[e0 : e0 + k, 0:3] @ _quat_matrix(q0[arm]).T  # world offsets from the gripper
+        up = np.array([0.0, 0.0, FINGER_RADIUS + FILM_RADIUS])
+
+        def during(s: float) -> None:
+            for arm, (tip_to_ring, rel) in hang.items():
+                q = _slerp(q0[arm], q1[arm], s)
+                Rg = _quat_matrix(q)
+                rest = Rg @ np.array([0.0, 0.0, tip_to_ring]) + up + rel
+                off = o0[arm] + s * (rest - o0[arm]) if turn is None else rest
+                d.mocap_quat[self.mocap[arm]] = q
+                e0 = self.eq0[arm]
+                m.eq_data[e0 : e0 + len(rel), 0:3] = off @ Rg
+
+        return during
 
     # ----------------------------------------------------------------- grasping (capture rule)
     def jaw_capture(self, point: np.ndarray, yaw: float) -> np.ndarray:
@@ -545,16 +587,21 @@ class BagWorld:
         plane of the six simulated ring points inside the ring polygon (``INSERT_MIN_CLEARANCE`` from its
         rim: the opening admits the finger) and no other film lies across the path (a ring flattened
         under the body, or a path that misses it, fails here); the ring's top film is then tied to the
-        finger. Both grippers then go 0.25 m apart and lift to ``lift_height`` in simulation, and the result
-        is read off: success when the whole bag and its filler hang clear of the table on both grippers.
-        The default is ``INSERT_LIFT_HEIGHT`` (0.55 m; the paper's 0.5 m leaves a stretched black bag too low
-        for the knot, see there)."""
+        finger, and slides onto it during the first 5 cm of the lift (the loop hangs on the finger where
+        the path crossed it, at any height of the loop the finger entered); on the way up the finger
+        turns level, pointing outwards (the knot pose, see ``KNOT_POINT``). Both grippers then go 0.25 m
+        apart and lift to ``lift_height`` in simulation, and the result is read off: success when the whole
+        bag and its filler hang clear of the table on both grippers. The default is ``INSERT_LIFT_HEIGHT``
+        (0.55 m; the paper's 0.5 m leaves a stretched black bag too low for the knot, see there)."""
         from iim_lerobot.geometry.planes import fit_ring_plane, point_in_polygon
 
         d = self.data
         info: dict = {"success": False, "reason": ""}
         kp = self.keypoints_3d()
         hooked: dict[str, str] = {}
+        hang: dict[str, tuple[float, np.ndarray]] = {}
+        level: dict[str, np.ndarray] = {}
+        side = {"right": 1.0, "left": -1.0}
         for arm, (c, n) in rings.items():
             n = np.asarray(n, float) / np.linalg.norm(n)
             c = np.asarray(c, float)
@@ -596,19 +643,24 @@ class BagWorld:
             )
             self._hold(arm, top)
             hooked[arm] = handle
+            # A lifted loop hangs on the finger: its sealed top comes to rest on the finger where the path
+            # crossed the ring, whatever height of the loop the finger entered at.
+            held = self.vertices[self.held[arm]]
+            rel = held - self.vertices[self.mesh.apex[handle]].mean(axis=0)
+            hang[arm] = (float(np.linalg.norm(end - crossing)), rel)
+            level[arm] = _quat_from_minus_z(np.array([side[arm], 0.0, 0.0]))  # the knot pose
         if len(set(hooked.values())) < len(hooked):
             info["reason"] = "both grippers aimed at the same ring"
             return info
         self.hooked = hooked
         mujoco.mj_forward(self.model, d)
-        side = {"right": 1.0, "left": -1.0}
         rise = {a: self.gripper_pos(a) + np.array([0, 0, 0.05]) for a in rings}
-        self._move(rise, speed=0.3)
+        self._move(rise, speed=0.3, min_time=0.5, during=self._hang_on_fingers(hang))
         # The bag is lifted to the knotting point above the table centre, where both arms reach and the
         # knot goals lie inside the workspace wherever on the table the bag stood.
         kx, ky = KNOT_POINT
         top_pos = {a: np.array([kx + side[a] * INSERT_SPACING / 2, ky, lift_height]) for a in rings}
-        self._move(top_pos, speed=0.4)
+        self._move(top_pos, speed=0.4, during=self._hang_on_fingers(hang, turn=level))
         self.step_time(0.6)
         self.check_health()
         v = self.vertices
@@ -804,6 +856,19 @@ def kp_vertices(mesh: BagMesh, ring: str, points: tuple[str, ...]) -> np.ndarray
     from iim_lerobot.skeleton import KEYPOINT_INDEX
 
     return mesh.keypoint_vertex[[KEYPOINT_INDEX[f"{ring}_ring_{p}"] for p in points]]
+
+
+def _quat_matrix(q: np.ndarray) -> np.ndarray:
+    """Rotation matrix of the quaternion (w, x, y, z)."""
+    return Rotation.from_quat(q, scalar_first=True).as_matrix()
+
+
+def _slerp(q0: np.ndarray, q1: np.ndarray, s: float) -> np.ndarray:
+    """Spherical interpolation between quaternions (w, x, y, z) at fraction s."""
+    if np.allclose(q0, q1):
+        return q0
+    key = Rotation.from_quat(np.stack([q0, q1]), scalar_first=True)
+    return Slerp([0.0, 1.0], key)([s]).as_quat(scalar_first=True)[0]
 
 
 def _quat_from_minus_z(n: np.ndarray) -> np.ndarray:

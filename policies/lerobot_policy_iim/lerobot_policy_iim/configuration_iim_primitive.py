@@ -15,9 +15,10 @@ from .config_common import SingleFrameAdamWPresets, identity_normalization
 
 WRIST_RIGHT_KEY = "observation.images.wrist_right"
 WRIST_LEFT_KEY = "observation.images.wrist_left"
-# Mean goal (m) of knot action 1 and of knot action 2 of the simulation expert over 180 in-air starts (60 of
-# each trained bag; spread 1.7 cm for action 1, 10 cm for action 2).
-SIM_MEAN_KNOT_GOALS = (-0.151, -0.023, 0.598, -0.093, 0.172, 0.378)
+# Mean goal (m) of knot action 1 and of knot action 2 of the simulation expert over 45 in-air starts (15 of
+# each trained bag, seeds 10000-10014; rms spread 4.4 cm for action 1, 23 cm for action 2, measured
+# 2026-12-13 with the in-air stage of the whole task and the loops hanging on the level fingers).
+SIM_MEAN_KNOT_GOALS = (-0.085, -0.007, 0.527, -0.041, 0.0, 0.357)
 
 
 @PreTrainedConfig.register_subclass("iim_primitive")
@@ -38,7 +39,7 @@ class IIMPrimitiveConfig(SingleFrameAdamWPresets, PreTrainedConfig):
         goal_prior: the output when the network's correction is 0, per knot action: (x1, y1, z1, x2, y2, z2)
             m (three values: the same prior for both). The network regresses the offset from it, so the
             prior should be the mean demonstrated goal of each action: the default is that mean over the
-            simulation expert's in-air starts of the three trained bags (180 per action), and
+            simulation expert's in-air starts of the three trained bags (45 per action), and
             ``iim-benchmark table1`` sets it from its own training frames (``mean_knot_goals``). A prior
             far from the goals (10 ``goal_scale`` units) leaves a short training on the Huber loss's
             linear part, which moves the output by a constant step: it then misses the goals.

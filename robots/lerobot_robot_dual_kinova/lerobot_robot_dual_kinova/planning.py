@@ -24,8 +24,8 @@ every ``CARTESIAN_STEP`` along a straight TCP line, orientation slerped):
 - end (both): close (the closed gripper is a finger), ``insert_approach`` (joint, ``INSERT_APPROACH`` before
   the ring centre, tool z along the insertion direction), ``insert`` (cartesian, ``INSERT_DEPTH`` past the
   centre), ``rise`` (cartesian, 5 cm up), ``insert_lift`` (cartesian, ``INSERT_SPACING`` apart at
-  ``INSERT_LIFT_HEIGHT`` above ``KNOT_POINT``, the finger turned level along the insertion's horizontal
-  direction, or pointing up: a finger whose tip points down would let the handle slide off on the real robot).
+  ``INSERT_LIFT_HEIGHT`` above ``KNOT_POINT``, the finger turned level pointing outwards, the world's knot
+  pose, or pointing up: a finger whose tip points down would let the handle slide off on the real robot).
 - knot 1: right opens, ``pre_goal`` (joint, ``KNOT_APPROACH`` before the goal), ``goal`` (cartesian), close,
   ``draw`` (cartesian), then the left arm ``back_off`` (cartesian) -- the world's knot proxy moves.
 - knot 2: right ``rotate`` (joint, 90 deg about the tool axis), left opens, ``pre_goal``, ``goal``, close,
@@ -510,9 +510,7 @@ class PrimitivePlanner:
         top = {arm: np.array([kx + side[arm] * INSERT_SPACING / 2, ky, INSERT_LIFT_HEIGHT]) for arm in ARMS}
         lift = {}
         for arm in ARMS:
-            n_h = np.array([rings[arm][1][0], rings[arm][1][1], 0.0])
-            if np.linalg.norm(n_h) < 1e-3:  # a vertical insertion: lift pointing outwards
-                n_h = np.array([side[arm], 0.0, 0.0])
+            n_h = np.array([side[arm], 0.0, 0.0])  # the world's knot pose: level, pointing outwards
             cands = []
             for pitch in LIFT_PITCHES_DEG:  # the finger level or pointing up keeps the handle on it
                 d = n_h / np.linalg.norm(n_h) * np.cos(np.radians(pitch)) + [0, 0, np.sin(np.radians(pitch))]
