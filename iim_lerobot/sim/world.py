@@ -689,7 +689,8 @@ class BagWorld:
         """Ian knot from the in-air initial stage, as a proxy of the two motion primitives.
         Action 1: the right gripper closes at ``goal``; it succeeds when the goal is within KNOT_TOLERANCE of
         the rear (back) layer of the left handle and nearer to it than to the front layer; the right gripper
-        then holds that film and draws it to the right, and the left arm backs off.
+        then moves there, its own loop still round its finger, holds that film and draws it to the right,
+        and the left arm backs off.
         Action 2: the right gripper turns 90 degrees and the left gripper closes at ``goal``: it succeeds
         when the goal lies within KNOT_TOLERANCE of the front layer of the right handle in the state that
         action 1 left; both grippers then pull apart. The knot counts as tied when both actions succeeded
@@ -705,12 +706,17 @@ class BagWorld:
         d_other = float(np.linalg.norm(v[self.knot_layers(handle, other)] - goal, axis=1).min())
         ok = d_want <= KNOT_TOLERANCE and d_want <= d_other
         info = {"success": bool(ok), "goal_distance": d_want}
-        d = self.data
         if ok:
-            near = np.linalg.norm(v - goal, axis=1) < 0.04
-            verts = np.flatnonzero(near)
-            d.mocap_pos[self.mocap[arm]] = goal
-            self._hold(arm, verts)
+            # Opening the jaws does not free a loop that encircles the finger: the gripper carries its own
+            # handle to the goal and then holds both it and the layer it closed on.
+            own = self.held[arm].copy()
+            self._move({arm: goal}, speed=0.3)
+            v = self.vertices
+            dist = np.linalg.norm(v - goal, axis=1)
+            near = np.flatnonzero(dist < 0.04)
+            near = near[~np.isin(near, own)]
+            near = near[np.argsort(dist[near])][: POOL - len(own)]
+            self._hold(arm, np.concatenate([own, near]))
             if action == 1:
                 self.model.geom_contype[self.finger["left"]] = 0  # the left arm backs off
                 gl = self.gripper_pos("left")

@@ -16,9 +16,10 @@ from .config_common import SingleFrameAdamWPresets, identity_normalization
 WRIST_RIGHT_KEY = "observation.images.wrist_right"
 WRIST_LEFT_KEY = "observation.images.wrist_left"
 # Mean goal (m) of knot action 1 and of knot action 2 of the simulation expert over 45 in-air starts (15 of
-# each trained bag, seeds 10000-10014; rms spread 4.4 cm for action 1, 23 cm for action 2, measured
-# 2026-12-13 with the in-air stage of the whole task and the loops hanging on the level fingers).
-SIM_MEAN_KNOT_GOALS = (-0.085, -0.007, 0.527, -0.041, 0.0, 0.357)
+# each trained bag, seeds 10000-10014; rms spread 4.4 cm for action 1, 6.6 cm for action 2, measured
+# 2026-12-13 with the in-air stage of the whole task, the loops hanging on the level fingers, and each
+# gripper keeping its own loop through the knot).
+SIM_MEAN_KNOT_GOALS = (-0.085, -0.007, 0.527, -0.054, -0.005, 0.523)
 
 
 @PreTrainedConfig.register_subclass("iim_primitive")
