@@ -46,10 +46,13 @@ PLACE_POINTS = {-1: np.array([-0.15, 0.0]), 1: np.array([0.15, 0.0])}
 INSERT_APPROACH = 0.10  # m, start of the insertion before the ring centre (paper)
 INSERT_DEPTH = 0.05  # m, how far past the ring centre the gripper goes
 INSERT_SPACING = 0.25  # m, gripper distance while lifting (paper)
-# The knot's working height, a parameter of insert_and_lift. The paper lifts to 0.5 m; here the longest,
-# most stretched bag (black, after adjusting) then hangs 2-3 cm above the table, and knot action 1's draw
-# lowers it onto the table (expert full-task FSR 5/12 on black, all failures the held check). At 0.55 m,
-# the p1 / p2 lift height, the same episodes tie 11/12 and both arms still reach every knot pose.
+# The knot's working height, a parameter of insert_and_lift. The paper lifts to 0.5 m. While a lifted loop
+# stayed tied wherever the finger met it and a knotting gripper let its own loop go, the longest, most
+# stretched bag (black, after adjusting) hung 2-3 cm above the table at 0.5 m and knot action 1's draw
+# lowered it onto the table (expert full-task FSR 5/12 on black, seeds 2000-2011, all failures the held
+# check); at 0.55 m, the p1 / p2 lift height, 11/12. Since 2026-12-13 (loops hang on the fingers and stay
+# there) black ties 12/12 at both heights, its lowest film at least 15 cm up after the knot at 0.5 m; 0.55 m
+# stays until the knot goals (HKT offsets, the primitive's prior) are re-measured at 0.5 m.
 INSERT_LIFT_HEIGHT = 0.55  # m
 KNOT_POINT = (0.0, 0.0)  # table xy under the midpoint of the two grippers after insert-and-lift
 # The knot pose: on the way up from the insertion each finger turns level, its tip pointing outwards (away
@@ -592,7 +595,7 @@ class BagWorld:
         turns level, pointing outwards (the knot pose, see ``KNOT_POINT``). Both grippers then go 0.25 m
         apart and lift to ``lift_height`` in simulation, and the result is read off: success when the whole
         bag and its filler hang clear of the table on both grippers. The default is ``INSERT_LIFT_HEIGHT``
-        (0.55 m; the paper's 0.5 m leaves a stretched black bag too low for the knot, see there)."""
+        (0.55 m; the paper's 0.5 m, see there)."""
         from iim_lerobot.geometry.planes import fit_ring_plane, point_in_polygon
 
         d = self.data
