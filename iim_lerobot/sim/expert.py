@@ -248,10 +248,14 @@ def knot1_goal(vertices: np.ndarray, left_ring: str, gripper_left: np.ndarray) -
     if knot1_clearance(nominal, gripper_left)[0] >= KNOT_GOAL_CLEARANCE:
         return nominal
     layer = vertices[_MESH.handle_back[left_ring]]
-    ok = knot1_clearance(layer, gripper_left) >= KNOT_GOAL_CLEARANCE
-    if not ok.any():
+    return _nearest_allowed(layer, knot1_clearance(layer, gripper_left) >= KNOT_GOAL_CLEARANCE, nominal)
+
+
+def _nearest_allowed(layer: np.ndarray, allowed: np.ndarray, nominal: np.ndarray) -> np.ndarray:
+    """The ``allowed`` point of ``layer`` (N, 3) nearest to ``nominal``; ``nominal`` when none is allowed."""
+    if not allowed.any():
         return nominal
-    cand = layer[ok]
+    cand = layer[allowed]
     return cand[np.argmin(np.linalg.norm(cand - nominal, axis=1))]
 
 
@@ -262,11 +266,9 @@ def knot2_goal(vertices: np.ndarray, right_ring: str) -> np.ndarray:
     if np.all((nominal >= WORKSPACE_LOW) & (nominal <= WORKSPACE_HIGH)):
         return nominal
     layer = vertices[_MESH.handle_front[right_ring]]
-    inside = np.all((layer >= WORKSPACE_LOW) & (layer <= WORKSPACE_HIGH), axis=1)
-    if not inside.any():
-        return nominal
-    cand = layer[inside]
-    return cand[np.argmin(np.linalg.norm(cand - nominal, axis=1))]
+    return _nearest_allowed(
+        layer, np.all((layer >= WORKSPACE_LOW) & (layer <= WORKSPACE_HIGH), axis=1), nominal
+    )
 
 
 def carry_back(vertices: np.ndarray) -> MacroAction | None:

@@ -60,6 +60,7 @@ KNOT_POINT = (0.0, 0.0)  # table xy under the midpoint of the two grippers after
 # the loop slide off; and one pose for every bag keeps the loops INSERT_DEPTH inward of the two TCPs. Turned
 # level along each insertion's own direction instead, the knot-1 goal relative to the left gripper spread
 # 6.4 cm (rms, 45 in-air starts), as the loops hung 5 cm in front of or behind the TCP.
+KNOT_OUTWARDS = {"right": np.array([1.0, 0.0, 0.0]), "left": np.array([-1.0, 0.0, 0.0])}  # finger tips
 JAW_HALF = np.array([0.04, 0.011])  # closing axis, pad width (m)
 JAW_BELOW, JAW_ABOVE = 0.005, 0.035
 KNOT_TOLERANCE = 0.025  # m
@@ -651,7 +652,7 @@ class BagWorld:
             held = self.vertices[self.held[arm]]
             rel = held - self.vertices[self.mesh.apex[handle]].mean(axis=0)
             hang[arm] = (float(np.linalg.norm(end - crossing)), rel)
-            level[arm] = _quat_from_minus_z(np.array([side[arm], 0.0, 0.0]))  # the knot pose
+            level[arm] = _quat_from_minus_z(KNOT_OUTWARDS[arm])
         if len(set(hooked.values())) < len(hooked):
             info["reason"] = "both grippers aimed at the same ring"
             return info

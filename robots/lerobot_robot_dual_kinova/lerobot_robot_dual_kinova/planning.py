@@ -67,6 +67,7 @@ from iim_lerobot.sim.world import (
     KNOT_APPROACH,
     KNOT_BACK_OFF,
     KNOT_DRAW,
+    KNOT_OUTWARDS,
     KNOT_POINT,
     KNOT_PULL,
     LIFT_HEIGHT,
@@ -510,10 +511,10 @@ class PrimitivePlanner:
         top = {arm: np.array([kx + side[arm] * INSERT_SPACING / 2, ky, INSERT_LIFT_HEIGHT]) for arm in ARMS}
         lift = {}
         for arm in ARMS:
-            n_h = np.array([side[arm], 0.0, 0.0])  # the world's knot pose: level, pointing outwards
+            n_h = KNOT_OUTWARDS[arm]  # the world's knot pose: level, pointing outwards
             cands = []
             for pitch in LIFT_PITCHES_DEG:  # the finger level or pointing up keeps the handle on it
-                d = n_h / np.linalg.norm(n_h) * np.cos(np.radians(pitch)) + [0, 0, np.sin(np.radians(pitch))]
+                d = n_h * np.cos(np.radians(pitch)) + [0, 0, np.sin(np.radians(pitch))]
                 cands += [(along(top[arm], d, r), abs(pitch)) for r in ROLLS_DEG]
             lift[arm] = self._solve_first(
                 "insert_lift", arm, cands, b.q[arm], f"finger pitch {LIFT_PITCHES_DEG} deg"
