@@ -43,8 +43,8 @@ def test_expert_solves_the_full_task():
 
 def test_the_stretched_black_bag_still_hangs_after_the_knot():
     """The adjusted black bag hangs lowest. On seed 2000 (one grasp) the paper's 0.5 m knot height left its
-    lowest film 2 mm above the table after the knot (the held check failed); at INSERT_LIFT_HEIGHT it
-    ties with a margin."""
+    lowest film 2 mm above the table after the knot (the held check failed) while a lifted loop stayed tied
+    wherever the finger met it. Hanging on the fingers, it ties with its lowest film about 24 cm up."""
     env = gym.make(
         "iim/PlasticBag-v0",
         bag="black",
@@ -59,14 +59,15 @@ def test_the_stretched_black_bag_still_hangs_after_the_knot():
         env.close()
     knot = info.get("knot") or {}
     assert info["is_success"], f"stage={info['stage']} lift={info.get('insert_and_lift')} knot={knot}"
-    assert knot["bag_min_z"] > 0.012, knot
+    assert knot["bag_min_z"] > 0.10, knot
 
 
 def test_the_knot_task_starts_where_the_whole_task_knots():
     """The knot task's in-air stage is the whole task's: the same drop, adjusted by the expert and lifted by
     its insertion (not a bag set upright by hand, whose loops flop outwards and hang otherwise). And each
     loop hangs on its finger: the sealed top rests on the upper side of the level, outward-pointing finger
-    where the path crossed the ring (INSERT_DEPTH back from the tip), not where the finger met the loop."""
+    where the path crossed the ring (INSERT_DEPTH back from the tip), not where the finger met the loop.
+    The right wrist camera sees knot action 1's goal."""
     from iim_lerobot.envs.state import STAGE_KNOT1
     from iim_lerobot.sim.world import FILM_RADIUS, FINGER_RADIUS, INSERT_DEPTH, _quat_matrix
 
@@ -90,6 +91,12 @@ def test_the_knot_task_starts_where_the_whole_task_knots():
             rest = w.gripper_pos(arm) - INSERT_DEPTH * axis + [0.0, 0.0, FINGER_RADIUS + FILM_RADIUS]
             top = w.vertices[w.mesh.apex[handle]].mean(axis=0)
             assert np.linalg.norm(top - rest) < 0.01, (arm, top - rest)
+        # The right wrist camera, fixed in its gripper's frame, sees knot action 1's goal (the left loop's
+        # rear layer) well inside its view, where the primitive must find it.
+        goal = expert_action_from_state(obs["environment_state"])[A.GOAL]
+        uv, depth = w.calibration("wrist_right").project(goal[None])
+        h, wd = w.camera_size("wrist_right")
+        assert depth[0] > 0.1 and 0.2 < uv[0, 0] / wd < 0.8 and 0.2 < uv[0, 1] / h < 0.8, (uv, depth)
     finally:
         knot.close()
         full.close()

@@ -183,3 +183,24 @@ def _default_size_with(size: tuple[int, int]) -> IIMPrimitiveConfig:
         k: PolicyFeature(type=FeatureType.VISUAL, shape=(3, *size)) for k in (WRIST_RIGHT_KEY, WRIST_LEFT_KEY)
     }
     return IIMPrimitiveConfig(input_features=feats, device="cpu")
+
+
+def test_color_jitter_changes_colours_per_image_in_training_only() -> None:
+    """The augmentation recolours each training image on its own draw and leaves the geometry (where the
+    blob, the handle, lies) alone; eval and an unaugmented config see the images unchanged."""
+    torch.manual_seed(0)
+    batch = knot_frames(8, 4)
+    first = int((batch[ACTION][:, 0] != int(Primitive.KNOT2)).nonzero()[0])  # its right image has the blob
+    images = batch[WRIST_RIGHT_KEY][first : first + 1].expand(6, -1, -1, -1).clone()  # six copies
+    policy = IIMPrimitivePolicy(prim_config(color_jitter=0.4)).train()
+    out = policy._augment(images)
+    means = out.mean(dim=(2, 3))
+    assert (means.max(dim=0).values - means.min(dim=0).values).max() > 0.02, means  # different draws
+    blob = (images[0] - images[0].mean(dim=(1, 2), keepdim=True)).abs().sum(dim=0) > 0.5
+    for im in out:
+        moved = (im - im.mean(dim=(1, 2), keepdim=True)).abs().sum(dim=0)
+        assert moved[blob].mean() > 2 * moved[~blob].mean()  # the blob is still where it was
+    assert torch.equal(policy.eval()._augment(images), images)
+    assert torch.equal(IIMPrimitivePolicy(prim_config(color_jitter=0.0)).train()._augment(images), images)
+    with pytest.raises(ValueError, match="color_jitter"):
+        prim_config(color_jitter=1.5)

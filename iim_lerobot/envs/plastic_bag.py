@@ -123,22 +123,16 @@ class PlasticBagEnv(gym.Env):
         stage: its loops flop outwards and are entered from above, where an adjusted bag's stand and are
         entered level, so its handles hang differently. Sub-seeds are tried until the expert lifts one
         cleanly."""
-        from iim_lerobot.sim.expert import expert_action_from_state  # it reads this env's state layout
+        from iim_lerobot.sim.expert import expert_adjust  # here: the expert imports this package's state
 
         w = self.world
         for k in range(20):
             w.reset(seed * 31 + k, pose="drop")
-            self.stage, self.grasps = STAGE_ADJUST, 0
-            while self.grasps < MAX_GRASPS and w.health.ok:
-                a = A.decode(expert_action_from_state(self.environment_state()))
-                if a.kind is not A.Primitive.END:
-                    w.pick_and_place(a.grasps(), int(a.place))
-                    self.grasps += 1
-                    continue
-                if w.insert_and_lift(a.rings())["success"] and w.health.ok:
-                    self.stage, self.grasps = STAGE_KNOT1, 0
-                    return
-                break
+            # the whole task fails at its MAX_GRASPS-th grasp, so its end comes after at most one fewer
+            _, end = expert_adjust(w, MAX_GRASPS - 1)
+            if end is not None and w.insert_and_lift(end.rings())["success"] and w.health.ok:
+                self.stage, self.grasps = STAGE_KNOT1, 0
+                return
         raise RuntimeError(f"knot reset: no sub-seed of seed {seed} reached the in-air initial stage")
 
     def step(self, action):

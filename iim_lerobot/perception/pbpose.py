@@ -387,6 +387,7 @@ class SceneGenerator:
         (at most ``adjust_steps`` expert steps), optionally lift. Returns the knot state and the number of
         expert pick-and-place steps executed."""
         from iim_lerobot.geometry.planes import ring_aim_point
+        from iim_lerobot.sim.expert import expert_adjust
         from iim_lerobot.sim.world import ring_geometry
 
         for _ in range(8):
@@ -395,7 +396,7 @@ class SceneGenerator:
             if not w.health.ok:
                 continue
             if adjust_steps:
-                done, end = self._adjust(w, adjust_steps)
+                done, end = expert_adjust(w, adjust_steps)
                 if not w.health.ok:
                     continue
                 if air and end is not None:
@@ -420,25 +421,6 @@ class SceneGenerator:
         raise RuntimeError(
             f"bag world kept failing to reset ({w.health.notes[-3:]}); last seed {physics_seed}"
         )
-
-    @staticmethod
-    def _adjust(w: Any, max_steps: int) -> tuple[int, Any]:
-        """The simulation expert's pick-and-place steps on the world's bag, at most ``max_steps``; returns
-        the steps executed and the expert's end action (None when it had not declared the end)."""
-        from iim_lerobot.actions import Primitive, decode
-        from iim_lerobot.envs.state import encode_state, world_state
-        from iim_lerobot.sim.expert import expert_action_from_state
-
-        for k in range(max_steps + 1):
-            a = decode(expert_action_from_state(encode_state(world_state(w, grasps=k))))
-            if a.kind is Primitive.END:
-                return k, a
-            if k == max_steps:
-                break
-            w.pick_and_place(a.grasps(), int(a.place))
-            if not w.health.ok:
-                return k + 1, None
-        return max_steps, None
 
     @staticmethod
     def _placement(w: Any, knot: int) -> int:

@@ -342,3 +342,23 @@ def expert_action_from_state(state: np.ndarray) -> np.ndarray:
     for sl in (R, L, GOAL):  # a bag at the edge of the view is grasped at the edge of the workspace
         v[sl] = np.clip(v[sl], WORKSPACE_LOW, WORKSPACE_HIGH)
     return v
+
+
+def expert_adjust(world, max_grasps: int) -> tuple[int, MacroAction | None]:
+    """The expert's adjusting loop on a ``BagWorld`` outside any env (the knot task's in-air reset, the
+    PBPose generator): pick-and-place until the expert declares the end, at most ``max_grasps`` of them.
+    Returns the pick-and-places executed and the end action, which is None when the expert had not
+    declared the end after ``max_grasps`` or the world became unhealthy."""
+    from iim_lerobot.actions import decode
+    from iim_lerobot.envs.state import encode_state, world_state
+
+    for k in range(max_grasps + 1):
+        if not world.health.ok:
+            return k, None
+        a = decode(expert_action_from_state(encode_state(world_state(world, grasps=k))))
+        if a.kind is Primitive.END:
+            return k, a
+        if k == max_grasps:
+            break
+        world.pick_and_place(a.grasps(), int(a.place))
+    return max_grasps, None

@@ -46,14 +46,13 @@ PLACE_POINTS = {-1: np.array([-0.15, 0.0]), 1: np.array([0.15, 0.0])}
 INSERT_APPROACH = 0.10  # m, start of the insertion before the ring centre (paper)
 INSERT_DEPTH = 0.05  # m, how far past the ring centre the gripper goes
 INSERT_SPACING = 0.25  # m, gripper distance while lifting (paper)
-# The knot's working height, a parameter of insert_and_lift. The paper lifts to 0.5 m. While a lifted loop
-# stayed tied wherever the finger met it and a knotting gripper let its own loop go, the longest, most
-# stretched bag (black, after adjusting) hung 2-3 cm above the table at 0.5 m and knot action 1's draw
-# lowered it onto the table (expert full-task FSR 5/12 on black, seeds 2000-2011, all failures the held
-# check); at 0.55 m, the p1 / p2 lift height, 11/12. Since 2026-12-13 (loops hang on the fingers and stay
-# there) black ties 12/12 at both heights, its lowest film at least 15 cm up after the knot at 0.5 m; 0.55 m
-# stays until the knot goals (HKT offsets, the primitive's prior) are re-measured at 0.5 m.
-INSERT_LIFT_HEIGHT = 0.55  # m
+# The knot's working height, a parameter of insert_and_lift: the paper's 0.5 m. From 2026-12-12 to -13 it
+# was 0.55 m: while a lifted loop stayed tied wherever the finger met it and a knotting gripper let its own
+# loop go, the longest, most stretched bag (black, after adjusting) hung 2-3 cm above the table at 0.5 m and
+# knot action 1's draw lowered it onto the table (expert full-task FSR 5/12 on black, seeds 2000-2011, all
+# failures the held check). Since the loops hang on the fingers and stay there, black ties 12/12 at 0.5 m,
+# its lowest film at least 15 cm above the table after the knot.
+INSERT_LIFT_HEIGHT = 0.50  # m
 KNOT_POINT = (0.0, 0.0)  # table xy under the midpoint of the two grippers after insert-and-lift
 # The knot pose: on the way up from the insertion each finger turns level, its tip pointing outwards (away
 # from the other gripper), whatever side its loop was entered from. A finger whose tip points down would let
@@ -61,6 +60,17 @@ KNOT_POINT = (0.0, 0.0)  # table xy under the midpoint of the two grippers after
 # level along each insertion's own direction instead, the knot-1 goal relative to the left gripper spread
 # 6.4 cm (rms, 45 in-air starts), as the loops hung 5 cm in front of or behind the TCP.
 KNOT_OUTWARDS = {"right": np.array([1.0, 0.0, 0.0]), "left": np.array([-1.0, 0.0, 0.0])}  # finger tips
+# The wrist cameras are fixed in their gripper's frame, as a camera on a wrist is. Until 2026-12-13 they
+# turned to track the filler, which re-aimed them at every frame and hid from the knot primitive where a
+# handle hangs relative to the gripper. They are mounted for the knot. In the knot pose the right one looks
+# from in front of the left loop, level with it, at knot action 1's goal (its rear layer); the left one,
+# which backs off after action 1, looks down from above its own palm at where the right handle then hangs
+# (action 2's goal). Mounted in front of and above its own TCP instead (the first fixed mount tried), the
+# goal's pixel showed the bag in 55 % (action 1) and 49 % (action 2) of 175 in-air starts, the rest hidden by
+# a palm; with these mounts in 88 % and 78 % of 222 (2026-12-13).
+# Offsets from the TCP in the knot pose: (inwards, towards the other gripper; +y; up), m.
+WRIST_EYE = {"right": (0.12, -0.20, 0.03), "left": (0.12, -0.04, 0.20)}
+WRIST_LOOK_AT = {"right": (0.205, 0.0, -0.03), "left": (0.14, 0.09, 0.0)}
 JAW_HALF = np.array([0.04, 0.011])  # closing axis, pad width (m)
 JAW_BELOW, JAW_ABOVE = 0.005, 0.035
 KNOT_TOLERANCE = 0.025  # m
@@ -142,14 +152,14 @@ def build_scene_xml(p: BagParams, mesh: BagMesh, filler: Filler, side_views: int
     fgeom += ' rgba=".25 .45 .8 1" friction="0.8"/>'
     grippers = []
     for arm in ARMS:
+        cam_pos, cam_quat = wrist_camera_mount(arm)
         grippers.append(
             f'<body name="grip_{arm}" mocap="true" pos="{_fmt(HOME[arm])}">'
             f'<geom name="palm_{arm}" type="box" pos="0 0 {FINGER_LENGTH + 0.02}" size="0.02 0.045 0.02" '
             f'contype="0" conaffinity="0" rgba=".15 .15 .15 1"/>'
             f'<geom name="finger_{arm}" type="capsule" fromto="0 0 0 0 0 {FINGER_LENGTH}" '
             f'size="{FINGER_RADIUS}" contype="1" conaffinity="1" rgba=".3 .3 .3 1" friction="1.0"/>'
-            f'<camera name="wrist_{arm}" pos="0 -0.12 {FINGER_LENGTH + 0.1}" mode="targetbody" '
-            f'target="filler" '
+            f'<camera name="wrist_{arm}" pos="{_fmt(cam_pos)}" quat="{_fmt(cam_quat)}" '
             f'fovy="{rig.WRIST_FOVY_DEG}"/></body>'
         )
     eqs = [
@@ -596,7 +606,7 @@ class BagWorld:
         turns level, pointing outwards (the knot pose, see ``KNOT_POINT``). Both grippers then go 0.25 m
         apart and lift to ``lift_height`` in simulation, and the result is read off: success when the whole
         bag and its filler hang clear of the table on both grippers. The default is ``INSERT_LIFT_HEIGHT``
-        (0.55 m; the paper's 0.5 m, see there)."""
+        (the paper's 0.5 m, see there)."""
         from iim_lerobot.geometry.planes import fit_ring_plane, point_in_polygon
 
         d = self.data
@@ -879,6 +889,24 @@ def _slerp(q0: np.ndarray, q1: np.ndarray, s: float) -> np.ndarray:
         return q0
     key = Rotation.from_quat(np.stack([q0, q1]), scalar_first=True)
     return Slerp([0.0, 1.0], key)([s]).as_quat(scalar_first=True)[0]
+
+
+def wrist_camera_mount(arm: str) -> tuple[np.ndarray, np.ndarray]:
+    """Position and quaternion (w, x, y, z) of ``arm``'s wrist camera in its gripper's frame: the view that
+    ``WRIST_EYE`` and ``WRIST_LOOK_AT`` give in the knot pose."""
+    inward = -KNOT_OUTWARDS[arm]
+
+    def knot_frame(rel: tuple[float, float, float]) -> np.ndarray:
+        return rel[0] * inward + np.array([0.0, rel[1], rel[2]])
+
+    eye, target = knot_frame(WRIST_EYE[arm]), knot_frame(WRIST_LOOK_AT[arm])
+    back = (eye - target) / np.linalg.norm(eye - target)  # a MuJoCo camera looks along its -z
+    right = np.cross([0.0, 0.0, 1.0], back)
+    right /= np.linalg.norm(right)
+    world_from_cam = np.stack([right, np.cross(back, right), back], axis=1)
+    world_from_gripper = _quat_matrix(_quat_from_minus_z(KNOT_OUTWARDS[arm]))
+    rot = Rotation.from_matrix(world_from_gripper.T @ world_from_cam)
+    return world_from_gripper.T @ eye, rot.as_quat(scalar_first=True)
 
 
 def _quat_from_minus_z(n: np.ndarray) -> np.ndarray:

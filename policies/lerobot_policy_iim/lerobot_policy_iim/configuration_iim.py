@@ -72,11 +72,11 @@ class IIMConfig(PreTrainedConfig):
         calibration_file: JSON of the side cameras (``geometry.camera.save_calibrations``); None uses the
             simulated rig (``sim.cameras.side_calibrations``) at the side image size.
         hkt_goal_offsets: HKT's fixed goals: knot action 1 at the left gripper + the first three, knot
-            action 2 at the right gripper + the last three (m): the expert's mean goal offsets over 45
-            in-air starts (15 of each trained bag, 2026-12-13), the best a fixed program can do. Their rms
-            spread: 4.4 cm for action 1 and 4.9 cm for action 2 (20 % and 13 % of the starts lie within the
-            knot's 25 mm of the mean offset): where a handle hangs on its finger varies with the bag and
-            the adjusting before it.
+            action 2 at the right gripper + the last three (m): the expert's mean goal offsets over 210
+            in-air starts (70 of each trained bag, 2026-12-13, 0.5 m knot height), the best a fixed program
+            can do. Their rms spread: 4.6 cm for action 1 and 4.9 cm for action 2 (16 % and 9 % of the
+            starts lie within the knot's 25 mm of the mean offset): where a handle hangs on its finger
+            varies with the bag and the adjusting before it.
         seed: seed of RP's random pixels.
         sfm_preset: ``fast`` (neighbour-only matching at the native image size: the decision's time budget)
             or ``exhaustive`` (every view pair, upscaled images): ``sfm.SFM_FAST`` / ``SFM_EXHAUSTIVE``.
@@ -100,7 +100,7 @@ class IIMConfig(PreTrainedConfig):
     fixed_grasp_height: float = 0.03
     grasp_below_surface: float = GRASP_BELOW
     calibration_file: str | None = None
-    hkt_goal_offsets: tuple[float, ...] = (0.040, -0.007, -0.023, -0.028, 0.001, -0.023)
+    hkt_goal_offsets: tuple[float, ...] = (0.044, -0.002, -0.023, -0.025, 0.001, -0.022)
     seed: int = 0
     sfm_preset: str = "fast"
     sfm_threads: int = 1

@@ -15,11 +15,11 @@ from .config_common import SingleFrameAdamWPresets, identity_normalization
 
 WRIST_RIGHT_KEY = "observation.images.wrist_right"
 WRIST_LEFT_KEY = "observation.images.wrist_left"
-# Mean goal (m) of knot action 1 and of knot action 2 of the simulation expert over 45 in-air starts (15 of
-# each trained bag, seeds 10000-10014; rms spread 4.4 cm for action 1, 6.6 cm for action 2, measured
-# 2026-12-13 with the in-air stage of the whole task, the loops hanging on the level fingers, and each
-# gripper keeping its own loop through the knot).
-SIM_MEAN_KNOT_GOALS = (-0.085, -0.007, 0.527, -0.054, -0.005, 0.523)
+# Mean goal (m) of knot action 1 and of knot action 2 of the simulation expert over 210 in-air starts (70 of
+# each trained bag; seeds 20000-20069 white, 22000-22069 black, 21000-21034 and 23000-23034 red), measured
+# 2026-12-13 at the paper's 0.5 m knot height with the loops hanging on the level fingers and each gripper
+# keeping its own loop through the knot. rms spread 4.6 cm (action 1) and 6.6 cm (action 2).
+SIM_MEAN_KNOT_GOALS = (-0.081, -0.002, 0.477, -0.047, -0.001, 0.475)
 
 
 @PreTrainedConfig.register_subclass("iim_primitive")
@@ -40,7 +40,7 @@ class IIMPrimitiveConfig(SingleFrameAdamWPresets, PreTrainedConfig):
         goal_prior: the output when the network's correction is 0, per knot action: (x1, y1, z1, x2, y2, z2)
             m (three values: the same prior for both). The network regresses the offset from it, so the
             prior should be the mean demonstrated goal of each action: the default is that mean over the
-            simulation expert's in-air starts of the three trained bags (45 per action), and
+            simulation expert's in-air starts of the three trained bags (210 per action), and
             ``iim-benchmark table1`` sets it from its own training frames (``mean_knot_goals``). A prior
             far from the goals (10 ``goal_scale`` units) leaves a short training on the Huber loss's
             linear part, which moves the output by a constant step: it then misses the goals.
@@ -48,6 +48,11 @@ class IIMPrimitiveConfig(SingleFrameAdamWPresets, PreTrainedConfig):
             errors below ``huber_delta * goal_scale`` (2 cm by default) and linear beyond, so a few frames
             whose handle hangs far off (the paper's Figure 5(b)) do not dominate.
         huber_delta: delta of the Huber loss, in units of ``goal_scale``.
+        color_jitter: strength s of the colour augmentation in training (torchvision's ``ColorJitter``
+            per image: brightness, contrast and saturation scaled by up to 1 +- s, hue turned by up to s / 4
+            of a full turn); 0 turns it off. Colour only: the geometry, which carries the goal, is untouched.
+            With 0.3, trained on 168 in-air starts and tested on 42 others (2026-12-13), knot action 1's
+            goal fell within 25 mm in 33 % of them (without: 14 %), action 2's in 29 % (14 %).
         lr, weight_decay, warmup_steps, decay_steps, grad_clip_norm: AdamW and a cosine schedule.
     """
 
@@ -59,6 +64,7 @@ class IIMPrimitiveConfig(SingleFrameAdamWPresets, PreTrainedConfig):
     goal_prior: tuple[float, ...] = SIM_MEAN_KNOT_GOALS
     goal_scale: float = 0.02
     huber_delta: float = 1.0
+    color_jitter: float = 0.3
     lr: float = 1e-3
     weight_decay: float = 1e-4
     warmup_steps: int = 20
@@ -87,6 +93,8 @@ class IIMPrimitiveConfig(SingleFrameAdamWPresets, PreTrainedConfig):
             )
         if self.goal_scale <= 0 or self.huber_delta <= 0:
             raise ValueError("iim_primitive goal_scale and huber_delta must be positive")
+        if not 0.0 <= self.color_jitter <= 1.0:
+            raise ValueError(f"iim_primitive color_jitter={self.color_jitter} must lie in [0, 1]")
 
     def validate_features(self) -> None:
         """Both wrist images at ``image_size``; when outputs are declared, the 19-float macro action."""

@@ -4,7 +4,8 @@ From data to loss, in the order ``forward`` runs it:
 
 1. The frame's kind ``action[0]`` picks the network and the image: knot action 1 (kind 3) reads the right
    wrist image ``observation.images.wrist_right``, knot action 2 (kind 4) the left one. Frames of other
-   kinds are dropped before any image is processed (they have no knot goal).
+   kinds are dropped before any image is processed (they have no knot goal). In training each image's
+   colours are jittered (``color_jitter``), so that a bag of another colour (grey) still reads as a bag.
 2. Each network is a 4-layer CNN (3x3 convolutions, stride 2, 32-64-128-256 channels, GroupNorm, ReLU).
 3. Readout: a spatial soft-argmax per channel (the expected image position of each feature) and the
    channel means, then a 256-unit hidden layer and 3 outputs. Position features, because where the
@@ -27,6 +28,7 @@ from iim_lerobot.actions import ACTION_DIM, GOAL, KIND, WORKSPACE_HIGH, WORKSPAC
 from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.utils.constants import ACTION
 from torch import Tensor, nn
+from torchvision.transforms.v2 import ColorJitter
 
 from .configuration_iim_primitive import IIMPrimitiveConfig
 
@@ -140,6 +142,13 @@ class IIMPrimitivePolicy(PreTrainedPolicy):
         x = (images.to(self.prior.device) - IMAGE_MEAN) / IMAGE_STD
         return self.prior[j] + self.config.goal_scale * self.nets[j](x)
 
+    def _augment(self, images: Tensor) -> Tensor:
+        s = self.config.color_jitter
+        if not (self.training and s > 0):
+            return images
+        jitter = ColorJitter(brightness=s, contrast=s, saturation=s, hue=s / 4)
+        return torch.stack([jitter(im) for im in images])  # one draw per image, not one per batch
+
     def forward(self, batch: dict[str, Tensor], reduction: str = "mean") -> tuple[Tensor, dict]:
         if ACTION not in batch:
             raise KeyError(
@@ -164,7 +173,7 @@ class IIMPrimitivePolicy(PreTrainedPolicy):
                     f"iim_primitive: knot action {j + 1} frames need '{key}'; batch has {sorted(batch)}"
                 )
             images = check_wrist_images(batch[key], key, self.config.image_size)[sel.to(batch[key].device)]
-            goal = self._goal(j, images)
+            goal = self._goal(j, self._augment(images))
             target = action[sel][:, GOAL]
             loss_j = F.huber_loss(goal / self.config.goal_scale, target / self.config.goal_scale,
                                   delta=self.config.huber_delta, reduction="none").sum(dim=1)  # fmt: skip
