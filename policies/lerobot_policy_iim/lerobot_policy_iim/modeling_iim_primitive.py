@@ -5,7 +5,7 @@ From data to loss, in the order ``forward`` runs it:
 1. The frame's kind ``action[0]`` picks the network and the image: knot action 1 (kind 3) reads the right
    wrist image ``observation.images.wrist_right``, knot action 2 (kind 4) the left one. Frames of other
    kinds are dropped before any image is processed (they have no knot goal). In training each image's
-   colours are jittered (``color_jitter``), so that a bag of another colour (grey) still reads as a bag.
+   colours are jittered (``color_jitter``): the goal is in the handle's shape, not in the bag's colours.
 2. Each network is a 4-layer CNN (3x3 convolutions, stride 2, 32-64-128-256 channels, GroupNorm, ReLU).
 3. Readout: a spatial soft-argmax per channel (the expected image position of each feature) and the
    channel means, then a 256-unit hidden layer and 3 outputs. Position features, because where the
@@ -126,6 +126,8 @@ class IIMPrimitivePolicy(PreTrainedPolicy):
         prior = torch.tensor(config.goal_prior, dtype=torch.float32).view(len(KNOT_ACTIONS), 3)
         self.register_buffer("prior", prior, persistent=False)
         self._next = 0  # select_action without knot_action: knot action 1 first, then 2 (the knot's order)
+        s = config.color_jitter
+        self._jitter = ColorJitter(brightness=s, contrast=s, saturation=s, hue=s / 4) if s > 0 else None
 
     def get_optim_params(self) -> Any:
         return self.parameters()
@@ -143,11 +145,9 @@ class IIMPrimitivePolicy(PreTrainedPolicy):
         return self.prior[j] + self.config.goal_scale * self.nets[j](x)
 
     def _augment(self, images: Tensor) -> Tensor:
-        s = self.config.color_jitter
-        if not (self.training and s > 0):
+        if not (self.training and self._jitter is not None):
             return images
-        jitter = ColorJitter(brightness=s, contrast=s, saturation=s, hue=s / 4)
-        return torch.stack([jitter(im) for im in images])  # one draw per image, not one per batch
+        return torch.stack([self._jitter(im) for im in images])  # one draw per image, not one per batch
 
     def forward(self, batch: dict[str, Tensor], reduction: str = "mean") -> tuple[Tensor, dict]:
         if ACTION not in batch:
