@@ -62,14 +62,29 @@ def test_the_stretched_black_bag_still_hangs_after_the_knot():
     assert knot["bag_min_z"] > 0.10, knot
 
 
+def assert_same_camera(a, b) -> None:
+    np.testing.assert_allclose(a.K, b.K, atol=1e-9)
+    np.testing.assert_allclose(a.R_world_camera, b.R_world_camera, atol=1e-4)  # the mocap turns to ~1e-5
+    np.testing.assert_allclose(a.camera_center, b.camera_center, atol=1e-4)
+
+
 def test_the_knot_task_starts_where_the_whole_task_knots():
     """The knot task's in-air stage is the whole task's: the same drop, adjusted by the expert and lifted by
     its insertion (not a bag set upright by hand, whose loops flop outwards and hang otherwise). And each
     loop hangs on its finger: the sealed top rests on the upper side of the level, outward-pointing finger
     where the path crossed the ring (INSERT_DEPTH back from the tip), not where the finger met the loop.
     The right wrist camera sees knot action 1's goal."""
-    from iim_lerobot.envs.state import STAGE_KNOT1
-    from iim_lerobot.sim.world import FILM_RADIUS, FINGER_RADIUS, INSERT_DEPTH, _quat_matrix
+    from iim_lerobot.envs.state import STAGE_KNOT1, STAGE_KNOT2
+    from iim_lerobot.sim.bag import layer_triangles
+    from iim_lerobot.sim.expert import KNOT_GOAL_CLEARANCE, KNOT_GRASP_OFFSETS, knot1_clearance
+    from iim_lerobot.sim.world import (
+        FILM_RADIUS,
+        FINGER_RADIUS,
+        INSERT_DEPTH,
+        KNOT_TOLERANCE,
+        _quat_matrix,
+        knot_wrist_calibrations,
+    )
 
     tiny = {"side_views": 1, "top_size": (24, 32), "side_size": (24, 32), "wrist_size": (24, 32)}
     knot = PlasticBagEnv(task="knot", bag="white", **tiny)
@@ -92,11 +107,46 @@ def test_the_knot_task_starts_where_the_whole_task_knots():
             top = w.vertices[w.mesh.apex[handle]].mean(axis=0)
             assert np.linalg.norm(top - rest) < 0.01, (arm, top - rest)
         # The right wrist camera, fixed in its gripper's frame, sees knot action 1's goal (the left loop's
-        # rear layer) well inside its view, where the primitive must find it.
+        # rear layer) well inside its view, where the primitive must find it; and it is where the
+        # world-free knot-stage calibration says (the primitive back-projects through that one).
         goal = expert_action_from_state(obs["environment_state"])[A.GOAL]
         uv, depth = w.calibration("wrist_right").project(goal[None])
         h, wd = w.camera_size("wrist_right")
         assert depth[0] > 0.1 and 0.2 < uv[0, 0] / wd < 0.8 and 0.2 < uv[0, 1] / h < 0.8, (uv, depth)
+        rig = knot_wrist_calibrations((h, wd))
+        assert_same_camera(w.calibration("wrist_right"), rig["wrist_right"])
+        # The expert grasps the rear layer's film, at its point nearest the standard grasp point.
+        left = w.hooked["left"]
+        rear = w.knot_layer_surface(left, "back")
+        assert np.linalg.norm(rear - goal, axis=1).min() < 1e-6  # the action vector is float32
+        standard = w.gripper_pos("left") + np.asarray(KNOT_GRASP_OFFSETS[:3])
+        allowed = knot1_clearance(rear, w.gripper_pos("left")) >= KNOT_GOAL_CLEARANCE
+        nearest_allowed = np.linalg.norm(rear[allowed] - standard, axis=1).min()
+        assert np.linalg.norm(goal - standard) <= nearest_allowed + 1e-6
+        # The knot's check measures to the layer's film, not to its 9 vertices 4 cm apart: the middle of a
+        # cell of the rear layer (over 25 mm from each vertex) is a hit, 4 cm off the film along its normal
+        # is a miss.
+        snap = w.snapshot()
+        v = w.vertices
+        layer = w.knot_layers(left, "back")
+        tri = layer_triangles(w.mesh, layer)
+        edge_mids = np.concatenate([(v[tri[:, i]] + v[tri[:, (i + 1) % 3]]) / 2 for i in range(3)])
+        gap = np.array([np.linalg.norm(v[layer] - m, axis=1).min() for m in edge_mids])
+        mid = edge_mids[np.argmax(gap)]
+        assert gap.max() > KNOT_TOLERANCE, f"no point of the layer is {KNOT_TOLERANCE} m from its vertices"
+        assert w.knot_action(1, mid)["success"], "a point on the rear layer's film must be a hit"
+        w.restore(snap)
+        a, b, c = v[tri[0]]
+        normal = np.cross(b - a, c - a) / np.linalg.norm(np.cross(b - a, c - a))
+        off_film = (a + b + c) / 3 + 0.04 * normal
+        if np.linalg.norm(rear - off_film, axis=1).min() > KNOT_TOLERANCE:
+            assert not w.knot_action(1, off_film)["success"]
+            w.restore(snap)
+        # After the expert's knot action 1 the left gripper has backed off; its wrist camera is where the
+        # world-free calibration for knot action 2 says.
+        obs, _, terminated, _, info = knot.step(expert_action_from_state(obs["environment_state"]))
+        assert not terminated and knot.stage == STAGE_KNOT2, info
+        assert_same_camera(w.calibration("wrist_left"), rig["wrist_left"])
     finally:
         knot.close()
         full.close()

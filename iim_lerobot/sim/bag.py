@@ -139,3 +139,27 @@ def build_bag_mesh(p: BagParams) -> BagMesh:
         apex={k: collect(z, "F", [top + HANDLE_ROWS]) for k, z in zones.items()},
         bottom=collect(range(nx + 1), "F", [0]),
     )
+
+
+# A handle layer has only 3 x 3 vertices about 4 cm apart, so a check against its vertices alone would call
+# a point in the middle of the film up to ~28 mm off it. The knot's checks and goals use points spread over
+# the layer's triangles instead: barycentric steps of 1 / LAYER_SAMPLE_STEPS, about 5 mm on a 4 cm edge.
+LAYER_SAMPLE_STEPS = 8
+_BARY = np.array(
+    [(i, j, LAYER_SAMPLE_STEPS - i - j) for i in range(LAYER_SAMPLE_STEPS + 1)
+     for j in range(LAYER_SAMPLE_STEPS + 1 - i)], dtype=float) / LAYER_SAMPLE_STEPS  # fmt: skip
+
+
+def layer_triangles(mesh: BagMesh, layer: np.ndarray) -> np.ndarray:
+    """The triangles (T, 3) of ``mesh`` whose three vertices all belong to ``layer`` (vertex indices, e.g.
+    ``mesh.handle_back["left"]``): the film of that layer."""
+    inside = np.isin(mesh.triangles, np.asarray(layer)).all(axis=1)
+    if not inside.any():
+        raise ValueError(f"layer_triangles: no triangle of the mesh lies in the layer {np.asarray(layer)}")
+    return mesh.triangles[inside]
+
+
+def layer_surface(vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray:
+    """Points (T * K, 3) spread over the film of ``triangles`` (``layer_triangles``) at the current
+    ``vertices`` (V, 3); its corners are the layer's vertices."""
+    return np.einsum("kc,tcd->tkd", _BARY, np.asarray(vertices)[triangles]).reshape(-1, 3)

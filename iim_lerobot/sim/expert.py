@@ -31,7 +31,7 @@ from iim_lerobot.kinematics.frames import KNOT_MIN_TCP_DISTANCE
 from iim_lerobot.planning.insertion import insertion_direction, turned
 from iim_lerobot.planning.placement import placement_side
 from iim_lerobot.sim import cameras as rig
-from iim_lerobot.sim.bag import build_bag_mesh
+from iim_lerobot.sim.bag import build_bag_mesh, layer_surface, layer_triangles
 from iim_lerobot.sim.variants import BagParams
 from iim_lerobot.sim.world import (
     FINGER_RADIUS,
@@ -239,36 +239,40 @@ def knot1_clearance(goals: np.ndarray, gripper_left: np.ndarray) -> np.ndarray:
     return np.minimum(np.minimum(approach, draw), back_off)
 
 
+# The knot's standard grasp points: where the wanted layer hangs on average relative to the gripper that
+# holds its handle (knot action 1: the left handle's rear layer, from the left TCP in the knot pose; action 2:
+# the right handle's front layer, from the right TCP after action 1). Measured 2026-12-13 as the mean goal of
+# the expert's earlier rule (the layers' mid keypoints) over 210 in-air starts at the 0.5 m knot height;
+# HKT's fixed program goes to exactly these points.
+KNOT_GRASP_OFFSETS = (0.044, -0.002, -0.023, -0.025, 0.001, -0.022)
+
+
 def knot1_goal(vertices: np.ndarray, left_ring: str, gripper_left: np.ndarray) -> np.ndarray:
-    """Knot action 1's goal: the rear layer of the handle the left gripper holds, at its back-mid keypoint
-    (the paper's grasp), or, when its approach, close or draw would bring the grippers closer than the
-    robot's knot limit allows (``KNOT_GOAL_CLEARANCE``), the point of that layer nearest to it that keeps
-    it: a person grasps the layer a little lower for the same reason."""
-    nominal = vertices[_MESH.keypoint_vertex[KEYPOINT_INDEX[f"{left_ring}_ring_back_mid"]]]
-    if knot1_clearance(nominal, gripper_left)[0] >= KNOT_GOAL_CLEARANCE:
-        return nominal
-    layer = vertices[_MESH.handle_back[left_ring]]
-    return _nearest_allowed(layer, knot1_clearance(layer, gripper_left) >= KNOT_GOAL_CLEARANCE, nominal)
+    """Knot action 1's goal: the point of the left handle's rear layer (its film, ``layer_surface``) nearest
+    to the standard grasp point ``gripper_left + KNOT_GRASP_OFFSETS[:3]`` among those whose approach, close
+    and draw keep the robot's knot limit (``KNOT_GOAL_CLEARANCE``).
+    Why not the layer's back-mid keypoint (the rule until 2026-12-13): any point of the layer does for the
+    knot, and that keypoint moved 4.6 cm (rms) along the layer from one hang to the next, a target a wrist
+    image cannot predict. Grasping the layer where it usually hangs moves the goal only as far as the layer
+    itself hangs elsewhere (2.9 cm rms instead of 4.6), which is what a wrist view can show."""
+    surface = layer_surface(vertices, layer_triangles(_MESH, _MESH.handle_back[left_ring]))
+    standard = np.asarray(gripper_left, float) + KNOT_GRASP_OFFSETS[:3]
+    return _nearest_allowed(surface, knot1_clearance(surface, gripper_left) >= KNOT_GOAL_CLEARANCE, standard)
 
 
-def _nearest_allowed(layer: np.ndarray, allowed: np.ndarray, nominal: np.ndarray) -> np.ndarray:
-    """The ``allowed`` point of ``layer`` (N, 3) nearest to ``nominal``; ``nominal`` when none is allowed."""
-    if not allowed.any():
-        return nominal
-    cand = layer[allowed]
-    return cand[np.argmin(np.linalg.norm(cand - nominal, axis=1))]
+def _nearest_allowed(layer: np.ndarray, allowed: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """The ``allowed`` point of ``layer`` (N, 3) nearest to ``target``; the nearest of all when none is."""
+    cand = layer[allowed] if allowed.any() else layer
+    return cand[np.argmin(np.linalg.norm(cand - target, axis=1))]
 
 
-def knot2_goal(vertices: np.ndarray, right_ring: str) -> np.ndarray:
-    """Knot action 2's goal: the front layer of the handle the right gripper holds, at its front-mid keypoint,
-    or, when that hangs outside the workspace, the point of that layer inside it nearest to the keypoint."""
-    nominal = vertices[_MESH.keypoint_vertex[KEYPOINT_INDEX[f"{right_ring}_ring_front_mid"]]]
-    if np.all((nominal >= WORKSPACE_LOW) & (nominal <= WORKSPACE_HIGH)):
-        return nominal
-    layer = vertices[_MESH.handle_front[right_ring]]
-    return _nearest_allowed(
-        layer, np.all((layer >= WORKSPACE_LOW) & (layer <= WORKSPACE_HIGH), axis=1), nominal
-    )
+def knot2_goal(vertices: np.ndarray, right_ring: str, gripper_right: np.ndarray) -> np.ndarray:
+    """Knot action 2's goal: the point of the right handle's front layer (its film) inside the workspace
+    nearest to the standard grasp point ``gripper_right + KNOT_GRASP_OFFSETS[3:]`` (see ``knot1_goal``)."""
+    surface = layer_surface(vertices, layer_triangles(_MESH, _MESH.handle_front[right_ring]))
+    standard = np.asarray(gripper_right, float) + KNOT_GRASP_OFFSETS[3:]
+    inside = np.all((surface >= WORKSPACE_LOW) & (surface <= WORKSPACE_HIGH), axis=1)
+    return _nearest_allowed(surface, inside, standard)
 
 
 def carry_back(vertices: np.ndarray) -> MacroAction | None:
@@ -298,7 +302,7 @@ def expert_action(state_vec: np.ndarray, rng: np.random.Generator | None = None)
         if s.stage == STAGE_KNOT1:
             return MacroAction(Primitive.KNOT1, R=np.zeros(3), goal=knot1_goal(v, left_ring, s.gripper_left))
         right_ring = "right" if left_ring == "left" else "left"
-        return MacroAction(Primitive.KNOT2, R=np.zeros(3), goal=knot2_goal(v, right_ring))
+        return MacroAction(Primitive.KNOT2, R=np.zeros(3), goal=knot2_goal(v, right_ring, s.gripper_right))
     if s.stage != STAGE_ADJUST:
         raise ValueError(f"expert: no action in stage {s.stage} (the episode is over)")
     end, stands = end_action(v)

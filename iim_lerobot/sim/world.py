@@ -13,7 +13,7 @@ Physical versus modelled, stated plainly:
   sealed top is then tied to the finger, slides onto it and hangs there while the finger turns level, and
   the lift is physics. Success is read off the result (see ``insert_and_lift``).
 - The knot is a proxy (see ``knot_action``): each action succeeds when its goal closes on the right layer of
-  the right handle in the simulated hanging state, within ``KNOT_TOLERANCE``.
+  the right handle in the simulated hanging state, within ``KNOT_TOLERANCE`` of that layer's film.
 """
 
 from __future__ import annotations
@@ -30,7 +30,7 @@ from scipy.spatial.transform import Rotation, Slerp  # noqa: E402
 
 from iim_lerobot.geometry.camera import CameraCalibration, from_mujoco_camera  # noqa: E402
 from iim_lerobot.sim import cameras as rig  # noqa: E402
-from iim_lerobot.sim.bag import BagMesh, build_bag_mesh  # noqa: E402
+from iim_lerobot.sim.bag import BagMesh, build_bag_mesh, layer_surface, layer_triangles  # noqa: E402
 from iim_lerobot.sim.variants import BagParams, Filler  # noqa: E402
 from iim_lerobot.skeleton import BODY, RINGS  # noqa: E402
 
@@ -699,10 +699,16 @@ class BagWorld:
     def knot_layers(self, handle: str, layer: str) -> np.ndarray:
         return (self.mesh.handle_back if layer == "back" else self.mesh.handle_front)[handle]
 
+    def knot_layer_surface(self, handle: str, layer: str) -> np.ndarray:
+        """Points spread over the film of ``handle``'s ``layer`` ("back" or "front") now (``layer_surface``):
+        what a gripper closing there holds, not only the layer's 9 vertices 4 cm apart."""
+        return layer_surface(self.vertices, layer_triangles(self.mesh, self.knot_layers(handle, layer)))
+
     def knot_action(self, action: int, goal: np.ndarray) -> dict:
         """Ian knot from the in-air initial stage, as a proxy of the two motion primitives.
         Action 1: the right gripper closes at ``goal``; it succeeds when the goal is within KNOT_TOLERANCE of
-        the rear (back) layer of the left handle and nearer to it than to the front layer; the right gripper
+        the rear (back) layer of the left handle and nearer to it than to the front layer (distances to the
+        layers' film, ``knot_layer_surface``; until 2026-12-13 to their 9 vertices only); the right gripper
         then moves there, its own loop still round its finger, holds that film and draws it to the right,
         and the left arm backs off.
         Action 2: the right gripper turns 90 degrees and the left gripper closes at ``goal``: it succeeds
@@ -715,9 +721,8 @@ class BagWorld:
             ("right", "left", "back", "front") if action == 1 else ("left", "right", "front", "back")
         )
         handle = self.hooked.get(holder, holder)
-        v = self.vertices
-        d_want = float(np.linalg.norm(v[self.knot_layers(handle, want)] - goal, axis=1).min())
-        d_other = float(np.linalg.norm(v[self.knot_layers(handle, other)] - goal, axis=1).min())
+        d_want = float(np.linalg.norm(self.knot_layer_surface(handle, want) - goal, axis=1).min())
+        d_other = float(np.linalg.norm(self.knot_layer_surface(handle, other) - goal, axis=1).min())
         ok = d_want <= KNOT_TOLERANCE and d_want <= d_other
         info = {"success": bool(ok), "goal_distance": d_want}
         if ok:
@@ -891,9 +896,9 @@ def _slerp(q0: np.ndarray, q1: np.ndarray, s: float) -> np.ndarray:
     return Slerp([0.0, 1.0], key)([s]).as_quat(scalar_first=True)[0]
 
 
-def wrist_camera_mount(arm: str) -> tuple[np.ndarray, np.ndarray]:
-    """Position and quaternion (w, x, y, z) of ``arm``'s wrist camera in its gripper's frame: the view that
-    ``WRIST_EYE`` and ``WRIST_LOOK_AT`` give in the knot pose."""
+def _knot_view(arm: str) -> tuple[np.ndarray, np.ndarray]:
+    """``arm``'s wrist camera in the knot pose: its eye's offset from the TCP and its world_from_camera
+    rotation (MuJoCo's camera axes: x right, y up, looking along -z)."""
     inward = -KNOT_OUTWARDS[arm]
 
     def knot_frame(rel: tuple[float, float, float]) -> np.ndarray:
@@ -903,10 +908,44 @@ def wrist_camera_mount(arm: str) -> tuple[np.ndarray, np.ndarray]:
     back = (eye - target) / np.linalg.norm(eye - target)  # a MuJoCo camera looks along its -z
     right = np.cross([0.0, 0.0, 1.0], back)
     right /= np.linalg.norm(right)
-    world_from_cam = np.stack([right, np.cross(back, right), back], axis=1)
+    return eye, np.stack([right, np.cross(back, right), back], axis=1)
+
+
+def wrist_camera_mount(arm: str) -> tuple[np.ndarray, np.ndarray]:
+    """Position and quaternion (w, x, y, z) of ``arm``'s wrist camera in its gripper's frame: the view that
+    ``WRIST_EYE`` and ``WRIST_LOOK_AT`` give in the knot pose."""
+    eye, world_from_cam = _knot_view(arm)
     world_from_gripper = _quat_matrix(_quat_from_minus_z(KNOT_OUTWARDS[arm]))
     rot = Rotation.from_matrix(world_from_gripper.T @ world_from_cam)
     return world_from_gripper.T @ eye, rot.as_quat(scalar_first=True)
+
+
+def knot_tcp(arm: str, knot_action: int, lift_height: float = INSERT_LIFT_HEIGHT) -> np.ndarray:
+    """Where ``arm``'s TCP is when knot action ``knot_action`` (1 or 2) looks through its wrist camera: the
+    insert-and-lift's end above ``KNOT_POINT``, and for the left arm at action 2 that point after knot
+    action 1's back-off."""
+    if arm not in KNOT_OUTWARDS or knot_action not in (1, 2):
+        raise ValueError(f"knot_tcp: arm must be 'right' or 'left' and knot_action 1 or 2, got {arm!r}, "
+                         f"{knot_action!r}")  # fmt: skip
+    kx, ky = KNOT_POINT
+    tcp = np.array([kx + KNOT_OUTWARDS[arm][0] * INSERT_SPACING / 2, ky, lift_height])
+    return tcp + KNOT_BACK_OFF if (arm == "left" and knot_action == 2) else tcp
+
+
+def knot_wrist_calibrations(
+    size: tuple[int, int] = rig.WRIST_SIZE, lift_height: float = INSERT_LIFT_HEIGHT
+) -> dict[str, CameraCalibration]:
+    """The two wrist cameras where the knot primitives read them, without building a world: ``wrist_right``
+    at knot action 1 and ``wrist_left`` at knot action 2 (the grippers stand in the same knot pose for every
+    bag, and each camera is fixed in its gripper's frame). What ``BagWorld.calibration`` exports then."""
+    h, w = size
+    out = {}
+    for arm, k in (("right", 1), ("left", 2)):
+        eye, world_from_cam = _knot_view(arm)
+        name = f"wrist_{arm}"
+        out[name] = from_mujoco_camera(name, w, h, rig.WRIST_FOVY_DEG, knot_tcp(arm, k, lift_height) + eye,
+                                       world_from_cam.ravel())  # fmt: skip
+    return out
 
 
 def _quat_from_minus_z(n: np.ndarray) -> np.ndarray:

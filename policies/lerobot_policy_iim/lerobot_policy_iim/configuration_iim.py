@@ -10,7 +10,7 @@ from iim_lerobot.actions import ACTION_DIM
 from iim_lerobot.envs.plastic_bag import MAX_GRASPS
 from iim_lerobot.planning.insertion import INSERT_NORMALS
 from iim_lerobot.sim.cameras import NUM_SIDE_VIEWS
-from iim_lerobot.sim.expert import GRASP_BELOW
+from iim_lerobot.sim.expert import GRASP_BELOW, KNOT_GRASP_OFFSETS
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.configs.types import NormalizationMode
 from lerobot.optim.optimizers import AdamConfig, OptimizerConfig
@@ -72,11 +72,9 @@ class IIMConfig(PreTrainedConfig):
         calibration_file: JSON of the side cameras (``geometry.camera.save_calibrations``); None uses the
             simulated rig (``sim.cameras.side_calibrations``) at the side image size.
         hkt_goal_offsets: HKT's fixed goals: knot action 1 at the left gripper + the first three, knot
-            action 2 at the right gripper + the last three (m): the expert's mean goal offsets over 210
-            in-air starts (70 of each trained bag, 2026-12-13, 0.5 m knot height), the best a fixed program
-            can do. Their rms spread: 4.6 cm for action 1 and 4.9 cm for action 2 (16 % and 9 % of the
-            starts lie within the knot's 25 mm of the mean offset): where a handle hangs on its finger
-            varies with the bag and the adjusting before it.
+            action 2 at the right gripper + the last three (m). Default: the knot's standard grasp points
+            (``sim.expert.KNOT_GRASP_OFFSETS``), where the wanted layers hang on average; the expert grasps
+            the layer's film nearest to them, HKT goes there blind, wherever the handle hangs.
         seed: seed of RP's random pixels.
         sfm_preset: ``fast`` (neighbour-only matching at the native image size: the decision's time budget)
             or ``exhaustive`` (every view pair, upscaled images): ``sfm.SFM_FAST`` / ``SFM_EXHAUSTIVE``.
@@ -100,7 +98,7 @@ class IIMConfig(PreTrainedConfig):
     fixed_grasp_height: float = 0.03
     grasp_below_surface: float = GRASP_BELOW
     calibration_file: str | None = None
-    hkt_goal_offsets: tuple[float, ...] = (0.044, -0.002, -0.023, -0.025, 0.001, -0.022)
+    hkt_goal_offsets: tuple[float, ...] = KNOT_GRASP_OFFSETS
     seed: int = 0
     sfm_preset: str = "fast"
     sfm_threads: int = 1

@@ -17,9 +17,10 @@ WRIST_RIGHT_KEY = "observation.images.wrist_right"
 WRIST_LEFT_KEY = "observation.images.wrist_left"
 # Mean goal (m) of knot action 1 and of knot action 2 of the simulation expert over 210 in-air starts (70 of
 # each trained bag; seeds 20000-20069 white, 22000-22069 black, 21000-21034 and 23000-23034 red), measured
-# 2026-12-13 at the paper's 0.5 m knot height with the loops hanging on the level fingers and each gripper
-# keeping its own loop through the knot. rms spread 4.6 cm (action 1) and 6.6 cm (action 2).
-SIM_MEAN_KNOT_GOALS = (-0.081, -0.002, 0.477, -0.047, -0.001, 0.475)
+# 2026-12-13 at the paper's 0.5 m knot height, with the expert grasping each layer's film nearest the knot's
+# standard grasp point (``sim.expert.KNOT_GRASP_OFFSETS``). rms spread 2.9 cm (action 1) and 3.2 cm
+# (action 2); with the layers' mid keypoints as goals (until 2026-12-13) 4.6 and 4.9 cm.
+SIM_MEAN_KNOT_GOALS = (-0.079, -0.001, 0.479, -0.046, 0.001, 0.481)
 
 
 @PreTrainedConfig.register_subclass("iim_primitive")
@@ -51,8 +52,9 @@ class IIMPrimitiveConfig(SingleFrameAdamWPresets, PreTrainedConfig):
         color_jitter: strength s of the colour augmentation in training (torchvision's ``ColorJitter``
             per image: brightness, contrast and saturation scaled by up to 1 +- s, hue turned by up to s / 4
             of a full turn); 0 turns it off. Colour only: the geometry, which carries the goal, is untouched.
-            With 0.3, trained on 168 in-air starts and tested on 42 others (2026-12-13), knot action 1's
-            goal fell within 25 mm in 33 % of them (without: 14 %), action 2's in 29 % (14 %).
+            With 0.3, trained on 168 in-air starts and tested on 42 others (2026-12-13, the expert's earlier
+            mid-keypoint goals), knot action 1's goal fell within 25 mm in 33 % of them (without: 14 %),
+            action 2's in 29 % (14 %).
         lr, weight_decay, warmup_steps, decay_steps, grad_clip_norm: AdamW and a cosine schedule.
     """
 
