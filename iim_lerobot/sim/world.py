@@ -615,7 +615,6 @@ class BagWorld:
         hooked: dict[str, str] = {}
         hang: dict[str, tuple[float, np.ndarray]] = {}
         level: dict[str, np.ndarray] = {}
-        side = {"right": 1.0, "left": -1.0}
         for arm, (c, n) in rings.items():
             n = np.asarray(n, float) / np.linalg.norm(n)
             c = np.asarray(c, float)
@@ -672,8 +671,7 @@ class BagWorld:
         self._move(rise, speed=0.3, min_time=0.5, during=self._hang_on_fingers(hang))
         # The bag is lifted to the knotting point above the table centre, where both arms reach and the
         # knot goals lie inside the workspace wherever on the table the bag stood.
-        kx, ky = KNOT_POINT
-        top_pos = {a: np.array([kx + side[a] * INSERT_SPACING / 2, ky, lift_height]) for a in rings}
+        top_pos = {a: knot_tcp(a, 1, lift_height) for a in rings}
         self._move(top_pos, speed=0.4, during=self._hang_on_fingers(hang, turn=level))
         self.step_time(0.6)
         self.check_health()
