@@ -123,9 +123,9 @@ def test_the_knot_task_starts_where_the_whole_task_knots():
         allowed = knot1_clearance(rear, w.gripper_pos("left")) >= KNOT_GOAL_CLEARANCE
         nearest_allowed = np.linalg.norm(rear[allowed] - standard, axis=1).min()
         assert np.linalg.norm(goal - standard) <= nearest_allowed + 1e-6
-        # The knot's check measures to the layer's film, not to its 9 vertices 4 cm apart: the middle of a
-        # cell of the rear layer (over 25 mm from each vertex) is a hit, 4 cm off the film along its normal
-        # is a miss.
+        # The knot's check measures to the layer's film, not to its 9 vertices 4 cm apart: the point of the
+        # rear layer farthest from its vertices (a cell's diagonal midpoint, over 25 mm from each vertex) is
+        # a hit, 4 cm off the film along a triangle's normal is a miss.
         snap = w.snapshot()
         v = w.vertices
         layer = w.knot_layers(left, "back")
@@ -136,12 +136,15 @@ def test_the_knot_task_starts_where_the_whole_task_knots():
         assert gap.max() > KNOT_TOLERANCE, f"no point of the layer is {KNOT_TOLERANCE} m from its vertices"
         assert w.knot_action(1, mid)["success"], "a point on the rear layer's film must be a hit"
         w.restore(snap)
-        a, b, c = v[tri[0]]
-        normal = np.cross(b - a, c - a) / np.linalg.norm(np.cross(b - a, c - a))
-        off_film = (a + b + c) / 3 + 0.04 * normal
-        if np.linalg.norm(rear - off_film, axis=1).min() > KNOT_TOLERANCE:
-            assert not w.knot_action(1, off_film)["success"]
-            w.restore(snap)
+        a, b, c = (v[tri[:, i]] for i in range(3))
+        normal = np.cross(b - a, c - a)
+        normal /= np.linalg.norm(normal, axis=1, keepdims=True)
+        offs = np.concatenate([(a + b + c) / 3 + 0.04 * normal, (a + b + c) / 3 - 0.04 * normal])
+        clear = np.array([np.linalg.norm(rear - p, axis=1).min() for p in offs])
+        off_film = offs[np.argmax(clear)]  # the layer folds: not every side of every triangle is free
+        assert clear.max() > KNOT_TOLERANCE, f"no point 4 cm off the layer lies {KNOT_TOLERANCE} m from it"
+        assert not w.knot_action(1, off_film)["success"], "a point 4 cm off the rear layer must be a miss"
+        w.restore(snap)
         # After the expert's knot action 1 the left gripper has backed off; its wrist camera is where the
         # world-free calibration for knot action 2 says.
         obs, _, terminated, _, info = knot.step(expert_action_from_state(obs["environment_state"]))
