@@ -150,6 +150,19 @@ def test_the_knot_task_starts_where_the_whole_task_knots():
         obs, _, terminated, _, info = knot.step(expert_action_from_state(obs["environment_state"]))
         assert not terminated and knot.stage == STAGE_KNOT2, info
         assert_same_camera(w.calibration("wrist_left"), rig["wrist_left"])
+        # The state says which ring each finger is in, and the expert's action-2 goal follows it, not the
+        # sealed tops' distances (which misread 2 of 366 action-2 states): swapping the two codes moves the
+        # goal onto the other handle's front layer.
+        state = decode_state(obs["environment_state"])
+        assert state.hooked == w.hooked and set(state.hooked.values()) == {"left", "right"}
+        for swap in (False, True):
+            vec = np.array(obs["environment_state"], copy=True)
+            if swap:
+                vec[15:17] = vec[15:17][::-1]
+            right_ring = w.hooked["left"] if swap else w.hooked["right"]
+            goal2 = expert_action_from_state(vec)[A.GOAL]
+            front = w.knot_layer_surface(right_ring, "front")
+            assert np.linalg.norm(front - goal2, axis=1).min() < 1e-6, (swap, right_ring)
     finally:
         knot.close()
         full.close()
@@ -268,3 +281,12 @@ def test_action_point_off_the_table_names_the_field(small_env):
     a = A.encode(A.MacroAction(A.Primitive.P1, R=np.array([2.0, 0.0, 0.05])))
     with pytest.raises(ValueError, match=r"\bR\b"):
         small_env.step(a)
+
+
+def test_a_bad_ring_code_in_the_state_is_named():
+    from iim_lerobot.envs.state import STATE_DIM
+
+    vec = np.zeros(STATE_DIM, np.float32)
+    vec[15:17] = (1, 5)
+    with pytest.raises(ValueError, match=r"environment_state\[15:17\]: the left finger's ring code 5"):
+        decode_state(vec)

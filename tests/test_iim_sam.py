@@ -236,6 +236,8 @@ def _tiny_demo_dataset(root: Path) -> None:
     3 synthetic p1 / p2 frames."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
+    from iim_lerobot.envs.state import STATE_DIM
+
     def img(h: int, w: int) -> dict:
         return {"dtype": "image", "shape": (h, w, 3), "names": ["height", "width", "channels"]}
 
@@ -243,7 +245,7 @@ def _tiny_demo_dataset(root: Path) -> None:
     feats.update({f"observation.images.side_{i:02d}": img(12, 16) for i in range(15)})
     feats.update({f"observation.images.wrist_{s}": img(12, 16) for s in ("right", "left")})
     feats["observation.state"] = {"dtype": "float32", "shape": (14,), "names": None}
-    feats["observation.environment_state"] = {"dtype": "float32", "shape": (651,), "names": None}
+    feats["observation.environment_state"] = {"dtype": "float32", "shape": (STATE_DIM,), "names": None}
     feats["action"] = {"dtype": "float32", "shape": (ACTION_DIM,), "names": list(ACTION_NAMES)}
     feats["next.reward"] = {"dtype": "float32", "shape": (1,), "names": None}
     feats["next.done"] = {"dtype": "bool", "shape": (1,), "names": None}
@@ -258,7 +260,7 @@ def _tiny_demo_dataset(root: Path) -> None:
                 if key.startswith("observation.images.") and key != "observation.images.top":
                     frame[key] = rng.integers(0, 255, (12, 16, 3), dtype=np.uint8)
             frame["observation.state"] = np.zeros(14, np.float32)
-            frame["observation.environment_state"] = np.zeros(651, np.float32)
+            frame["observation.environment_state"] = np.zeros(STATE_DIM, np.float32)
             frame["action"] = demo_action(grasps, TOP_SIZE)
             frame["next.reward"] = np.zeros(1, np.float32)
             frame["next.done"] = np.array([step == 2])

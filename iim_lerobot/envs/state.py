@@ -8,14 +8,20 @@ slice      size    content
 2:5        3       right gripper position (m, table frame)
 5:8        3       left gripper position
 8:15       7       filler pose (position, quaternion w x y z)
-15:72      57      the 19 skeleton keypoints in 3-D, row-major (19, 3)
-72:        3 V     every film vertex (V = NUM_VERTICES), row-major (V, 3)
+15:17      2       the handle ring each finger is in (right, left): 0 the mesh's ``left`` handle, 1 its
+                   ``right`` one, -1 none (before insert-and-lift)
+17:74      57      the 19 skeleton keypoints in 3-D, row-major (19, 3)
+74:        3 V     every film vertex (V = NUM_VERTICES), row-major (V, 3)
 =========  ======  ===========================================================
+
+Why 15:17: after knot action 1 both sealed tops can hang about as far from each gripper, so which loop a
+finger holds cannot be read off the film's shape (the expert misread it in 2 of 366 action-2 states when
+it guessed by distance); the world knows it from the insertion.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -25,9 +31,10 @@ from iim_lerobot.skeleton import NUM_KEYPOINTS
 
 # The mesh topology (vertex count and index sets) is the same for every bag size.
 NUM_VERTICES = build_bag_mesh(BagParams()).points.shape[0]
-STATE_DIM = 15 + 3 * NUM_KEYPOINTS + 3 * NUM_VERTICES
+STATE_DIM = 17 + 3 * NUM_KEYPOINTS + 3 * NUM_VERTICES
 
 STAGE_ADJUST, STAGE_KNOT1, STAGE_KNOT2, STAGE_DONE = 0, 1, 2, 3
+HOOKED_CODES = {None: -1, "left": 0, "right": 1}  # ring name -> code in slice 15:17
 
 
 @dataclass
@@ -39,6 +46,7 @@ class EnvState:
     filler_pose: np.ndarray
     keypoints: np.ndarray
     vertices: np.ndarray
+    hooked: dict[str, str | None] = field(default_factory=lambda: {"right": None, "left": None})
 
 
 def world_state(world, stage: int = STAGE_ADJUST, grasps: int = 0) -> EnvState:
@@ -52,6 +60,7 @@ def world_state(world, stage: int = STAGE_ADJUST, grasps: int = 0) -> EnvState:
         filler_pose=world.filler_pose(),
         keypoints=world.keypoints_3d(),
         vertices=world.vertices,
+        hooked={arm: world.hooked.get(arm) for arm in ("right", "left")},
     )
 
 
@@ -62,10 +71,22 @@ def encode_state(s: EnvState) -> np.ndarray:
             s.gripper_right,
             s.gripper_left,
             s.filler_pose,
+            [HOOKED_CODES[s.hooked.get("right")], HOOKED_CODES[s.hooked.get("left")]],
             s.keypoints.ravel(),
             s.vertices.ravel(),
         ]
     ).astype(np.float32)
+
+
+_RING_OF_CODE = {c: r for r, c in HOOKED_CODES.items()}
+
+
+def _ring_of_code(arm: str, code: float) -> str | None:
+    if code not in _RING_OF_CODE:
+        raise ValueError(
+            f"environment_state[15:17]: the {arm} finger's ring code {code:g} is not one of -1, 0, 1"
+        )
+    return _RING_OF_CODE[int(code)]
 
 
 def decode_state(vec: np.ndarray) -> EnvState:
@@ -78,6 +99,7 @@ def decode_state(vec: np.ndarray) -> EnvState:
         gripper_right=v[2:5],
         gripper_left=v[5:8],
         filler_pose=v[8:15],
-        keypoints=v[15:72].reshape(NUM_KEYPOINTS, 3),
-        vertices=v[72:].reshape(NUM_VERTICES, 3),
+        keypoints=v[17:74].reshape(NUM_KEYPOINTS, 3),
+        vertices=v[74:].reshape(NUM_VERTICES, 3),
+        hooked={arm: _ring_of_code(arm, c) for arm, c in zip(("right", "left"), v[15:17], strict=True)},
     )

@@ -295,13 +295,13 @@ def expert_action(state_vec: np.ndarray, rng: np.random.Generator | None = None)
     s = decode_state(state_vec)
     v = s.vertices
     if s.stage in (STAGE_KNOT1, STAGE_KNOT2):
-        # the paper's left / right handle is the one each gripper holds, whatever the mesh calls it
-        # The left gripper keeps its ring through both actions; after action 1 the right gripper holds the
-        # left handle's rear layer, so its own ring is read off as the other one.
-        left_ring = hooked_handle(v, s.gripper_left)
+        # The paper's left / right handle is the one each gripper holds, whatever the mesh calls it: the state
+        # says which ring each finger entered. Guessing it from the sealed tops' distances (the fallback for a
+        # state without it) misreads action-2 states where both tops hang about as far from each gripper.
+        left_ring = s.hooked.get("left") or hooked_handle(v, s.gripper_left)
         if s.stage == STAGE_KNOT1:
             return MacroAction(Primitive.KNOT1, R=np.zeros(3), goal=knot1_goal(v, left_ring, s.gripper_left))
-        right_ring = "right" if left_ring == "left" else "left"
+        right_ring = s.hooked.get("right") or ("right" if left_ring == "left" else "left")
         return MacroAction(Primitive.KNOT2, R=np.zeros(3), goal=knot2_goal(v, right_ring, s.gripper_right))
     if s.stage != STAGE_ADJUST:
         raise ValueError(f"expert: no action in stage {s.stage} (the episode is over)")

@@ -94,6 +94,7 @@ def environment_state_names() -> list[str]:
     names = ["stage", "grasps"]
     names += [f"gripper_right_{c}" for c in xyz] + [f"gripper_left_{c}" for c in xyz]
     names += [f"filler_{c}" for c in ("x", "y", "z", "qw", "qx", "qy", "qz")]
+    names += ["hooked_right", "hooked_left"]
     names += [f"{k}_{c}" for k in KEYPOINT_NAMES for c in xyz]
     names += [f"vertex_{i:03d}_{c}" for i in range(NUM_VERTICES) for c in xyz]
     assert len(names) == STATE_DIM, (len(names), STATE_DIM)
