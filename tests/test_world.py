@@ -203,3 +203,40 @@ def test_insert_and_lift_needs_an_opening_that_admits_the_finger(white_world):
     w.reset(0, pose="upright")
     lifted = w.insert_and_lift(a.rings())
     assert lifted["success"], lifted
+
+
+def _cube(side: float) -> tuple[np.ndarray, np.ndarray]:
+    """A closed cube surface, side ``side`` centred on the origin, its 12 triangles facing outwards."""
+    v = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], float) * side / 2
+    quads = [(0, 1, 3, 2), (4, 6, 7, 5), (0, 4, 5, 1), (2, 3, 7, 6), (0, 2, 6, 4), (1, 5, 7, 3)]
+    tri = np.array([t for a, b, c, d in quads for t in ((a, b, c), (a, c, d))])
+    return v, tri
+
+
+def test_winding_number_and_outside_depth_on_a_closed_cube():
+    from iim_lerobot.geometry.enclosure import outside_depth, winding_number
+    from iim_lerobot.sim.bag import layer_surface
+
+    v, tri = _cube(0.2)
+    w = winding_number(np.array([[0, 0, 0], [0.09, -0.05, 0.02], [0.2, 0, 0], [0, 0, -0.5]]), v, tri)
+    np.testing.assert_allclose(w, [1, 1, 0, 0], atol=1e-9)
+    surface = layer_surface(v, tri)  # 2.5 cm apart on the cube's 20 cm edges
+    g = np.linspace(-0.05, 0.05, 5)
+    body = np.array([[x, y, z] for x in (-0.05, 0.05) for y in g for z in g])  # a 10 cm box in the middle
+    assert outside_depth(body, v, tri, surface) == 0.0
+    # shifted so that its +x face lies 3 cm beyond the cube's: that face is 3 cm from the film
+    depth = outside_depth(body + [0.08, 0, 0], v, tri, surface)
+    assert 0.03 - 1e-9 <= depth <= np.hypot(0.03, 0.0125 * np.sqrt(2)), depth
+
+
+def test_filler_outside_reads_a_filler_taken_out_of_the_bag(white_world):
+    w = white_world
+    w.reset(1)
+    v = w.vertices
+    # the filler 20 cm beyond the film on +x: every point of it lies outside and 20 cm or more from the film
+    shift = v[:, 0].max() + 0.2 - w.filler_surface_points()[:, 0].min()
+    w.data.qpos[w.filler_qadr] += shift
+    try:
+        assert w.filler_outside() >= 0.2
+    finally:
+        w.data.qpos[w.filler_qadr] -= shift

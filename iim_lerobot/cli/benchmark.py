@@ -19,7 +19,7 @@ from tqdm import tqdm  # noqa: E402
 from iim_lerobot.envs.plastic_bag import MAX_GRASPS  # noqa: E402
 from iim_lerobot.planning.insertion import INSERT_NORMALS  # noqa: E402
 from iim_lerobot.sim.variants import VARIANTS  # noqa: E402
-from iim_lerobot.sim.world import ARMS, BagWorld  # noqa: E402
+from iim_lerobot.sim.world import ARMS, FILLER_OUTSIDE_NOTE, BagWorld  # noqa: E402
 
 PROTOTYPE_PICK_PLACE_S = 6.0  # DESIGN.md section 6: the ~240-vertex prototype, one pick-and-place
 
@@ -53,12 +53,13 @@ def expert_asr(variant: str, episodes: int, seed0: int = 0) -> dict:
     env = PlasticBagEnv(
         task="adjust", bag=variant, side_views=1, top_size=tiny, side_size=tiny, wrist_size=tiny
     )
-    ok, grasps, walls = 0, [], []
+    ok, grasps, walls, outside = 0, [], [], []
     for s in tqdm(range(seed0, seed0 + episodes), desc=f"expert {variant}", leave=False):
         t = time.perf_counter()
         ep = run_expert_episode(env, variant, s)
         walls.append(time.perf_counter() - t)
         ok += ep.adjusted
+        outside.append(ep.filler_outside)
         if ep.adjusted:
             grasps.append(ep.grasps)
     env.close()
@@ -68,6 +69,8 @@ def expert_asr(variant: str, episodes: int, seed0: int = 0) -> dict:
         "grasps_mean": float(np.mean(grasps)) if grasps else float("nan"),
         "grasps_median": float(np.median(grasps)) if grasps else float("nan"),
         "episode_s": float(np.mean(walls)),
+        "filler_poked_out": int(np.sum(np.array(outside) > FILLER_OUTSIDE_NOTE)),
+        "filler_outside_max_m": float(np.max(outside)),
     }
 
 
@@ -186,7 +189,9 @@ def main(argv: list[str] | None = None) -> None:
             print(
                 f"expert {v:6s}: ASR {100 * r['asr']:5.1f}% of {r['n']} within {MAX_GRASPS} grasps, "
                 f"grasps mean {r['grasps_mean']:.1f} median {r['grasps_median']:.0f} (paper ~4), "
-                f"{r['episode_s']:.1f} s/episode{flag}"
+                f"{r['episode_s']:.1f} s/episode{flag}; the filler poked more than "
+                f"{FILLER_OUTSIDE_NOTE * 100:.0f} cm out through the film in "
+                f"{r['filler_poked_out']}/{r['n']} (at most {r['filler_outside_max_m'] * 1000:.0f} mm)"
             )
     if args.end_noise:
         for v in args.variants:

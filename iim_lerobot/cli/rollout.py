@@ -20,6 +20,7 @@ class Episode:
     steps: list[str] = field(default_factory=list)
     frames: list[np.ndarray] = field(default_factory=list)
     health: list[str] = field(default_factory=list)
+    filler_outside: float = 0.0  # m, the farthest the filler poked out through the film (``Health``)
 
 
 def draw_keypoints(img: np.ndarray, kp: np.ndarray) -> np.ndarray:
@@ -68,6 +69,7 @@ def run_expert_episode(env, variant: str, seed: int, record: bool = False) -> Ep
     if env.unwrapped.task == "adjust":
         ep.adjusted = bool(info["is_success"])
     ep.health = info["health_notes"]
+    ep.filler_outside = float(info["filler_outside_m"])
     return ep
 
 

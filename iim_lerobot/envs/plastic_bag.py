@@ -101,6 +101,7 @@ class PlasticBagEnv(gym.Env):
             "unstable": h.unstable,
             "filler_out": h.filler_out,
             "off_table": h.off_table,
+            "filler_outside_m": h.filler_outside,
             "health_notes": list(h.notes),
             **extra,
         }

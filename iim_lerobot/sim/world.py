@@ -29,6 +29,7 @@ import numpy as np  # noqa: E402
 from scipy.spatial.transform import Rotation, Slerp  # noqa: E402
 
 from iim_lerobot.geometry.camera import CameraCalibration, from_mujoco_camera  # noqa: E402
+from iim_lerobot.geometry.enclosure import outside_depth  # noqa: E402
 from iim_lerobot.sim import cameras as rig  # noqa: E402
 from iim_lerobot.sim.bag import BagMesh, build_bag_mesh, layer_surface, layer_triangles  # noqa: E402
 from iim_lerobot.sim.variants import BagParams, Filler  # noqa: E402
@@ -87,6 +88,7 @@ KNOT_PULL = 0.08  # m
 KNOT_HELD_MIN_Z = 0.008
 FINGER_RADIUS = 0.008
 FILM_RADIUS = 0.003  # the flex's collision radius (``radius`` in the scene XML)
+FILLER_OUTSIDE_NOTE = 0.01  # m: a filler poking out farther than this gets a note in ``info``
 RING_MIN_AREA = 8e-4  # m^2 of ring opening on its plane: below this the loop has collapsed flat
 # The closed finger enters a loop only where the opening admits it: its path must cross the ring polygon
 # at least a finger radius (plus 2 mm) inside the rim. Our film is far stiffer than a real bag's 15-20 um,
@@ -109,6 +111,9 @@ class Health:
     unstable: bool = False  # NaN or runaway velocities
     filler_out: bool = False  # the filler left the bag
     off_table: bool = False  # the bag left the table
+    # How far (m) the filler has poked out through the film, the most so far (``BagWorld.filler_outside``).
+    # Reported, not a failure by itself: when the filler leaves the bag, ``filler_out`` says so.
+    filler_outside: float = 0.0
     notes: list[str] = field(default_factory=list)
 
     @property
@@ -390,6 +395,28 @@ class BagWorld:
             extent = c * f.size[1] + np.sqrt(max(0.0, 1 - c * c)) * f.size[0]
         return float(self.filler_pose()[2] - extent)
 
+    def filler_surface_points(self) -> np.ndarray:
+        """Points (N, 3) on the filler's surface about 2-3 cm apart, edges and corners included."""
+        f = self.params.fillers[self.filler_index]
+        pose = self.filler_pose()
+        g = np.linspace(-1.0, 1.0, 6)
+        if f.kind == "box":
+            grid = np.array(np.meshgrid(g, g, g)).reshape(3, -1).T
+            local = grid[(np.abs(grid) == 1.0).any(axis=1)] * np.asarray(f.size[:3])
+        else:
+            ang = np.linspace(0.0, 2 * np.pi, 12, endpoint=False)
+            ring = np.stack([np.cos(ang), np.sin(ang)], axis=1) * f.size[0]
+            local = np.concatenate([np.column_stack([ring, np.full(12, z * f.size[1])]) for z in g])
+        return pose[:3] + local @ Rotation.from_quat(pose[3:], scalar_first=True).as_matrix().T
+
+    def filler_outside(self) -> float:
+        """How far (m) the filler pokes out through the film now (``geometry.enclosure.outside_depth``).
+        Box fillers do at most end states (measured 2026-12-13: 15-70 mm on red's, which has two boxes);
+        bottles do not. The world does not prevent it yet: see the README."""
+        v = self.vertices
+        tri = self.mesh.triangles
+        return outside_depth(self.filler_surface_points(), v, tri, layer_surface(v, tri))
+
     def _wait_still(self, max_time: float, speed: float = 0.05) -> None:
         t0 = self.data.time
         while self.data.time - t0 < max_time and not self.health.unstable:
@@ -430,6 +457,12 @@ class BagWorld:
             self.health.unstable = True
             self.health.notes.append("non-finite vertex positions")
             return self.health
+        outside = self.filler_outside()
+        if outside > FILLER_OUTSIDE_NOTE >= self.health.filler_outside:
+            self.health.notes.append(
+                f"filler pokes {outside * 1000:.0f} mm out through the film, t={self.data.time:.2f}s"
+            )
+        self.health.filler_outside = max(self.health.filler_outside, outside)
         fp = self.filler_pose()[:3]
         centroid = v.mean(axis=0)
         if np.linalg.norm(fp - centroid) > 0.8 * self.params.length and not self.health.filler_out:
