@@ -240,3 +240,51 @@ def test_filler_outside_reads_a_filler_taken_out_of_the_bag(white_world):
         assert w.filler_outside() >= 0.2
     finally:
         w.data.qpos[w.filler_qadr] -= shift
+
+
+def test_rounded_box_filler_geometry():
+    """The box filler is the box shrunk by ``edge_radius`` and swept by a sphere of it: its hull points reach
+    the half sizes along the axes, lie ``edge_radius`` from the shrunk box, and its lowest point (what
+    ``filler_bottom_z`` computes in closed form) matches theirs in any pose."""
+    from scipy.spatial.transform import Rotation
+
+    from iim_lerobot.sim.variants import Filler
+    from iim_lerobot.sim.world import rounded_box_points
+
+    f = Filler("box", (0.07, 0.025, 0.06), 0.3, edge_radius=0.015)
+    pts = rounded_box_points(f)
+    np.testing.assert_allclose(np.abs(pts).max(axis=0), f.size, atol=1e-12)
+    inset = np.asarray(f.size) - f.edge_radius
+    gap = np.linalg.norm(pts - np.clip(pts, -inset, inset), axis=1)
+    np.testing.assert_allclose(gap, f.edge_radius, atol=1e-12)
+    for q in Rotation.random(5, random_state=0).as_matrix():
+        closed_form = np.abs(q[2]) @ inset + f.edge_radius
+        # the hull's points sample each corner's sphere octant 30 degrees apart: the hull lies at most
+        # r (1 - cos 21 deg) = 1 mm inside it
+        sampled = -(pts @ q.T)[:, 2].min()
+        assert 0.0 <= closed_form - sampled < 0.0011, (closed_form, sampled)
+
+
+def test_a_box_filler_stays_inside_the_film_through_a_pick_and_place():
+    """Red's box poked 24 mm out through the bottom seam after the expert's first grasp of drop seed 2000 when
+    its edges were sharp; rounded, it stays within the film's collision radius plus a little."""
+    from iim_lerobot.sim import expert as E
+    from iim_lerobot.sim.world import FILM_RADIUS, BagWorld
+
+    w = BagWorld(VARIANTS["red"], side_views=1, top_size=(24, 32), side_size=(24, 32), wrist_size=(24, 32))
+    try:
+        w.reset(2000)
+        assert w.params.fillers[w.filler_index].kind == "box"
+        E.expert_adjust(w, 1)
+        assert w.health.ok, w.health.notes
+        assert w.health.filler_outside < 2 * FILM_RADIUS, w.health.filler_outside
+    finally:
+        w.close()
+
+
+def test_an_edge_radius_beyond_the_box_is_named():
+    from iim_lerobot.sim.variants import resolve_bag
+
+    box = {"kind": "box", "size": [0.07, 0.025, 0.06], "mass": 0.3, "edge_radius": 0.03}
+    with pytest.raises(ValueError, match=r"filler edge_radius=0.03 must lie in \[0, 0.025\)"):
+        resolve_bag({"variant": "white", "fillers": [box]})

@@ -10,11 +10,20 @@ from dataclasses import asdict, dataclass, field, fields, replace
 
 @dataclass(frozen=True)
 class Filler:
-    """A rigid object in the bottom of the bag: ``box`` (half sizes) or ``bottle`` (radius, half height)."""
+    """A rigid object in the bottom of the bag: ``box`` (half sizes) or ``bottle`` (radius, half height).
+
+    A box's edges and corners are rounded with ``edge_radius`` (m): it is the box shrunk by that radius,
+    swept by a sphere of it. Why: a sharp-edged box pokes out through the film. The film's bottom row of
+    triangles is 4 cm tall and cannot wrap a 5-6 cm deep box edge, so the edge slid past the bottom seam.
+    Measured 2026-12-13 at the expert's end states: 15-70 mm out on every red start, 28-43 mm with white's
+    box, 24-31 mm with black's. With 1.5 cm edges it stays within the film's few millimetres. Bottles
+    never did. The paper's fillers (cloths, paperboards, bottles, tape rolls, batteries) have no sharp
+    5 cm edges either."""
 
     kind: str = "box"
     size: tuple[float, ...] = (0.07, 0.025, 0.06)
     mass: float = 0.3
+    edge_radius: float = 0.015
 
 
 @dataclass(frozen=True)
@@ -59,6 +68,11 @@ class BagParams:
                 raise ValueError(f"filler kind={f.kind!r} must be 'box' or 'bottle'")
             if not 0.01 <= f.mass <= 2.0:
                 raise ValueError(f"filler mass={f.mass} is outside [0.01, 2.0] kg")
+            if f.kind == "box" and not 0.0 <= f.edge_radius < min(f.size[:3]):
+                raise ValueError(
+                    f"filler edge_radius={f.edge_radius} must lie in [0, {min(f.size[:3])}), "
+                    "below the box's smallest half size"
+                )
         return self
 
     @property

@@ -150,7 +150,11 @@ def build_scene_xml(p: BagParams, mesh: BagMesh, filler: Filler, side_views: int
         side.append(
             f'<camera name="{name}" pos="{_fmt(pos)}" xyaxes="{_fmt(xy)}" fovy="{rig.SIDE_FOVY_DEG}"/>'
         )
-    if filler.kind == "box":
+    filler_mesh = ""
+    if filler.kind == "box" and filler.edge_radius > 0:
+        filler_mesh = f'<mesh name="filler" vertex="{_fmt(rounded_box_points(filler).ravel())}"/>'
+        fgeom = f'<geom name="filler" type="mesh" mesh="filler" mass="{filler.mass}"'
+    elif filler.kind == "box":
         fgeom = f'<geom name="filler" type="box" size="{_fmt(filler.size)}" mass="{filler.mass}"'
     else:
         fgeom = f'<geom name="filler" type="cylinder" size="{_fmt(filler.size)}" mass="{filler.mass}"'
@@ -187,6 +191,7 @@ def build_scene_xml(p: BagParams, mesh: BagMesh, filler: Filler, side_views: int
 <texture name="table" type="2d" builtin="flat" width="512" height="512" rgb1=".62 .55 .46" mark="random"
  random="0.03" markrgb=".35 .3 .25"/>
 <material name="table" texture="table" texrepeat="2 2"/>
+{filler_mesh}
 </asset>
 <worldbody>
 <light pos="0.3 -0.3 1.6" dir="-0.2 0.2 -1" castshadow="false" diffuse=".35 .35 .35"/>
@@ -205,6 +210,23 @@ def build_scene_xml(p: BagParams, mesh: BagMesh, filler: Filler, side_views: int
 </worldbody>
 <equality>{"".join(eqs)}</equality>
 </mujoco>"""
+
+
+def _octant_directions(steps: int = 4) -> np.ndarray:
+    """Unit vectors spread over the first octant of the sphere, its three axes included."""
+    g = np.linspace(0.0, np.pi / 2, steps)
+    d = np.array([[np.cos(a) * np.cos(b), np.sin(a) * np.cos(b), np.sin(b)] for a in g for b in g])
+    return np.unique(np.round(d, 9), axis=0)
+
+
+def rounded_box_points(f: Filler) -> np.ndarray:
+    """Points (N, 3) in the filler's frame whose convex hull is the box with rounded edges
+    (``Filler.edge_radius``): spheres of that radius at the corners of the box shrunk by it. MuJoCo
+    collides a mesh geom as the convex hull of its vertices."""
+    inset = np.asarray(f.size[:3], float) - f.edge_radius
+    d = _octant_directions()
+    signs = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], float)
+    return np.concatenate([sg * (inset + f.edge_radius * d) for sg in signs])
 
 
 class BagWorld:
@@ -388,8 +410,8 @@ class BagWorld:
         """Height of the filler's lowest point (its support on the table is at 0)."""
         f = self.params.fillers[self.filler_index]
         Rm = Rotation.from_quat(self.filler_pose()[3:], scalar_first=True).as_matrix()
-        if f.kind == "box":
-            extent = float(np.abs(Rm[2]) @ np.asarray(f.size[:3]))
+        if f.kind == "box":  # the shrunk box's extent plus the rounding sphere's
+            extent = float(np.abs(Rm[2]) @ (np.asarray(f.size[:3]) - f.edge_radius)) + f.edge_radius
         else:  # bottle: a cylinder of radius size[0] and half height size[1] along its local z
             c = abs(Rm[2, 2])
             extent = c * f.size[1] + np.sqrt(max(0.0, 1 - c * c)) * f.size[0]
@@ -403,6 +425,11 @@ class BagWorld:
         if f.kind == "box":
             grid = np.array(np.meshgrid(g, g, g)).reshape(3, -1).T
             local = grid[(np.abs(grid) == 1.0).any(axis=1)] * np.asarray(f.size[:3])
+            inset = np.asarray(f.size[:3]) - f.edge_radius
+            core = np.clip(local, -inset, inset)  # each point onto the rounded surface beside it
+            off = local - core
+            norm = np.linalg.norm(off, axis=1, keepdims=True)
+            local = core + f.edge_radius * off / np.where(norm > 0, norm, 1.0)
         else:
             ang = np.linspace(0.0, 2 * np.pi, 12, endpoint=False)
             ring = np.stack([np.cos(ang), np.sin(ang)], axis=1) * f.size[0]
