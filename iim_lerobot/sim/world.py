@@ -438,8 +438,9 @@ class BagWorld:
 
     def filler_outside(self) -> float:
         """How far (m) the filler pokes out through the film now (``geometry.enclosure.outside_depth``).
-        Box fillers do at most end states (measured 2026-12-13: 15-70 mm on red's, which has two boxes);
-        bottles do not. The world does not prevent it yet: see the README."""
+        Sharp-edged boxes did at most end states (15-70 mm on red's, measured 2026-12-13); since their edges
+        are rounded (``Filler.edge_radius``) fillers stay within a few mm, apart from a moment at some drops'
+        landing and fillers that leave the bag."""
         v = self.vertices
         tri = self.mesh.triangles
         return outside_depth(self.filler_surface_points(), v, tri, layer_surface(v, tri))
