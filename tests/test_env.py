@@ -75,11 +75,11 @@ def test_the_knot_task_starts_where_the_whole_task_knots():
     where the path crossed the ring (INSERT_DEPTH back from the tip), not where the finger met the loop.
     The right wrist camera sees knot action 1's goal."""
     from iim_lerobot.envs.state import STAGE_KNOT1, STAGE_KNOT2
+    from iim_lerobot.kinematics.gripper import FINGER_RADIUS
     from iim_lerobot.sim.bag import layer_triangles
     from iim_lerobot.sim.expert import KNOT_GOAL_CLEARANCE, KNOT_GRASP_OFFSETS, knot1_clearance
     from iim_lerobot.sim.world import (
         FILM_RADIUS,
-        FINGER_RADIUS,
         INSERT_DEPTH,
         KNOT_TOLERANCE,
         _quat_matrix,

@@ -234,3 +234,90 @@ def test_reachability_map_and_png(tmp_path: Path, capsys):
     assert "every yaw" in out and "side views" in out
     png = tmp_path / "r.png"
     assert png.exists() and 0 < png.stat().st_size < 150_000
+
+
+# ------------------------------------------------------------------------------- the gripper and the table
+def test_gripper_lowest_z_against_its_closed_form():
+    """The finger tip, the finger and the gripper body behind it, at a TCP 5 cm above the table."""
+    from iim_lerobot.kinematics.gripper import FINGER_LENGTH, FINGER_RADIUS, gripper_lowest_z
+    from iim_lerobot.kinematics.urdf import GRIPPER_BOX_SIZE
+
+    tcp = np.array([0.0, 0.0, 0.05])
+    half_thin = min(GRIPPER_BOX_SIZE[:2]) / 2
+    assert np.isclose(gripper_lowest_z(tcp, [1.0, 0.0, 0.0]), 0.05 - half_thin)  # level: the body's side
+    assert np.isclose(gripper_lowest_z(tcp, [0.0, 0.0, -1.0]), 0.05 - FINGER_RADIUS)  # straight down: the tip
+    a = np.radians(30.0)  # 30 degrees down: the body starts FINGER_LENGTH behind the tip, raised by sin(a)
+    body = 0.05 + FINGER_LENGTH * np.sin(a) - half_thin * np.cos(a)
+    assert np.isclose(gripper_lowest_z(tcp, [np.cos(a), 0.0, -np.sin(a)]), min(body, 0.05 - FINGER_RADIUS))
+    assert np.isclose(gripper_lowest_z(tcp, [0.0, 2.0, 0.0]), 0.05 - half_thin)  # any length of direction
+
+
+def _random_rotation(rng: np.random.Generator) -> np.ndarray:
+    q, r = np.linalg.qr(rng.normal(size=(3, 3)))
+    q = q * np.sign(np.diag(r))
+    return q if np.linalg.det(q) > 0 else -q
+
+
+def test_body_lowest_z_is_the_lowest_corner_of_the_urdf_box_behind_the_finger():
+    """Against the corners of the URDF's gripper box cut to the body's span, for random poses; and the
+    best roll of ``body_lowest_z`` is the body term of the simulator's ``gripper_lowest_z``."""
+    from iim_lerobot.kinematics.gripper import GRIPPER_BODY_SPAN, body_lowest_z, gripper_lowest_z
+    from iim_lerobot.kinematics.urdf import GRIPPER_BOX_SIZE
+
+    hx, hy = GRIPPER_BOX_SIZE[0] / 2, GRIPPER_BOX_SIZE[1] / 2
+    corners = np.array(
+        [(sx * hx, sy * hy, -s) for sx in (-1, 1) for sy in (-1, 1) for s in GRIPPER_BODY_SPAN]
+    )
+    rng = np.random.default_rng(0)
+    for _ in range(50):
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = _random_rotation(rng), rng.uniform([-0.3, -0.3, 0.0], [0.3, 0.3, 0.3])
+        assert body_lowest_z(T) == pytest.approx(float((corners @ T[:3, :3].T + T[:3, 3])[:, 2].min()))
+    # level, 6 cm up: thin side down 3.25 cm under the TCP, turned 90 degrees the wide side 4.75 cm
+    level = np.eye(4)
+    level[:3, :3] = np.column_stack([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0]])  # tool z along +x
+    level[2, 3] = 0.06
+    assert body_lowest_z(level) == pytest.approx(0.06 - hy)
+    level[:3, :3] = np.column_stack([[0.0, 0.0, 1.0], [0.0, -1.0, 0.0], [1.0, 0.0, 0.0]])
+    assert body_lowest_z(level) == pytest.approx(0.06 - hx)
+    # 20 degrees down, every roll: the best roll (the body highest) is the simulator's body term
+    from iim_lerobot.kinematics.gripper import FINGER_LENGTH, FINGER_RADIUS
+
+    a = np.radians(20.0)
+    d = np.array([np.cos(a), 0.0, -np.sin(a)])
+    x0 = np.cross([0.0, 0.0, 1.0], d)
+    x0 /= np.linalg.norm(x0)
+    rolls = []
+    for roll in np.radians(np.arange(0.0, 360.0, 5.0)):
+        x = np.cos(roll) * x0 + np.sin(roll) * np.cross(d, x0)
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = np.column_stack([x, np.cross(d, x), d]), (0.0, 0.0, 0.06)
+        rolls.append(body_lowest_z(T))
+    best = max(rolls)
+    assert best == pytest.approx(0.06 + FINGER_LENGTH * np.sin(a) - hy * np.cos(a))
+    # the worst roll turns a corner down: the box's diagonal half-width
+    assert min(rolls) == pytest.approx(
+        0.06 + FINGER_LENGTH * np.sin(a) - np.hypot(hx, hy) * np.cos(a), abs=2e-4
+    )
+    assert gripper_lowest_z(np.array([0.0, 0.0, 0.06]), d) == pytest.approx(min(best, 0.06 - FINGER_RADIUS))
+
+
+def test_safety_refuses_a_gripper_body_in_the_table():
+    """A level finger 3 cm up puts the body 2.5 mm under the table top; 4 cm up it clears it. A top-down
+    grasp at the workspace floor keeps the body 9 cm up (only the finger reaches down)."""
+    level = np.eye(4)
+    level[:3, :3] = np.column_stack([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0]])
+    level[:3, 3] = (0.1, 0.0, 0.03)
+    with pytest.raises(
+        SafetyError, match=r"gripper body above the table: right gripper body reaches z=-0\.0025"
+    ):
+        check_tcp_targets({"right": level})
+    check_tcp_targets({"right": (0.1, 0.0, 0.03)})  # a bare position has no orientation to check
+    level[2, 3] = 0.04
+    check_tcp_targets({"right": level})
+    check_tcp_targets({"right": DualArmKinematics.top_down(0.1, 0.0, 0.01, 0.0)})
+    descent = np.repeat(level[None], 5, axis=0)
+    descent[:, 2, 3] = np.linspace(0.10, 0.02, 5)  # 10, 8, 6, 4, 2 cm
+    with pytest.raises(SafetyError, match=r"gripper body above the table: .* \(path sample 4\)"):
+        check_tcp_paths({"right": descent})
+    check_tcp_paths({"right": descent[:4]})

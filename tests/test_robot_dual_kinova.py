@@ -140,6 +140,20 @@ def test_unsafe_targets_are_refused_naming_the_limit(sim_robot: DualKinova) -> N
     _assert_unchanged(before, sim_robot)
 
 
+def test_a_level_insertion_low_over_the_table_is_refused_for_the_gripper_body(sim_robot: DualKinova) -> None:
+    """Rings 2 cm up entered level (the paper's end step on a loop lying on the table): every roll of the
+    approach puts the 6.5 cm gripper body below the table top, so nothing moves (the simulator's
+    insert-and-lift refuses the same path for the same reason)."""
+    before = _snapshot(sim_robot)
+    low = A.MacroAction(A.Primitive.END, R=np.array([0.1, 0.05, 0.02]), L=np.array([-0.1, 0.05, 0.02]),
+                        n_R=np.array([-1.0, 0.0, 0.0]), n_L=np.array([1.0, 0.0, 0.0]))  # fmt: skip
+    with pytest.raises(
+        SafetyError, match=r"gripper body above the table: right .*(waypoint 'insert_approach')"
+    ):
+        sim_robot.send_action(_as_dict(A.encode(low)))
+    _assert_unchanged(before, sim_robot)
+
+
 def test_the_knot_and_the_way_home_from_it_use_the_knot_gripper_distance() -> None:
     planner = PrimitivePlanner()
     k = planner.kin

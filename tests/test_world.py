@@ -175,8 +175,9 @@ def test_insert_and_lift_needs_an_opening_that_admits_the_finger(white_world):
     """The same standing loop is entered at its deepest point and refused at a crossing 6 mm inside its rim,
     which the closed finger (radius 8 mm) cannot pass without pushing the loop aside."""
     from iim_lerobot.geometry.planes import fit_ring_plane, point_in_polygon
+    from iim_lerobot.kinematics.gripper import FINGER_RADIUS
     from iim_lerobot.sim.expert import end_action
-    from iim_lerobot.sim.world import FINGER_RADIUS, INSERT_MIN_CLEARANCE, RINGS, aimed_ring
+    from iim_lerobot.sim.world import INSERT_MIN_CLEARANCE, RINGS, aimed_ring
 
     assert INSERT_MIN_CLEARANCE >= FINGER_RADIUS
     w = white_world
@@ -205,27 +206,13 @@ def test_insert_and_lift_needs_an_opening_that_admits_the_finger(white_world):
     assert lifted["success"], lifted
 
 
-def test_gripper_lowest_z_against_its_closed_form():
-    """The finger tip, the finger and the gripper body behind it, at a TCP 5 cm above the table."""
-    from iim_lerobot.kinematics.urdf import GRIPPER_BOX_SIZE
-    from iim_lerobot.sim.world import FINGER_LENGTH, FINGER_RADIUS, gripper_lowest_z
-
-    tcp = np.array([0.0, 0.0, 0.05])
-    half_thin = min(GRIPPER_BOX_SIZE[:2]) / 2
-    assert np.isclose(gripper_lowest_z(tcp, [1.0, 0.0, 0.0]), 0.05 - half_thin)  # level: the body's side
-    assert np.isclose(gripper_lowest_z(tcp, [0.0, 0.0, -1.0]), 0.05 - FINGER_RADIUS)  # straight down: the tip
-    a = np.radians(30.0)  # 30 degrees down: the body starts FINGER_LENGTH behind the tip, raised by sin(a)
-    body = 0.05 + FINGER_LENGTH * np.sin(a) - half_thin * np.cos(a)
-    assert np.isclose(gripper_lowest_z(tcp, [np.cos(a), 0.0, -np.sin(a)]), min(body, 0.05 - FINGER_RADIUS))
-    assert np.isclose(gripper_lowest_z(tcp, [0.0, 2.0, 0.0]), 0.05 - half_thin)  # any length of direction
-
-
 def test_a_level_insertion_into_a_loop_on_the_table_is_refused(white_world):
     """Drop 1001 leaves both loops propped open 2 cm above the table; the paper's end step from the exact
     keypoints enters them level, and the gripper body behind the finger would go through the table (it
     lifted this bag before the body was checked)."""
+    from iim_lerobot.kinematics.gripper import TABLE_CLEARANCE, gripper_lowest_z
     from iim_lerobot.planning.insertion import end_action_from_skeleton
-    from iim_lerobot.sim.world import INSERT_APPROACH, TABLE_CLEARANCE, gripper_lowest_z
+    from iim_lerobot.sim.world import INSERT_APPROACH
 
     w = white_world
     w.reset(1001, pose="drop")

@@ -14,6 +14,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from iim_lerobot.kinematics import frames as F
+from iim_lerobot.kinematics import gripper as G
 
 
 class SafetyError(ValueError):
@@ -44,6 +45,7 @@ class SafetyLimits:
     workspace_high: np.ndarray = _arr(F.TCP_WORKSPACE_HIGH)
     min_tcp_distance: float = F.MIN_TCP_DISTANCE
     knot_min_tcp_distance: float = F.KNOT_MIN_TCP_DISTANCE
+    table_clearance: float = G.TABLE_CLEARANCE  # m between the gripper body and the table top
 
     def for_knot(self) -> SafetyLimits:
         """These limits with the knot's inter-gripper distance (``frames.KNOT_MIN_TCP_DISTANCE``)."""
@@ -162,9 +164,24 @@ def check_joint_trajectory(
         _check_speed(arm, w[k - 1], w[k], float(dt), limits, f"step {k - 1}->{k}")
 
 
+def _check_body_above_table(arm: str, pose: np.ndarray, limits: SafetyLimits) -> None:
+    low = G.body_lowest_z(pose)
+    if low < limits.table_clearance - 1e-9:
+        raise SafetyError(
+            "gripper body above the table",
+            arm,
+            low,
+            limits.table_clearance,
+            f"gripper body reaches z={low:.4f} m at TCP {np.round(pose[:3, 3], 4).tolist()} with tool axis "
+            f"{np.round(pose[:3, 2], 3).tolist()}, below the clearance {limits.table_clearance:.4f} m",
+        )
+
+
 def check_tcp_targets(targets: Mapping[str, object], limits: SafetyLimits = DEFAULT_LIMITS) -> None:
-    """Refuse TCP targets outside the workspace box, and two TCPs closer than ``min_tcp_distance``.
-    ``targets`` maps arm name -> (3,) position or 4x4 pose in the table frame (m)."""
+    """Refuse TCP targets outside the workspace box, two TCPs closer than ``min_tcp_distance`` and, for a
+    4x4 pose, a gripper body (``gripper.body_lowest_z``) lower than ``table_clearance`` above the table.
+    ``targets`` maps arm name -> (3,) position or 4x4 pose in the table frame (m); a bare position has no
+    orientation, so only a pose gets the body check."""
     pos = {arm: _position(arm, t) for arm, t in targets.items()}
     for arm, p in pos.items():
         for i in range(3):
@@ -186,6 +203,9 @@ def check_tcp_targets(targets: Mapping[str, object], limits: SafetyLimits = DEFA
                     f"TCP {_AXES[i]}={p[i]:.4f} m of {np.round(p, 4).tolist()} is above the box bound "
                     f"{limits.workspace_high[i]:.4f} m",
                 )
+        pose = np.asarray(targets[arm], dtype=float)
+        if pose.shape == (4, 4):
+            _check_body_above_table(arm, pose, limits)
     if len(pos) == 2:
         d = float(np.linalg.norm(pos["left"] - pos["right"]))
         if d < limits.min_tcp_distance:
@@ -200,9 +220,13 @@ def check_tcp_targets(targets: Mapping[str, object], limits: SafetyLimits = DEFA
 
 
 def check_tcp_paths(paths: Mapping[str, object], limits: SafetyLimits = DEFAULT_LIMITS) -> None:
-    """``check_tcp_targets`` at every sample of time-aligned TCP paths (arm -> (N, 3)): the arms must keep
-    their distance during the motion, not only at its end."""
-    arr = {arm: np.asarray(p, dtype=float).reshape(-1, 3) for arm, p in paths.items()}
+    """``check_tcp_targets`` at every sample of time-aligned TCP paths (arm -> (N, 3) positions or (N, 4, 4)
+    poses): the arms must keep their distance, and the bodies off the table, during the motion, not only at
+    its end."""
+    arr = {}
+    for arm, p in paths.items():
+        a = np.asarray(p, dtype=float)
+        arr[arm] = a if a.ndim == 3 and a.shape[1:] == (4, 4) else a.reshape(-1, 3)
     n = {len(a) for a in arr.values()}
     if len(n) > 1:
         raise SafetyError(

@@ -28,13 +28,13 @@ from iim_lerobot.actions import (
 from iim_lerobot.envs.state import STAGE_ADJUST, STAGE_KNOT1, STAGE_KNOT2, decode_state
 from iim_lerobot.geometry.planes import ring_aim_point
 from iim_lerobot.kinematics.frames import KNOT_MIN_TCP_DISTANCE
+from iim_lerobot.kinematics.gripper import FINGER_RADIUS, TABLE_CLEARANCE, gripper_lowest_z
 from iim_lerobot.planning.insertion import insertion_direction, turned
 from iim_lerobot.planning.placement import placement_side
 from iim_lerobot.sim import cameras as rig
 from iim_lerobot.sim.bag import build_bag_mesh, layer_surface, layer_triangles
 from iim_lerobot.sim.variants import BagParams
 from iim_lerobot.sim.world import (
-    FINGER_RADIUS,
     INSERT_APPROACH,
     INSERT_DEPTH,
     INSERT_MIN_CLEARANCE,
@@ -43,8 +43,6 @@ from iim_lerobot.sim.world import (
     KNOT_DRAW,
     PLACE_POINTS,
     RING_MIN_AREA,
-    TABLE_CLEARANCE,
-    gripper_lowest_z,
     ring_geometry,
     segment_film_hit,
     standing_pose,

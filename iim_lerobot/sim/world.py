@@ -30,8 +30,7 @@ from scipy.spatial.transform import Rotation, Slerp  # noqa: E402
 
 from iim_lerobot.geometry.camera import CameraCalibration, from_mujoco_camera  # noqa: E402
 from iim_lerobot.geometry.enclosure import outside_depth  # noqa: E402
-from iim_lerobot.kinematics.frames import TCP_OFFSET  # noqa: E402
-from iim_lerobot.kinematics.urdf import GRIPPER_BOX_SIZE  # noqa: E402
+from iim_lerobot.kinematics.gripper import FINGER_LENGTH, FINGER_RADIUS, TABLE_CLEARANCE, gripper_lowest_z  # noqa: E402
 from iim_lerobot.sim import cameras as rig  # noqa: E402
 from iim_lerobot.sim.bag import BagMesh, build_bag_mesh, layer_surface, layer_triangles  # noqa: E402
 from iim_lerobot.sim.variants import BagParams, Filler  # noqa: E402
@@ -88,7 +87,6 @@ KNOT_PULL = 0.08  # m
 # its 3 mm radius; a long bag hanging from the knot height just clears the table, so 2 cm would fail held
 # bags)
 KNOT_HELD_MIN_Z = 0.008
-FINGER_RADIUS = 0.008
 FILM_RADIUS = 0.003  # the flex's collision radius (``radius`` in the scene XML)
 FILLER_OUTSIDE_NOTE = 0.01  # m: a filler poking out farther than this gets a note in ``info``
 RING_MIN_AREA = 8e-4  # m^2 of ring opening on its plane: below this the loop has collapsed flat
@@ -98,16 +96,6 @@ RING_MIN_AREA = 8e-4  # m^2 of ring opening on its plane: below this the loop ha
 # (limp layers spread for the finger) a privileged insert-and-lift right after the drop succeeded in
 # 26-45% of drops against the paper's DI 4%. A loop pressed flat (area below RING_MIN_AREA) fails too.
 INSERT_MIN_CLEARANCE = FINGER_RADIUS + 0.002
-FINGER_LENGTH = 0.09
-# The gripper behind the closed finger, for the table check of an insertion (``gripper_lowest_z``): the
-# robot's gripper hull cross-section (``kinematics.urdf.GRIPPER_BOX_SIZE``, 9.5 x 6.5 cm) from the finger's
-# root to the flange. Why: a finger pushed level into a loop lying on the table has the gripper body and
-# wrist behind it, and a level TCP lower than that body's half thickness puts the body into the table. Until
-# 2026-12-13 (session 12) only the finger's own radius was checked, and the paper's end step, fed the exact
-# keypoints, lifted 17 of 100 dropped white bags, level through loops propped open 1.4-5.2 cm above the table.
-GRIPPER_BODY_HALF_THICKNESS = min(GRIPPER_BOX_SIZE[:2]) / 2  # its thin side faces the table
-GRIPPER_BODY_SPAN = (FINGER_LENGTH, TCP_OFFSET)  # m behind the TCP along the tool axis
-TABLE_CLEARANCE = 0.003  # m the gripper keeps above the table top
 POOL = 24  # equality constraints per gripper
 HOME = {"right": np.array([0.45, -0.45, 0.65]), "left": np.array([-0.45, -0.45, 0.65])}
 TABLE_HALF = (0.75, 0.65)  # wider than the view: a handle hanging over the edge must be rare
@@ -1020,22 +1008,6 @@ def knot_wrist_calibrations(
         out[name] = from_mujoco_camera(name, w, h, rig.WRIST_FOVY_DEG, knot_tcp(arm, k, lift_height) + eye,
                                        world_from_cam.ravel())  # fmt: skip
     return out
-
-
-def gripper_lowest_z(tcp: np.ndarray, direction: np.ndarray) -> float:
-    """The lowest point (m, table frame) of the gripper with its TCP (the closed finger's tip) at ``tcp``
-    and pointing along ``direction``: the finger (``FINGER_RADIUS``, ``FINGER_LENGTH``) and behind it the
-    gripper body (``GRIPPER_BODY_HALF_THICKNESS`` over ``GRIPPER_BODY_SPAN``), rolled about the tool axis so
-    that its thin side faces the table (the robot's planner tries several rolls). Pointing down lifts the
-    body behind the finger; level, the body reaches its half thickness below the TCP."""
-    d = np.asarray(direction, float) / np.linalg.norm(direction)
-    up = float(np.clip(-d[2], -1.0, 1.0))  # how far the body behind the tip rises per metre back
-    across = float(np.sqrt(max(0.0, 1.0 - up * up)))
-    z = float(tcp[2])
-    finger = z + min(0.0, up * FINGER_LENGTH) - FINGER_RADIUS
-    behind = min(up * GRIPPER_BODY_SPAN[0], up * GRIPPER_BODY_SPAN[1])
-    body = z + behind - GRIPPER_BODY_HALF_THICKNESS * across
-    return min(finger, body)
 
 
 def _quat_from_minus_z(n: np.ndarray) -> np.ndarray:

@@ -50,6 +50,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from iim_lerobot import actions as A
 from iim_lerobot.kinematics import frames as F
+from iim_lerobot.kinematics.gripper import body_lowest_z
 from iim_lerobot.kinematics.ik import DualArmKinematics, UnreachableError
 from iim_lerobot.kinematics.safety import (
     DEFAULT_LIMITS,
@@ -373,6 +374,9 @@ class PrimitivePlanner:
     ) -> tuple[np.ndarray, np.ndarray, float]:
         """Tool z along ``direction`` at ``xyz``; the roll about it is searched (reported as tilt 0)."""
         cands = [(along(xyz, direction, r), 0.0) for r in ROLLS_DEG]
+        # rolls that keep the gripper body off the table first (a level finger low over the table needs
+        # the body's thin side down); if none does, the plan's check names the limit
+        cands.sort(key=lambda c: body_lowest_z(c[0]) < self.limits.table_clearance)
         return self._solve_first(
             label, arm, cands, q_seed, f"rolls {list(ROLLS_DEG)} deg about the tool axis"
         )
@@ -641,9 +645,9 @@ class PrimitivePlanner:
         paths = {}
         for arm in ARMS:
             if arm in m.trajectories:
-                paths[arm] = np.array([self.fk(arm, qk)[:3, 3] for qk in m.trajectories[arm]])
+                paths[arm] = np.array([self.fk(arm, qk) for qk in m.trajectories[arm]])
             else:
-                paths[arm] = np.repeat(self.fk(arm, q[arm])[:3, 3][None], n, axis=0)
+                paths[arm] = np.repeat(self.fk(arm, q[arm])[None], n, axis=0)
         check_tcp_paths(paths, limits)
 
     def free_move(
