@@ -56,7 +56,8 @@ def _env() -> dict[str, str]:
 
 @pytest.fixture(scope="module")
 def small_root(tmp_path_factory) -> Path:
-    """15 scenes x 8 views of the three demonstrated bags at 60x80: 12 scenes train, 3 test."""
+    """15 scenes x 8 views of the three demonstrated bags at 60x80 (dropped or set down, none adjusted): 12
+    scenes train, 3 test."""
     import datasets
 
     datasets.disable_progress_bars()
@@ -66,6 +67,7 @@ def small_root(tmp_path_factory) -> Path:
         views_per_scene=8,
         image_size=(60, 80),
         seed=11,
+        p_adjusted=0.0,  # expert-adjusted scenes cost two thirds of the fixture's time, and no test needs one
     )
     root = tmp_path_factory.mktemp("pbpose_small") / "ds"
     write_dataset(cfg, "local/pbpose_small", root, progress=False)

@@ -208,7 +208,7 @@ def test_lerobot_eval_runs_the_oracle(tmp_path: Path) -> None:
         "--env.type=plastic_bag",
         "--env.task=full",
         "--policy.type=iim_oracle",
-        "--eval.n_episodes=2",
+        "--eval.n_episodes=1",  # a whole-task episode is 1-2 min of physics on 2 cores
         "--eval.batch_size=1",
         "--policy.device=cpu",
         f"--output_dir={out_dir}",
@@ -219,7 +219,9 @@ def test_lerobot_eval_runs_the_oracle(tmp_path: Path) -> None:
     assert proc.returncode == 0, (proc.stdout[-3000:], proc.stderr[-6000:])
     info = json.loads((out_dir / "eval_info.json").read_text())
     overall = info["overall"]
-    assert overall["n_episodes"] == 2
-    assert 0.0 <= overall["pc_success"] <= 100.0
+    assert overall["n_episodes"] == 1
+    # the expert stands and knots lerobot-eval's first drop (its default seed, 1000) through the same env
+    # and action vector as in-process, so a broken conversion on the way (action order, dtype) shows here
+    assert overall["pc_success"] == 100.0
     videos = sorted((out_dir / "videos").rglob("*.mp4"))
     assert videos and all(v.stat().st_size > 0 for v in videos)

@@ -19,7 +19,9 @@ from lerobot_policy_iim import table1
 
 torch.set_num_threads(1)
 ROWS = ("DI", "IIM", "oracle")
-BAGS = ("white", "grey")
+# One evaluated bag: the held-out grey goes through the same episode and table code, and every whole-task
+# episode costs 1-2 min of physics on CI's 2 cores (grey's added 40 % to the fixture's evaluation).
+BAGS = ("white",)
 REPO = Path(__file__).resolve().parents[1]
 
 
@@ -69,8 +71,9 @@ def test_table_counts_are_the_episode_logs(quick_run: Path) -> None:
         eps = _episodes(quick_run, row)
         full = [e for e in eps if e["task"] == "full"]
         assert len(full) == len(BAGS)  # one episode per evaluated bag at the quick size
-        for group, bags in (("trained", ("white",)), ("grey", ("grey",))):
+        for group, bags in (("trained", table1.TRAINED_BAGS), ("grey", (table1.HELD_OUT_BAG,))):
             sel = [e for e in full if e["bag"] in bags]
+            assert len(sel) == sum(b in bags for b in BAGS)  # no episode counted in the wrong group
             assert table[row][group]["ASR"] == [sum(e["adjusted"] for e in sel), len(sel)]
             assert table[row][group]["FSR"] == [sum(e["success"] for e in sel), len(sel)]
             assert table[row][group]["FSR"][0] <= table[row][group]["ASR"][0]  # a knot needs the lift
@@ -83,7 +86,7 @@ def test_table_counts_are_the_episode_logs(quick_run: Path) -> None:
     assert len(knot) == len(BAGS) and all(e["steps"][0] == "KNOT1" for e in knot)
     assert "KSR" in (quick_run / "table1.md").read_text()
     oracle = table["oracle"]
-    assert oracle["trained"]["FSR"][0] + oracle["grey"]["FSR"][0] >= 1  # the expert is the upper bound
+    assert oracle["trained"]["FSR"][0] >= 1  # the expert is the upper bound
 
 
 def test_report_figures_are_written(quick_run: Path) -> None:

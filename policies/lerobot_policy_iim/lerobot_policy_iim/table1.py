@@ -3,7 +3,8 @@
 Stages, each skipped when its result is already in ``--output-dir`` (``stages.json`` records what ran and
 its wall time; delete a stage's folder to redo it):
 
-1. ``keypoint``: generate a PBPose dataset and train the RLE detector f (or take ``--keypoint-path``).
+1. ``keypoint``: generate a PBPose dataset of the trained bags and train the RLE detector f (or take
+   ``--keypoint-path``).
 2. ``record``: expert demonstrations of the whole task for ``white``, ``red`` and ``black`` (the paper's
    human demonstrations), through the env with ``iim_oracle``; only successful episodes are kept, as a
    person would not hand in a failed demonstration. LeRobot datasets under ``demos/<bag>``; with
@@ -78,10 +79,14 @@ class Size:
     # 100 demonstrations give 300 knot frames per action; a smaller run overfits its few (60 frames: test
     # error above the mean goal's), and a knot episode costs a fraction of a whole demonstration.
     knot_demos: int = 0
+    # Percent of PBPose's dropped scenes the expert adjusts first (``PBPoseConfig.p_adjusted``). They make f
+    # better at the loop's own states (see datasets/pbpose.md) and cost 1-6 expert steps each: two thirds of
+    # a small set's generation time.
+    pbpose_adjusted_pct: int = 50
 
 
 SIZES = {
-    "quick": Size(2, 3, 30, 1, 30, 3, 4, 1, 1, 1, 1),
+    "quick": Size(2, 3, 30, 1, 30, 3, 4, 1, 1, 1, 1, pbpose_adjusted_pct=0),
     # φ's step is the costly one (16 rotated copies of each image through the FCN, ~5 s per batch of 8 on
     # one core), so it gets fewer, smaller steps than the other parts
     "full": Size(40, 12, 2400, 100, 1500, 400, 32, 20, 20, 7, 0),
@@ -137,8 +142,14 @@ def stage_keypoint(out: Path, size: Size, seed: int) -> Path:
 
     root = out / "pbpose"
     if not (root / "meta" / "pbpose.json").exists():
+        # the trained bags only: f never sees grey (the paper's unlearned bag), so its scenes would be
+        # rendered for nothing (a quarter of the stage)
         cfg = PBPoseConfig(
-            scenes_per_variant=size.pbpose_scenes, views_per_scene=size.pbpose_views, seed=seed
+            variants=TRAINED_BAGS,
+            scenes_per_variant=size.pbpose_scenes,
+            views_per_scene=size.pbpose_views,
+            p_adjusted=size.pbpose_adjusted_pct / 100,
+            seed=seed,
         )
         write_dataset(cfg, "local/pbpose", root)
     splits = read_sidecar(root)["splits"]
