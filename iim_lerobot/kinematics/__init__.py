@@ -2,7 +2,8 @@
 
 ``frames`` holds every number (base poses, link offsets, TCP offset, limits); ``urdf`` turns them into
 ``dual_gen3.urdf``; ``ik.DualArmKinematics`` solves poses to joint angles and refuses what it cannot reach;
-``safety`` checks targets before anything moves; ``reachability`` maps the top-down image area.
+``safety`` checks targets before anything moves (with ``gripper``, the finger and body that must clear the
+table, shared with the simulator); ``reachability`` maps the top-down image area.
 The heavy imports (placo, pinocchio) happen only when ``ik`` is imported.
 """
 
