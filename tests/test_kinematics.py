@@ -321,3 +321,6 @@ def test_safety_refuses_a_gripper_body_in_the_table():
     with pytest.raises(SafetyError, match=r"gripper body above the table: .* \(path sample 4\)"):
         check_tcp_paths({"right": descent})
     check_tcp_paths({"right": descent[:4]})
+    level[0, 0] = np.nan  # a broken rotation is refused, not passed by a NaN comparison
+    with pytest.raises(SafetyError, match="finite TCP targets: right TCP pose"):
+        check_tcp_targets({"right": level})

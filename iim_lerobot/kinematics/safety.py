@@ -165,6 +165,10 @@ def check_joint_trajectory(
 
 
 def _check_body_above_table(arm: str, pose: np.ndarray, limits: SafetyLimits) -> None:
+    if not np.all(np.isfinite(pose)):  # a NaN rotation would pass the comparison below
+        raise SafetyError(
+            "finite TCP targets", arm, pose.tolist(), "finite", f"TCP pose {pose.tolist()} is not finite"
+        )
     low = G.body_lowest_z(pose)
     if low < limits.table_clearance - 1e-9:
         raise SafetyError(
