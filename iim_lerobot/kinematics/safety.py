@@ -79,6 +79,10 @@ def _position(arm: str, target: object) -> np.ndarray:
     F.check_arm(arm)
     v = np.asarray(target, dtype=float)
     if v.shape == (4, 4):
+        if not np.all(np.isfinite(v)):  # a NaN rotation would pass the body check's comparison
+            raise SafetyError(
+                "finite TCP targets", arm, v.tolist(), "finite", f"TCP pose {v.tolist()} is not finite"
+            )
         v = v[:3, 3]
     if v.shape != (3,):
         raise SafetyError(
@@ -165,10 +169,6 @@ def check_joint_trajectory(
 
 
 def _check_body_above_table(arm: str, pose: np.ndarray, limits: SafetyLimits) -> None:
-    if not np.all(np.isfinite(pose)):  # a NaN rotation would pass the comparison below
-        raise SafetyError(
-            "finite TCP targets", arm, pose.tolist(), "finite", f"TCP pose {pose.tolist()} is not finite"
-        )
     low = G.body_lowest_z(pose)
     if low < limits.table_clearance - 1e-9:
         raise SafetyError(
