@@ -33,6 +33,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -183,6 +184,12 @@ def demo_features(env: Any) -> dict[str, dict]:
     }
     feats["action"] = {"dtype": "float32", "shape": (ACTION_DIM,), "names": list(ACTION_NAMES)}
     return feats
+
+
+def recorded_episodes(root: Path) -> int:
+    """Episodes a finished or interrupted recording at ``root`` holds (0 where none started)."""
+    info = root / "meta" / "info.json"
+    return int(json.loads(info.read_text())["total_episodes"]) if info.exists() else 0
 
 
 def record_demos(
@@ -576,6 +583,19 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
+def _needs_recording(root: Path, n: int) -> bool:
+    """Whether ``root`` still lacks its ``n`` episodes. A run stopped mid-recording leaves a dataset
+    with fewer episodes (LeRobot writes ``info.json`` as it goes); its drops are redone from the first seed,
+    so that the dataset is the same one an uninterrupted run records."""
+    have = recorded_episodes(root)
+    if have >= n:
+        return False
+    if root.exists():
+        print(f"[resume] {root}: {have} of {n} episodes (an interrupted run), made again")
+        shutil.rmtree(root)
+    return True
+
+
 def main(argv: list[str] | None = None) -> int:
     import torch
 
@@ -612,10 +632,10 @@ def main(argv: list[str] | None = None) -> int:
         res = {}
         for i, bag in enumerate(TRAINED_BAGS):
             root = out / "demos" / bag
-            if not (root / "meta" / "info.json").exists():
+            if _needs_recording(root, size.demos):
                 res[bag] = record_demos(root, bag, size.demos, seed=args.seed + 1000 * i)
             knot_root = out / "knot_demos" / bag
-            if size.knot_demos and not (knot_root / "meta" / "info.json").exists():
+            if size.knot_demos and _needs_recording(knot_root, size.knot_demos):
                 res[f"{bag}_knot"] = record_demos(
                     knot_root, bag, size.knot_demos, seed=args.seed + 1000 * i + 500, task="knot"
                 )
@@ -633,7 +653,7 @@ def main(argv: list[str] | None = None) -> int:
         res = {}
         for bag in TRAINED_BAGS:
             dst = out / "demos_kp" / bag
-            if not (dst / "meta" / "info.json").exists():
+            if _needs_recording(dst, recorded_episodes(out / "demos" / bag)):
                 src = LeRobotDataset(f"local/iim_demos_{bag}", root=out / "demos" / bag)
                 res[bag] = annotate_dataset(detector, src, f"local/iim_demos_{bag}_kp", dst, progress=False)
         return res
