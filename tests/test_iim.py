@@ -222,3 +222,18 @@ def test_p2_grasps_closer_than_two_jaws_fall_back_to_p1(gap_px: int, kind: Primi
         assert (int(u), int(v)) == (80, 60) and info["choice"].p2_refused
     else:
         assert np.linalg.norm(vec[L][:2] - vec[R][:2]) > 0.03 and vec[R][0] > vec[L][0]  # right arm right
+
+
+def test_end_step_skeleton_error_ignores_mirror_labellings() -> None:
+    from lerobot_policy_iim.end_step import skeleton_error_mm
+
+    from iim_lerobot.skeleton import SYMMETRY_PERMUTATIONS
+
+    truth = np.random.default_rng(0).normal(0.0, 0.1, (19, 3))
+    swapped = truth[list(SYMMETRY_PERMUTATIONS["both"])]
+    assert skeleton_error_mm(swapped, truth) == pytest.approx(0.0, abs=1e-9)
+    shifted = swapped + [0.003, 0.004, 0.0]  # 5 mm off, labelled as the other side and layer
+    assert skeleton_error_mm(shifted, truth) == pytest.approx(5.0)
+    shifted[:10] = np.nan  # an untriangulated keypoint is left out, not counted as 0 or inf
+    assert skeleton_error_mm(shifted, truth) == pytest.approx(5.0)
+    assert skeleton_error_mm(np.full((19, 3), np.nan), truth) == np.inf

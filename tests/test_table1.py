@@ -125,3 +125,20 @@ def test_lerobot_eval_runs_a_bundle_of_the_trained_parts(quick_run: Path, tmp_pa
     info = json.loads((out_dir / "eval_info.json").read_text())
     assert info["overall"]["n_episodes"] == 1
     assert sorted((out_dir / "videos").rglob("*.mp4"))
+
+
+def test_an_interrupted_recording_is_redone_not_taken_as_finished(tmp_path: Path, capsys) -> None:
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    root = tmp_path / "demos" / "white"
+    feats = {"action": {"dtype": "float32", "shape": (2,), "names": None}}
+    ds = LeRobotDataset.create("local/cut_short", fps=1, root=root, features=feats, use_videos=False)
+    ds.add_frame({"action": np.zeros(2, np.float32), "task": table1.DEMO_TASK})
+    ds.save_episode()
+    ds.finalize()  # what record_demos' ``finally`` leaves when a run is stopped after its first episode
+    assert table1.recorded_episodes(root) == 1
+    assert table1.recorded_episodes(tmp_path / "nothing") == 0
+    assert not table1._needs_recording(root, 1) and root.exists()  # complete: kept
+    assert table1._needs_recording(root, 3)  # 1 of 3: removed, to be recorded from its first seed
+    assert not root.exists() and "1 of 3 episodes" in capsys.readouterr().out
+    assert table1._needs_recording(root, 3)  # nothing there yet

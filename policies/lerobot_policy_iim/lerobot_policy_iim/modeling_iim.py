@@ -294,15 +294,8 @@ class IIMPolicy(PreTrainedPolicy):
 
     # ------------------------------------------------------------------------------- end step
     def _end(self, views: Tensor, keypoints: np.ndarray, ms: dict) -> tuple[np.ndarray | None, dict]:
-        from iim_lerobot.geometry.correspondence import skeleton_from_detections
-
-        t0 = time.perf_counter()
         cals = self.calibrations(tuple(views.shape[-2:]))
-        skel = skeleton_from_detections(keypoints[..., :2], keypoints[..., 2], cals)
-        ms["triangulation"] = _ms(t0)
-        act, reason = end_action_from_skeleton(skel.points, normal=self.config.insert_normal)
-        info = {"points": skel.points, "end_reason": reason}
-        return (None if act is None else encode(act)), info
+        return plan_end_step(keypoints, cals, self.config.insert_normal, ms)
 
     @staticmethod
     def _blind_end(points: np.ndarray | None) -> np.ndarray:
@@ -391,6 +384,22 @@ class IIMPolicy(PreTrainedPolicy):
         place = placement_side(mask)
         act = MacroAction(choice.kind, R=r_pt, theta_R=choice.R.theta, L=l_pt, theta_L=theta_l, place=place)
         return encode(act), {"choice": choice, "place": place, "R": r_pt, "L": l_pt}
+
+
+def plan_end_step(
+    keypoints: np.ndarray, cals: list[CameraCalibration], normal: str = "tls", ms: dict | None = None
+) -> tuple[np.ndarray | None, dict]:
+    """The end step from f's detections (h, 19, 3: x, y, confidence per view of ``cals``): one labelling
+    across the views, the triangulated skeleton, the insert-and-lift it plans (``normal``: one of
+    ``planning.insertion.INSERT_NORMALS``) -> (action vector or None, {"points", "end_reason"})."""
+    from iim_lerobot.geometry.correspondence import skeleton_from_detections
+
+    t0 = time.perf_counter()
+    skel = skeleton_from_detections(keypoints[..., :2], keypoints[..., 2], cals)
+    if ms is not None:
+        ms["triangulation"] = _ms(t0)
+    act, reason = end_action_from_skeleton(skel.points, normal=normal)
+    return (None if act is None else encode(act)), {"points": skel.points, "end_reason": reason}
 
 
 def sfm_settings(preset: str) -> dict[str, Any]:
