@@ -75,9 +75,15 @@ def test_the_knot_task_starts_where_the_whole_task_knots():
     where the path crossed the ring (INSERT_DEPTH back from the tip), not where the finger met the loop.
     The right wrist camera sees knot action 1's goal."""
     from iim_lerobot.envs.state import STAGE_KNOT1, STAGE_KNOT2
+    from iim_lerobot.kinematics.frames import KNOT_MIN_TCP_DISTANCE
     from iim_lerobot.kinematics.gripper import FINGER_RADIUS
     from iim_lerobot.sim.bag import layer_triangles
-    from iim_lerobot.sim.expert import KNOT_GOAL_CLEARANCE, KNOT_GRASP_OFFSETS, knot1_clearance
+    from iim_lerobot.sim.expert import (
+        KNOT_GOAL_CLEARANCE,
+        KNOT_GRASP_OFFSETS,
+        knot1_clearance,
+        knot2_clearance,
+    )
     from iim_lerobot.sim.world import (
         FILM_RADIUS,
         INSERT_DEPTH,
@@ -163,6 +169,21 @@ def test_the_knot_task_starts_where_the_whole_task_knots():
             goal2 = expert_action_from_state(vec)[A.GOAL]
             front = w.knot_layer_surface(right_ring, "front")
             assert np.linalg.norm(front - goal2, axis=1).min() < 1e-6, (swap, right_ring)
+        # Action 2's goal keeps the robot's knot limit from the waiting right gripper (dual_kinova refuses
+        # a left approach within 3 cm of it; the film nearest the standard point was often that close), and
+        # is the nearest such point of the layer to the standard point.
+        right_tcp = w.gripper_pos("right")
+        front = w.knot_layer_surface(w.hooked["right"], "front")
+        allowed = knot2_clearance(front, right_tcp) >= KNOT_GOAL_CLEARANCE
+        assert allowed.any()
+        goal2 = expert_action_from_state(obs["environment_state"])[A.GOAL].astype(float)
+        assert knot2_clearance(goal2[None], right_tcp)[0] >= KNOT_GOAL_CLEARANCE - 1e-6  # float32 action
+        approach_start = goal2 - [0.0, 0.06, 0.0]  # KNOT_APPROACH along +y, computed here independently
+        seg = np.linspace(approach_start, goal2, 201)
+        assert np.linalg.norm(seg - right_tcp, axis=1).min() >= KNOT_MIN_TCP_DISTANCE
+        standard2 = right_tcp + np.asarray(KNOT_GRASP_OFFSETS[3:])
+        nearest2 = np.linalg.norm(front[allowed] - standard2, axis=1).min()
+        assert np.linalg.norm(goal2 - standard2) <= nearest2 + 1e-6
     finally:
         knot.close()
         full.close()

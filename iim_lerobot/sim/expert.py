@@ -217,7 +217,7 @@ def hooked_handle(vertices: np.ndarray, gripper: np.ndarray) -> str:
     return min(dist, key=dist.get)
 
 
-KNOT_GOAL_CLEARANCE = KNOT_MIN_TCP_DISTANCE + 0.01  # m the knot-1 motions keep from the left gripper
+KNOT_GOAL_CLEARANCE = KNOT_MIN_TCP_DISTANCE + 0.01  # m the knot motions keep from the waiting gripper
 
 
 def _segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -266,13 +266,27 @@ def _nearest_allowed(layer: np.ndarray, allowed: np.ndarray, target: np.ndarray)
     return cand[np.argmin(np.linalg.norm(cand - target, axis=1))]
 
 
+def knot2_clearance(goals: np.ndarray, gripper_right: np.ndarray) -> np.ndarray:
+    """How close (m) knot action 2 at each goal (N, 3) brings the two grippers: the left gripper's approach
+    (``KNOT_APPROACH`` along +y) to the goal against the right gripper, which holds still until the pull
+    parts them."""
+    g = np.atleast_2d(np.asarray(goals, float))
+    return _segment_distance(
+        np.asarray(gripper_right, float), g - KNOT_APPROACH * np.array([0.0, 1.0, 0.0]), g
+    )
+
+
 def knot2_goal(vertices: np.ndarray, right_ring: str, gripper_right: np.ndarray) -> np.ndarray:
     """Knot action 2's goal: the point of the right handle's front layer (its film) inside the workspace
-    nearest to the standard grasp point ``gripper_right + KNOT_GRASP_OFFSETS[3:]`` (see ``knot1_goal``)."""
+    nearest to the standard grasp point ``gripper_right + KNOT_GRASP_OFFSETS[3:]`` among those whose
+    approach keeps the robot's knot limit (``KNOT_GOAL_CLEARANCE``; see ``knot1_goal``).
+    The limit matters here: the standard point lies 3.3 cm from the right TCP, and the film nearest it
+    often closer, which ``dual_kinova`` refuses (``KNOT_MIN_TCP_DISTANCE``, 3 cm)."""
     surface = layer_surface(vertices, layer_triangles(_MESH, _MESH.handle_front[right_ring]))
     standard = np.asarray(gripper_right, float) + KNOT_GRASP_OFFSETS[3:]
     inside = np.all((surface >= WORKSPACE_LOW) & (surface <= WORKSPACE_HIGH), axis=1)
-    return _nearest_allowed(surface, inside, standard)
+    clear = knot2_clearance(surface, gripper_right) >= KNOT_GOAL_CLEARANCE
+    return _nearest_allowed(surface, inside & clear if (inside & clear).any() else inside, standard)
 
 
 def carry_back(vertices: np.ndarray) -> MacroAction | None:

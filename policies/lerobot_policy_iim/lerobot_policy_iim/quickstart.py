@@ -2,8 +2,8 @@
 
 It runs ``iim-benchmark table1 --quick`` with the rows ``IIM`` and ``oracle`` in ``--output-dir``
 (default ``outputs/quickstart``): a small PBPose set and a briefly trained keypoint detector f, one expert
-demonstration per trained bag (white, red, black), keypoint annotation, brief training of G, φ, the knot
-primitives and the VBE classifiers, then whole-task episodes on a trained and the held-out bag and
+demonstration per trained bag (white, red, black), keypoint annotation, brief training of G, φ and the
+knot primitives (the parts these rows run), then whole-task episodes on a trained and the held-out bag and
 knot-task episodes for both rows, the Table 1 layout, Fig. 7 and a strip of one IIM episode. At this size
 the learned rows are a smoke run of the pipeline, not a result: ``iim-benchmark table1`` is the
 experiment. The expert alone on every variant: ``python -m iim_lerobot.cli.quickstart``.
