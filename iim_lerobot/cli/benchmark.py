@@ -9,6 +9,8 @@ from __future__ import annotations
 import argparse
 import os
 import time
+from collections.abc import Iterator
+from typing import Any
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -95,6 +97,31 @@ def expert_asr(variant: str, episodes: int, seed0: int = 0) -> dict:
 END_NOISE_SIGMAS_MM = (0.0, 5.0, 10.0, 20.0, 30.0)
 
 
+def expert_end_states(variant: str, seeds: range, **env_kwargs: Any) -> Iterator[tuple[int, Any, dict]]:
+    """Yield (seed, env, obs) at each state where the expert declares the end of ``variant``'s adjust task,
+    before it acts (seeds it does not stand within the grasp limit are skipped). ``env_kwargs`` go to
+    ``PlasticBagEnv`` (image sizes, views); the env is closed when the generator is."""
+    from iim_lerobot.actions import Primitive, decode
+    from iim_lerobot.envs.plastic_bag import PlasticBagEnv
+    from iim_lerobot.sim.expert import expert_action_from_state
+
+    env = PlasticBagEnv(task="adjust", bag=variant, **env_kwargs)
+    try:
+        for seed in seeds:
+            obs, _ = env.reset(seed=seed)
+            done = False
+            while not done:
+                vec = expert_action_from_state(obs["environment_state"])
+                if decode(vec).kind is Primitive.END:
+                    break
+                obs, _, term, trunc, _ = env.step(vec)
+                done = term or trunc
+            if not done:
+                yield seed, env, obs
+    finally:
+        env.close()
+
+
 def end_step_noise(
     variant: str,
     episodes: int,
@@ -108,28 +135,16 @@ def end_step_noise(
     coordinate and executed, ``draws`` times per sigma from one snapshot, once per insertion ``normals``
     (``planning.insertion.INSERT_NORMALS``) on the same noisy skeleton. Returns (normal, sigma) -> (lifted,
     tried)."""
-    from iim_lerobot.actions import Primitive, decode
-    from iim_lerobot.envs.plastic_bag import PlasticBagEnv
     from iim_lerobot.planning.insertion import end_action_from_skeleton
-    from iim_lerobot.sim.expert import expert_action_from_state
 
     tiny = (24, 32)
-    env = PlasticBagEnv(
-        task="adjust", bag=variant, side_views=1, top_size=tiny, side_size=tiny, wrist_size=tiny
-    )
-    w, rng = env.world, np.random.default_rng(0)
+    rng = np.random.default_rng(0)
     tally = {(h, s): [0, 0] for h in normals for s in sigmas_mm}
-    for seed in tqdm(range(episodes), desc=f"end noise {variant}", leave=False):
-        obs, _ = env.reset(seed=seed)
-        done = False
-        while not done:
-            vec = expert_action_from_state(obs["environment_state"])
-            if decode(vec).kind is Primitive.END:
-                break
-            obs, _, term, trunc, _ = env.step(vec)
-            done = term or trunc
-        if done:
-            continue  # the expert did not stand this bag within the grasp limit
+    states = expert_end_states(
+        variant, range(episodes), side_views=1, top_size=tiny, side_size=tiny, wrist_size=tiny
+    )
+    for _, env, _ in tqdm(states, total=episodes, desc=f"end noise {variant}", leave=False):
+        w = env.world
         snap, kp = w.snapshot(), w.keypoints_3d()
         for s in sigmas_mm:
             for _ in range(draws if s > 0 else 1):
@@ -139,7 +154,6 @@ def end_step_noise(
                     act, _ = end_action_from_skeleton(noisy, normal=h)
                     tally[h, s][0] += bool(act is not None and w.insert_and_lift(act.rings())["success"])
                     tally[h, s][1] += 1
-    env.close()
     return {key: (k, n) for key, (k, n) in tally.items()}
 
 

@@ -43,31 +43,6 @@ def skeleton_error_mm(points: np.ndarray, truth: np.ndarray) -> float:
     return best
 
 
-def end_states(variant: str, seeds: range, side_size: tuple[int, int] | None = None) -> Any:
-    """Yield (seed, env, obs) at each state where the expert declares the end of ``variant``'s adjust task
-    (seeds it does not stand within the grasp limit are skipped)."""
-    from iim_lerobot.actions import Primitive, decode
-    from iim_lerobot.envs.plastic_bag import PlasticBagEnv
-    from iim_lerobot.sim.expert import expert_action_from_state
-
-    kwargs = {} if side_size is None else {"side_size": side_size}
-    env = PlasticBagEnv(task="adjust", bag=variant, **kwargs)
-    try:
-        for seed in seeds:
-            obs, _ = env.reset(seed=seed)
-            done = False
-            while not done:
-                vec = expert_action_from_state(obs["environment_state"])
-                if decode(vec).kind is Primitive.END:
-                    break
-                obs, _, term, trunc, _ = env.step(vec)
-                done = term or trunc
-            if not done:
-                yield seed, env, obs
-    finally:
-        env.close()
-
-
 def measure(
     detector: Any, variant: str, seeds: range, normals: tuple[str, ...] = ("tls",)
 ) -> list[dict[str, Any]]:
@@ -77,13 +52,14 @@ def measure(
     (``modeling_iim.plan_end_step``) on the simulated rig's calibrations."""
     import torch
     from iim_lerobot.actions import decode
+    from iim_lerobot.cli.benchmark import expert_end_states
     from iim_lerobot.planning.insertion import end_action_from_skeleton
     from iim_lerobot.sim.cameras import side_calibrations, side_view_names
 
     from .modeling_iim import plan_end_step
 
     records = []
-    for seed, env, obs in tqdm(end_states(variant, seeds), total=len(seeds), desc=f"end {variant}"):
+    for seed, env, obs in tqdm(expert_end_states(variant, seeds), total=len(seeds), desc=f"end {variant}"):
         w = env.world
         snap, truth = w.snapshot(), w.keypoints_3d()
         names = side_view_names(w.side_views)
