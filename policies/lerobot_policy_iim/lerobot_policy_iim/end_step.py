@@ -1,12 +1,12 @@
 """``iim-benchmark end-step``: the learned end step where it matters, at the states the expert ends in.
 
 The paper's end step (f on the side views -> one labelling across views -> triangulated skeleton -> TLS ring
-planes -> insert and lift, ``IIMPolicy._end``) is the stage at which every learned row of Table 1 fails in
-simulation. This measures it apart from the rest of the loop: for each seed the expert adjusts a drop until
-it declares the end (adjust task), the world is snapshotted, and from that one state
+planes -> insert and lift, ``modeling_iim.plan_end_step``) is the stage at which every learned row of Table 1
+fails in simulation. This measures it apart from the rest of the loop: for each seed the expert adjusts a
+drop until it declares the end (adjust task), the world is snapshotted, and from that one state
 
-* the detector's end step is planned and executed (the ``iim`` policy's own ``_end``, so the same code
-  path as ``lerobot-eval``), once per insertion normal asked for;
+* the detector's end step is planned (``plan_end_step``, what ``IIMPolicy`` runs under ``lerobot-eval``)
+  and executed, once per insertion normal asked for;
 * the same end step from the exact 3-D keypoints is executed as the reference (what a perfect detector
   would lift);
 
