@@ -227,13 +227,21 @@ def _segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray
     return np.linalg.norm(a + t[..., None] * ab - p, axis=-1)
 
 
+def _approach_clearance(goals: np.ndarray, waiting: np.ndarray) -> np.ndarray:
+    """Distance (m) of the ``waiting`` gripper from a knot approach to each goal (N, 3): the closing gripper
+    comes ``KNOT_APPROACH`` along +y to the goal (the robot's ``pre_goal`` -> ``goal``)."""
+    return _segment_distance(
+        np.asarray(waiting, float), goals - KNOT_APPROACH * np.array([0.0, 1.0, 0.0]), goals
+    )
+
+
 def knot1_clearance(goals: np.ndarray, gripper_left: np.ndarray) -> np.ndarray:
     """How close (m) knot action 1 at each goal (N, 3) brings the two grippers: the right gripper's approach
     (``KNOT_APPROACH`` along +y), its close and draw (``KNOT_DRAW``) against the waiting left gripper, then
     the left gripper's back-off (``KNOT_BACK_OFF``) against the drawn right one."""
     g = np.atleast_2d(np.asarray(goals, float))
     gl = np.asarray(gripper_left, float)
-    approach = _segment_distance(gl, g - KNOT_APPROACH * np.array([0.0, 1.0, 0.0]), g)
+    approach = _approach_clearance(g, gl)
     draw = _segment_distance(gl, g, g + KNOT_DRAW)
     back_off = _segment_distance(g + KNOT_DRAW, gl, gl + KNOT_BACK_OFF)
     return np.minimum(np.minimum(approach, draw), back_off)
@@ -270,10 +278,7 @@ def knot2_clearance(goals: np.ndarray, gripper_right: np.ndarray) -> np.ndarray:
     """How close (m) knot action 2 at each goal (N, 3) brings the two grippers: the left gripper's approach
     (``KNOT_APPROACH`` along +y) to the goal against the right gripper, which holds still until the pull
     parts them."""
-    g = np.atleast_2d(np.asarray(goals, float))
-    return _segment_distance(
-        np.asarray(gripper_right, float), g - KNOT_APPROACH * np.array([0.0, 1.0, 0.0]), g
-    )
+    return _approach_clearance(np.atleast_2d(np.asarray(goals, float)), gripper_right)
 
 
 def knot2_goal(vertices: np.ndarray, right_ring: str, gripper_right: np.ndarray) -> np.ndarray:
@@ -285,8 +290,8 @@ def knot2_goal(vertices: np.ndarray, right_ring: str, gripper_right: np.ndarray)
     surface = layer_surface(vertices, layer_triangles(_MESH, _MESH.handle_front[right_ring]))
     standard = np.asarray(gripper_right, float) + KNOT_GRASP_OFFSETS[3:]
     inside = np.all((surface >= WORKSPACE_LOW) & (surface <= WORKSPACE_HIGH), axis=1)
-    clear = knot2_clearance(surface, gripper_right) >= KNOT_GOAL_CLEARANCE
-    return _nearest_allowed(surface, inside & clear if (inside & clear).any() else inside, standard)
+    allowed = inside & (knot2_clearance(surface, gripper_right) >= KNOT_GOAL_CLEARANCE)
+    return _nearest_allowed(surface, allowed if allowed.any() else inside, standard)
 
 
 def carry_back(vertices: np.ndarray) -> MacroAction | None:
