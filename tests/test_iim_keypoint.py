@@ -176,6 +176,35 @@ def test_inference_shapes_one_image_and_15_views() -> None:
     assert xy.shape == (15, 19, 2)
 
 
+@pytest.mark.parametrize("stride", [4, 8])
+def test_integral_head_puts_a_peaked_map_at_its_cell_centre(stride: int) -> None:
+    """The soft-argmax's grid: a score map peaked in cell (row i, col j) gives the centre of the input
+    pixels that cell covers at the head's stride, (stride * j + stride / 2) / width - 0.5."""
+    from lerobot_policy_iim.modeling_iim_keypoint import KeypointNet
+
+    net = KeypointNet(_config(head_stride=stride)).eval()
+    h, w = SIZE[0] // stride, SIZE[1] // stride
+    cells = [(k % h, (3 * k) % w) for k in range(19)]
+
+    class Peaked(torch.nn.Module):
+        def forward(self, x: torch.Tensor) -> torch.Tensor:
+            assert x.shape[-2:] == (h, w), x.shape
+            logits = torch.full((x.shape[0], 19, h, w), -50.0)
+            for k, (i, j) in enumerate(cells):
+                logits[:, k, i, j] = 50.0
+            return logits
+
+    net.score = Peaked()
+    with torch.no_grad():
+        mu, _ = net(torch.rand(2, 3, *SIZE))
+    centre = stride / 2
+    want = torch.tensor([[(stride * j + centre) / SIZE[1] - 0.5, (stride * i + centre) / SIZE[0] - 0.5]
+                         for i, j in cells])  # fmt: skip
+    torch.testing.assert_close(mu, want.expand(2, -1, -1), atol=1e-5, rtol=0)
+    with pytest.raises(ValueError, match="head_stride=16"):
+        IIMKeypointConfig(head_stride=16)
+
+
 # --------------------------------------------------------------------------------------- learning
 def test_briefly_trained_model_beats_the_mean_pose(small_root: Path) -> None:
     """A few hundred steps on a small fixed split (96 images of 12 scenes) must fit it far better than its

@@ -14,6 +14,7 @@ from .config_common import SingleFrameAdamWPresets, identity_normalization
 BACKBONES = ("resnet10", "resnet18", "resnet34", "resnet50")
 LOSSES = ("rle", "l1")
 HEADS = ("integral", "fc")
+HEAD_STRIDES = (4, 8)
 KEYPOINTS_KEY = "observation.keypoints"
 
 
@@ -40,6 +41,9 @@ class IIMKeypointConfig(SingleFrameAdamWPresets, PreTrainedConfig):
             by the stride-32 ones; the default, it trains several times faster from scratch) or ``fc``
             (mu from a linear layer over the flattened stride-32 map, RLE's own kind of head).
         head_channels: channels of the head's convolutions.
+        head_stride: 8 (default) or 4: the stride of the integral head's score maps. At 4 the layer1
+            features join the pyramid, one more lateral step, so the maps have four times the cells (24x32
+            at the default input size): a ring of six keypoints spans one or two stride-8 cells there.
         flow_layers / flow_hidden: RealNVP coupling layers and MLP width (the RLE reference: 6 and 64).
         augment: random zoom / shift and brightness / contrast during training (keypoints follow).
         image_key: the image feature to read; None picks the only visual input feature.
@@ -53,6 +57,7 @@ class IIMKeypointConfig(SingleFrameAdamWPresets, PreTrainedConfig):
     num_keypoints: int = NUM_KEYPOINTS
     head: str = "integral"
     head_channels: int = 64
+    head_stride: int = 8
     flow_layers: int = 6
     flow_hidden: int = 64
     augment: bool = True
@@ -72,6 +77,8 @@ class IIMKeypointConfig(SingleFrameAdamWPresets, PreTrainedConfig):
             raise ValueError(f"iim_keypoint backbone={self.backbone!r} must be one of {BACKBONES}")
         if self.head not in HEADS:
             raise ValueError(f"iim_keypoint head={self.head!r} must be one of {HEADS}")
+        if self.head_stride not in HEAD_STRIDES:
+            raise ValueError(f"iim_keypoint head_stride={self.head_stride} must be one of {HEAD_STRIDES}")
         if self.loss not in LOSSES:
             raise ValueError(f"iim_keypoint loss={self.loss!r} must be one of {LOSSES}")
         if len(self.input_size) != 2 or min(self.input_size) < 32:

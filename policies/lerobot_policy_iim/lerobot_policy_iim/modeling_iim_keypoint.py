@@ -91,8 +91,8 @@ def rle_nll(mu: Tensor, sigma: Tensor, target: Tensor, flow: RealNVP) -> Tensor:
 
 # ----------------------------------------------------------------------------------------- network
 class Trunk(nn.Module):
-    """A torchvision ResNet (randomly initialised) without its pooling and classifier; returns the stride-8
-    (layer2) and stride-32 (layer4) feature maps."""
+    """A torchvision ResNet (randomly initialised) without its pooling and classifier; returns the stride-4
+    (layer1), stride-8 (layer2) and stride-32 (layer4) feature maps."""
 
     def __init__(self, name: str):
         super().__init__()
@@ -100,15 +100,18 @@ class Trunk(nn.Module):
             net = torchvision.models.resnet.ResNet(torchvision.models.resnet.BasicBlock, [1, 1, 1, 1])
         else:
             net = getattr(torchvision.models, name)(weights=None)
+        # The stem is split after layer1 so the stride-4 map is there to read; the modules (and a
+        # checkpoint's keys) are the same ones in the same order.
         self.stem = nn.Sequential(net.conv1, net.bn1, net.relu, net.maxpool, net.layer1, net.layer2)
         self.deep = nn.Sequential(net.layer3, net.layer4)
         with torch.no_grad():
-            f8 = self.stem(torch.zeros(1, 3, 64, 64))
-        self.c8, self.c32 = int(f8.shape[1]), int(net.fc.in_features)
+            f4 = self.stem[:5](torch.zeros(1, 3, 64, 64))
+        self.c4, self.c8, self.c32 = int(f4.shape[1]), int(self.stem[5](f4).shape[1]), int(net.fc.in_features)
 
-    def forward(self, x: Tensor) -> tuple[Tensor, Tensor]:
-        f8 = self.stem(x)
-        return f8, self.deep(f8)
+    def forward(self, x: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        f4 = self.stem[:5](x)
+        f8 = self.stem[5](f4)
+        return f4, f8, self.deep(f8)
 
 
 def _conv_bn(cin: int, cout: int, k: int) -> nn.Sequential:
@@ -137,13 +140,15 @@ class KeypointNet(nn.Module):
         self.trunk = Trunk(config.backbone)
         self.reduce = _conv_bn(self.trunk.c32, d, 1)
         with torch.no_grad():
-            f8, f32 = self.trunk(torch.zeros(1, 3, *config.input_size))
+            f4, f8, f32 = self.trunk(torch.zeros(1, 3, *config.input_size))
         flat = d * f32.shape[-2] * f32.shape[-1]
         if config.head == "integral":
             self.lateral = _conv_bn(self.trunk.c8, d, 1)
+            if config.head_stride == 4:
+                self.lateral4 = _conv_bn(self.trunk.c4, d, 1)
             self.fuse = _conv_bn(d, d, 3)
             self.score = nn.Conv2d(d, k, 1)
-            h, w = f8.shape[-2:]
+            h, w = (f4 if config.head_stride == 4 else f8).shape[-2:]
             # pixel-centre coordinates of the map cells in image units ([-0.5, 0.5] across the image)
             self.register_buffer("grid_x", (torch.arange(w) + 0.5) / w - 0.5, persistent=False)
             self.register_buffer("grid_y", (torch.arange(h) + 0.5) / h - 0.5, persistent=False)
@@ -160,11 +165,15 @@ class KeypointNet(nn.Module):
     def forward(self, x: Tensor) -> tuple[Tensor, Tensor]:
         """(B, 3, h, w) scaled images at ``input_size`` -> mu, sigma (B, K, 2) in image units."""
         k = self.config.num_keypoints
-        f8, f32 = self.trunk(x)
+        f4, f8, f32 = self.trunk(x)
         r32 = self.reduce(f32)
         if self.config.head == "integral":
             up = F.interpolate(r32, size=f8.shape[-2:], mode="bilinear", align_corners=False)
-            logits = self.score(self.fuse(self.lateral(f8) + up))  # (B, K, h, w)
+            top = self.lateral(f8) + up
+            if self.config.head_stride == 4:
+                top = self.lateral4(f4) + F.interpolate(top, size=f4.shape[-2:], mode="bilinear",
+                                                        align_corners=False)  # fmt: skip
+            logits = self.score(self.fuse(top))  # (B, K, h, w)
             prob = torch.softmax(logits.flatten(2), dim=-1).view_as(logits)
             mu = torch.stack([(prob.sum(2) * self.grid_x).sum(-1), (prob.sum(3) * self.grid_y).sum(-1)], -1)
         else:
