@@ -12,7 +12,7 @@ from lerobot_policy_iim.configuration_iim_keypoint import IIMKeypointConfig
 from lerobot_policy_iim.configuration_iim_primitive import IIMPrimitiveConfig
 from lerobot_policy_iim.configuration_iim_sam import IIMSamConfig
 from lerobot_policy_iim.configuration_iim_vbe import IIMVbeConfig
-from lerobot_policy_iim.modeling_iim import IIMPolicy, encode_part_config, save_bundle
+from lerobot_policy_iim.modeling_iim import IIMPolicy, encode_part_config, plan_end_step, save_bundle
 
 from iim_lerobot.actions import GOAL, KIND, WORKSPACE_HIGH, WORKSPACE_LOW, L, Primitive, R
 from iim_lerobot.perception.segmentation import segment_bag
@@ -141,6 +141,8 @@ def test_errors_name_what_is_wrong() -> None:
         IIMConfig(baseline="vbe")
     with pytest.raises(ValueError, match="insert_normal='pca'"):
         IIMConfig(insert_normal="pca")
+    with pytest.raises(ValueError, match="'sightline' needs the 15 side views"):
+        plan_end_step(np.zeros((15, 19, 3)), list(side_calibrations().values()), "sightline")
     with pytest.raises(ValueError, match="view='top'"):
         IIMPolicy(IIMConfig(baseline="vbe_t", parts=tiny_parts("side"), depth_source="fixed"))
     pol = make_policy("iim")
@@ -171,6 +173,7 @@ def test_end_step_from_exact_detections_is_the_experts_insertion(white_world) ->
     w = white_world
     w.reset(1, pose="upright")
     assert w.standing_pose()[0]
+    standing = w.snapshot()
     perms, verts = mirror_permutations(w.mesh.points), w.vertices
     names = [f"side_{i:02d}" for i in range(15)]
     uv, conf, obs = [], [], observation(held=False)
@@ -206,6 +209,16 @@ def test_end_step_from_exact_detections_is_the_experts_insertion(white_world) ->
     # along the ring centres' line, which runs within a few degrees of the line between the aims
     across = np.array([*(b[L] - b[R])[:2], 0.0])
     assert np.degrees(np.arccos(np.dot(b[13:16], across) / np.linalg.norm(across))) < 3.0
+    # --policy.insert_normal=sightline: along a side camera's ray through each opening; it lifts the bag too
+    pol.config.insert_normal = "sightline"
+    pol.reset()
+    c = pol.select_action(obs)[0].numpy()
+    assert int(c[KIND]) == Primitive.END and pol.last_decisions[0]["end_reason"] == "ok"
+    cams = [w.calibration(n).camera_center for n in names]
+    for aim, n in ((c[R], c[13:16]), (c[L], c[16:19])):  # each direction is a ray from one side camera
+        assert min(np.linalg.norm(np.cross(aim - o, n)) for o in cams) < 1e-4
+    w.restore(standing)
+    assert w.insert_and_lift({"right": (c[R], c[13:16]), "left": (c[L], c[16:19])})["success"]
 
 
 @pytest.mark.parametrize(("gap_px", "kind"), [(6, Primitive.P1), (20, Primitive.P2)])

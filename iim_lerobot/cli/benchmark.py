@@ -19,7 +19,7 @@ import numpy as np  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
 from iim_lerobot.envs.plastic_bag import MAX_GRASPS  # noqa: E402
-from iim_lerobot.planning.insertion import INSERT_NORMALS  # noqa: E402
+from iim_lerobot.planning.insertion import SKELETON_NORMALS  # noqa: E402
 from iim_lerobot.sim.variants import VARIANTS  # noqa: E402
 from iim_lerobot.sim.world import ARMS, FILLER_OUTSIDE_NOTE, BagWorld  # noqa: E402
 
@@ -133,7 +133,7 @@ def end_step_noise(
     (adjust task, seeds 0..episodes-1), the paper's end step (``planning.insertion``: TLS ring planes,
     deepest point) is planned from the ground-truth 3-D keypoints plus Gaussian noise of sigma per
     coordinate and executed, ``draws`` times per sigma from one snapshot, once per insertion ``normals``
-    (``planning.insertion.INSERT_NORMALS``) on the same noisy skeleton. Returns (normal, sigma) -> (lifted,
+    (``planning.insertion.SKELETON_NORMALS``) on the same noisy skeleton. Returns (normal, sigma) -> (lifted,
     tried)."""
     from iim_lerobot.planning.insertion import end_action_from_skeleton
 
@@ -230,8 +230,8 @@ def main(argv: list[str] | None = None) -> None:
             )
     if args.end_noise:
         for v in args.variants:
-            res = end_step_noise(v, args.end_noise, normals=INSERT_NORMALS)
-            for h in INSERT_NORMALS:
+            res = end_step_noise(v, args.end_noise, normals=SKELETON_NORMALS)
+            for h in SKELETON_NORMALS:
                 rates = {s: kn for (g, s), kn in res.items() if g == h}
                 cells = [f"{s:g} mm {100 * k / max(n, 1):.0f}% ({k}/{n})" for s, (k, n) in rates.items()]
                 print(f"end step from true keypoints + noise (sigma per coord.), {v}, {h} normal:", end=" ")

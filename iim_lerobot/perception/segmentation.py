@@ -30,7 +30,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-__all__ = ["segment_bag", "as_rgb_uint8", "background_lab"]
+__all__ = ["segment_bag", "as_rgb_uint8", "background_lab", "lab_distance"]
 
 DEFAULT_THRESHOLD = 12.0
 LIGHTNESS_WEIGHT = 0.5
@@ -73,6 +73,13 @@ def background_lab(lab: np.ndarray, border: int = BORDER_PX) -> np.ndarray:
     return np.median(frame.astype(np.float32), axis=0)
 
 
+def lab_distance(lab: np.ndarray, ref: np.ndarray, lightness_weight: float = LIGHTNESS_WEIGHT) -> np.ndarray:
+    """Per-pixel colour distance of an (H, W, 3) OpenCV 8-bit Lab image to one Lab colour (3,):
+    ``sqrt(w_L dL^2 + da^2 + db^2)`` (the module docstring says why lightness counts less)."""
+    d = lab - np.asarray(ref, dtype=np.float32).reshape(1, 1, 3)
+    return np.sqrt(lightness_weight * d[..., 0] ** 2 + d[..., 1] ** 2 + d[..., 2] ** 2)
+
+
 def segment_bag(
     image: Any,
     *,
@@ -101,9 +108,7 @@ def segment_bag(
         if bg.size != 3 or not np.all((bg >= 0) & (bg <= 1)):
             raise ValueError(f"segment_bag: background must be an RGB colour in [0, 1], got {background!r}")
         ref = cv2.cvtColor(np.round(bg * 255).astype(np.uint8), cv2.COLOR_RGB2LAB).astype(np.float32)[0, 0]
-    d = lab - ref
-    dist2 = lightness_weight * d[..., 0] ** 2 + d[..., 1] ** 2 + d[..., 2] ** 2
-    mask = (dist2 > threshold**2).astype(np.uint8)
+    mask = (lab_distance(lab, ref, lightness_weight) > threshold).astype(np.uint8)
     kernel = np.ones((3, 3), np.uint8)
     mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, kernel)
     mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, kernel)

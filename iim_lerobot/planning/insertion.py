@@ -17,8 +17,11 @@ MAX_INSERT_TILT_DEG = 45.0
 # plane's deepest point as the aim. Why the choice: a learned skeleton's rings come out collapsed towards a
 # line (middle singular value 10-40 mm, the true rings' 30-80 mm), which fixes a ring's centre far better
 # than its plane: at the expert's end states their TLS normals were 20-90 degrees off, the ring axis 10-60.
-# From exact keypoints the TLS normal is the better one (README, "Table 1 in simulation").
-INSERT_NORMALS = ("tls", "ring_axis")
+# From exact keypoints the TLS normal is the better one (README, "Table 1 in simulation"). "sightline": along
+# a side camera's ray through each ring's opening (``planning.sightline``); it needs the side views, so
+# ``end_action_from_skeleton`` plans only the first two (``SKELETON_NORMALS``).
+SKELETON_NORMALS = ("tls", "ring_axis")
+INSERT_NORMALS = (*SKELETON_NORMALS, "sightline")
 
 
 def insertion_direction(outward_normal: np.ndarray) -> np.ndarray:
@@ -49,13 +52,16 @@ def turned(n: np.ndarray, yaw: float = 0.0, tilt: float = 0.0) -> np.ndarray:
 def end_action_from_skeleton(points19: np.ndarray, normal: str = "tls") -> tuple[MacroAction | None, str]:
     """Insert-and-lift from a 3-D skeleton (19, 3) in the table frame: each ring's TLS plane, its normal
     turned away from the body, the deepest point of its opening as the aim; the right arm takes the ring
-    on the table's right (larger x) so the arms never cross. ``normal`` (one of ``INSERT_NORMALS``) picks
+    on the table's right (larger x) so the arms never cross. ``normal`` (one of ``SKELETON_NORMALS``) picks
     the insertion direction: the TLS normal (the paper; default) or the ring axis (see there).
 
     Returns the action, or None and the reason when a ring has fewer than 3 finite points, a degenerate
     plane, or an aim point outside the workspace."""
-    if normal not in INSERT_NORMALS:
-        raise ValueError(f"end_action_from_skeleton: normal={normal!r} must be one of {INSERT_NORMALS}")
+    if normal not in SKELETON_NORMALS:
+        raise ValueError(
+            f"end_action_from_skeleton: normal={normal!r} must be one of {SKELETON_NORMALS} (the skeleton "
+            "alone; 'sightline' also needs the side views: planning.sightline.end_action_from_sight_lines)"
+        )
     pts = np.asarray(points19, dtype=float)
     if pts.shape != (NUM_KEYPOINTS, 3):
         raise ValueError(f"end_action_from_skeleton: points19 must be ({NUM_KEYPOINTS}, 3), got {pts.shape}")

@@ -80,9 +80,11 @@ class IIMConfig(PreTrainedConfig):
             or ``exhaustive`` (every view pair, upscaled images): ``sfm.SFM_FAST`` / ``SFM_EXHAUSTIVE``.
         sfm_threads: threads of the SfM reconstruction.
         insert_normal: how the end step orients each insertion (``planning.insertion.INSERT_NORMALS``):
-            ``tls`` (the paper: each ring's TLS-plane normal) or ``ring_axis`` (the horizontal line through
-            the two ring centres; same aim points). Why the second exists: from a learned skeleton the
-            TLS normal of six noisy ring points is unreliable (README, "Table 1 in simulation").
+            ``tls`` (the paper: each ring's TLS-plane normal), ``ring_axis`` (the horizontal line through
+            the two ring centres; same aim points) or ``sightline`` (along a side camera's ray through each
+            ring's opening where a view sees the table through it, ``planning.sightline``; the TLS plan
+            where a ring has no such line). Why the last two exist: from a learned skeleton the TLS normal
+            of six noisy ring points is unreliable (README, "Table 1 in simulation").
     """
 
     baseline: str = "iim"

@@ -8,7 +8,7 @@ drop until it declares the end (adjust task), the world is snapshotted, and from
 * the detector's end step is planned (``plan_end_step``, what ``IIMPolicy`` runs under ``lerobot-eval``)
   and executed, once per insertion normal asked for;
 * the same end step from the exact 3-D keypoints is executed as the reference (what a perfect detector
-  would lift);
+  would lift; with the first skeleton-only normal asked for, TLS when only ``sightline`` is);
 
 and the skeleton's error is printed as the mean distance to the true keypoints under the best of the bag's
 four mirror labellings (a front/back or left/right swap is not an error the end step cares about).
@@ -53,7 +53,7 @@ def measure(
     import torch
     from iim_lerobot.actions import decode
     from iim_lerobot.cli.benchmark import expert_end_states
-    from iim_lerobot.planning.insertion import end_action_from_skeleton
+    from iim_lerobot.planning.insertion import SKELETON_NORMALS, end_action_from_skeleton
     from iim_lerobot.sim.cameras import side_calibrations, side_view_names
 
     from .modeling_iim import plan_end_step
@@ -72,12 +72,13 @@ def measure(
         cals = [cams[n] for n in names]
         rec: dict[str, Any] = {"bag": variant, "seed": seed}
         for h in normals:
-            vec, info = plan_end_step(keypoints, cals, h)
+            vec, info = plan_end_step(keypoints, cals, h, images=images)
             rec.setdefault("skeleton_error_mm", round(skeleton_error_mm(info["points"], truth), 1))
             w.restore(snap)
             rec[f"lifted_{h}"] = bool(vec is not None and w.insert_and_lift(decode(vec).rings())["success"])
             rec[f"reason_{h}"] = info["end_reason"]
-        act, _ = end_action_from_skeleton(truth, normal=normals[0])
+        exact = next((h for h in normals if h in SKELETON_NORMALS), "tls")
+        act, _ = end_action_from_skeleton(truth, normal=exact)
         w.restore(snap)
         rec["lifted_exact"] = bool(act is not None and w.insert_and_lift(act.rings())["success"])
         records.append(rec)

@@ -295,7 +295,7 @@ class IIMPolicy(PreTrainedPolicy):
     # ------------------------------------------------------------------------------- end step
     def _end(self, views: Tensor, keypoints: np.ndarray, ms: dict) -> tuple[np.ndarray | None, dict]:
         cals = self.calibrations(tuple(views.shape[-2:]))
-        return plan_end_step(keypoints, cals, self.config.insert_normal, ms)
+        return plan_end_step(keypoints, cals, self.config.insert_normal, ms, images=views)
 
     @staticmethod
     def _blind_end(points: np.ndarray | None) -> np.ndarray:
@@ -387,18 +387,37 @@ class IIMPolicy(PreTrainedPolicy):
 
 
 def plan_end_step(
-    keypoints: np.ndarray, cals: list[CameraCalibration], normal: str = "tls", ms: dict | None = None
+    keypoints: np.ndarray,
+    cals: list[CameraCalibration],
+    normal: str = "tls",
+    ms: dict | None = None,
+    images: Any = None,
 ) -> tuple[np.ndarray | None, dict]:
     """The end step from f's detections (h, 19, 3: x, y, confidence per view of ``cals``): one labelling
     across the views, the triangulated skeleton, the insert-and-lift it plans (``normal``: one of
-    ``planning.insertion.INSERT_NORMALS``) -> (action vector or None, {"points", "end_reason"})."""
+    ``planning.insertion.INSERT_NORMALS``) -> (action vector or None, {"points", "end_reason"}).
+    ``images`` (h side views, as ``segment_bag`` takes them) are needed for ``sightline`` only; where a ring
+    has no sight line that plan falls back to the TLS one and the reason says so."""
     from iim_lerobot.geometry.correspondence import skeleton_from_detections
 
+    if normal == "sightline" and (images is None or len(images) != len(cals)):
+        raise ValueError(
+            f"plan_end_step: insert_normal='sightline' needs the {len(cals)} side views as images, got "
+            f"{'none' if images is None else len(images)}"
+        )
     t0 = time.perf_counter()
     skel = skeleton_from_detections(keypoints[..., :2], keypoints[..., 2], cals)
     if ms is not None:
         ms["triangulation"] = _ms(t0)
-    act, reason = end_action_from_skeleton(skel.points, normal=normal)
+    if normal == "sightline":
+        from iim_lerobot.planning.sightline import end_action_from_sight_lines
+
+        act, reason = end_action_from_sight_lines(skel.points, images, cals)
+        if act is None:
+            act, why = end_action_from_skeleton(skel.points, normal="tls")
+            reason = f"{reason}: TLS plan instead ({why})"
+    else:
+        act, reason = end_action_from_skeleton(skel.points, normal=normal)
     return (None if act is None else encode(act)), {"points": skel.points, "end_reason": reason}
 
 
