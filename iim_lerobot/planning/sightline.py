@@ -143,11 +143,10 @@ def end_action_from_sight_lines(
             aim = np.round(best[name].aim, 3).tolist()
             return None, f"{name} ring sight line aim {aim} is outside the workspace"
     on_right, on_left = sorted(best, key=lambda h: -best[h].aim[0])
-    aim = {h: line.aim for h, line in best.items()}
     act = MacroAction(
         Primitive.END,
-        R=aim[on_right],
-        L=aim[on_left],
+        R=best[on_right].aim,
+        L=best[on_left].aim,
         n_R=best[on_right].direction,
         n_L=best[on_left].direction,
     )
