@@ -400,10 +400,9 @@ def plan_end_step(
     has no sight line that plan falls back to the TLS one and the reason says so."""
     from iim_lerobot.geometry.correspondence import skeleton_from_detections
 
-    if normal == "sightline" and (images is None or len(images) != len(cals)):
+    if normal == "sightline" and images is None:  # a wrong count is end_action_from_sight_lines' error
         raise ValueError(
-            f"plan_end_step: insert_normal='sightline' needs the {len(cals)} side views as images, got "
-            f"{'none' if images is None else len(images)}"
+            f"plan_end_step: insert_normal='sightline' needs the {len(cals)} side views as images, got none"
         )
     t0 = time.perf_counter()
     skel = skeleton_from_detections(keypoints[..., :2], keypoints[..., 2], cals)
