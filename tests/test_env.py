@@ -293,6 +293,20 @@ def test_unknown_task_is_named():
         PlasticBagEnv(task="dance")
 
 
+def test_reset_pose_option_sets_the_bag_down_standing_and_names_bad_options(small_env):
+    small_env.reset(seed=4, options={"pose": "upright"})
+    standing, why = small_env.world.standing_pose()
+    assert standing, why
+    # set down, not dropped: the handles stand 0.23 m up, where seed 0's drop leaves them below 0.1 m
+    assert small_env.world.keypoints_3d()[:, 2].max() > 0.2
+    with pytest.raises(ValueError, match="'colour'"):
+        small_env.reset(seed=4, options={"colour": "red"})
+    with pytest.raises(ValueError, match="'sideways'"):
+        small_env.reset(seed=4, options={"pose": "sideways"})
+    small_env.reset(seed=0)
+    assert not small_env.world.standing_pose()[0] and small_env.world.keypoints_3d()[:, 2].max() < 0.15
+
+
 def test_wrong_action_length_names_the_length(small_env):
     with pytest.raises(ValueError, match="19"):
         small_env.step(np.zeros(5, dtype=np.float32))

@@ -38,6 +38,7 @@ from lerobot_robot_dual_kinova.kortex_backend import (
     tcp_to_base_pose,
 )
 from lerobot_robot_dual_kinova.planning import PrimitivePlanner, UnreachableWaypointError, view_joints
+from lerobot_robot_dual_kinova.reach_fallbacks import INSERT_CONE_DEG
 from lerobot_robot_dual_kinova.teleop_iim_click import (
     ClickState,
     action_from_state,
@@ -46,7 +47,7 @@ from lerobot_robot_dual_kinova.teleop_iim_click import (
     run_events,
     window_backend,
 )
-from lerobot_robot_dual_kinova.teleop_iim_expert import INSERT_CONE_DEG, expert_action_for, fallback_actions
+from lerobot_robot_dual_kinova.teleop_iim_expert import expert_action_for, fallback_actions
 
 from iim_lerobot import actions as A
 from iim_lerobot.kinematics.ik import DualArmKinematics
@@ -259,6 +260,44 @@ def test_end_fallbacks_search_a_cone_around_the_insertion_before_the_other_side(
         assert np.degrees(np.arcsin(-n1[2])) == pytest.approx(tilt, abs=1e-3)
         turn = np.degrees(np.arctan2(n0[0] * n1[1] - n0[1] * n1[0], n0[:2] @ n1[:2]))
         assert turn == pytest.approx(yaw, abs=1e-3)
+
+
+def test_reach_fallbacks_execute_the_first_accepted_alternative_of_a_refused_insert_and_lift() -> None:
+    from lerobot_robot_dual_kinova.reach_fallbacks import reach_alternatives
+
+    from iim_lerobot.envs.state import STAGE_KNOT1
+    from iim_lerobot.sim.expert import expert_action_from_state
+
+    robot = DualKinova(DualKinovaConfig(id="test_reach", seed=0, **SMALL))
+    robot.connect()
+    try:
+        # A bag set down standing: the expert's insert-and-lift brings the two TCPs too close as it lifts.
+        robot.reset_episode(seed=0, pose="upright")
+        vec = expert_action_from_state(robot.environment_state())
+        assert int(round(vec[A.KIND])) == A.Primitive.END
+        why = robot.refusal(vec)
+        assert why is not None and "minimum TCP distance" in why
+        before = _snapshot(robot)
+        with pytest.raises(SafetyError, match="minimum TCP distance"):
+            robot.send_action(_as_dict(vec))  # reach_fallbacks is off by default
+        _assert_unchanged(before, robot)
+
+        alts = reach_alternatives(vec)
+        accepted = [label for label, alt in alts if robot.refusal(alt) is None]
+        assert accepted, "no alternative is accepted: the test state no longer exercises the fallback"
+        first = next(i for i, (label, _) in enumerate(alts) if label == accepted[0])
+        robot.config.reach_fallbacks = True
+        out = robot.send_action(_as_dict(vec))
+        assert out["fallback"] == accepted[0] and out["refused_as_sent"] == why
+        executed = np.array([out[k] for k in A.ACTION_NAMES])
+        assert np.allclose(executed, alts[first][1], atol=1e-6)
+        assert np.allclose(executed[A.R], vec[A.R]) and np.allclose(executed[A.L], vec[A.L])  # same aims
+        assert not np.allclose(executed, vec, atol=1e-4)
+        # the world executed the alternative: the bag is lifted by its handles and the knot stage is next
+        assert out["result"]["insert_and_lift"]["success"], out["result"]["insert_and_lift"]
+        assert robot.backend.env.stage == STAGE_KNOT1
+    finally:
+        robot.disconnect()
 
 
 # ------------------------------------------------------------------------------------------- kortex

@@ -108,13 +108,22 @@ class PlasticBagEnv(gym.Env):
 
     # ------------------------------------------------------------------ gym API
     def reset(self, seed: int | None = None, options: dict | None = None):
+        """``options={"pose": "upright"}`` (tasks ``full`` and ``adjust``) sets the bag down standing instead
+        of the paper's random drop: a start for developing and testing the end step and the robot's reach of
+        it; an episode started so is not one of the paper's."""
         super().reset(seed=seed)
         self._seed = int(self.np_random.integers(2**31 - 1)) if seed is None else int(seed)
         self.grasps = 0
+        options = dict(options or {})
+        pose = options.pop("pose", "drop")
+        if options:
+            raise ValueError(f"unknown reset options {sorted(options)}; the env takes 'pose'")
         if self.task == "knot":
+            if pose != "drop":
+                raise ValueError(f"reset pose={pose!r}: the knot task starts from its in-air stage")
             self._reset_in_air(self._seed)
         else:
-            self.world.reset(self._seed, pose="drop")
+            self.world.reset(self._seed, pose=pose)
             self.stage = STAGE_ADJUST
         return self._obs(), self._info(False)
 

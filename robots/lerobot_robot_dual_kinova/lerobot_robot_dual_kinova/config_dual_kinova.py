@@ -81,6 +81,13 @@ class DualKinovaConfig(RobotConfig):
             moves either way): ``raise`` (default; always on the real robot) or, sim only, ``end_episode``:
             the simulated episode ends as a failure, as the env does with an action that does not fit its
             stage, and the refusal is returned (lets a long ``lerobot-record`` session go on).
+        reach_fallbacks: when IK or the safety checks refuse an action, first try its alternatives of
+            ``reach_fallbacks.reach_alternatives`` (released in place, p1 instead of p2, the insertion turned
+            through a cone or entered from the ring's other side) and execute the first one the same checks
+            accept; ``on_refusal`` applies when they refuse all of them. For policies that know nothing of the
+            arms (the learned ``iim`` loop). Off by default: the robot executes what it is told or nothing.
+            ``send_action`` returns the executed alternative's fields, ``fallback`` (its label) and
+            ``refused_as_sent``; ``lerobot-record`` still records the action the policy sent.
         side_views: number of side views (0-15); fewer than 15 take a spread subset of ``VIEW_POSITIONS``.
         top_height, top_width, side_height, side_width, wrist_height, wrist_width: image sizes (pixels) of the
             observation; real camera frames are resized to them.
@@ -112,6 +119,7 @@ class DualKinovaConfig(RobotConfig):
     seed: int = 0
     auto_reset: bool = True
     on_refusal: str = "raise"
+    reach_fallbacks: bool = False
     side_views: int = NUM_SIDE_VIEWS
     top_height: int = TOP_SIZE[0]
     top_width: int = TOP_SIZE[1]

@@ -4,7 +4,9 @@ One ``send_action`` executes one macro action (``iim_lerobot.actions``): the who
 through IK (``planning.py``), every waypoint and every joint-trajectory sample is checked against the safety
 limits (joint limits, speed, workspace box, minimum TCP distance), and only then does anything move. A refused
 action moves nothing and raises ``UnreachableWaypointError`` (IK) or ``SafetyError`` (a limit, named in the
-message); with ``on_refusal=end_episode`` (sim only) it ends the simulated episode instead and says why.
+message); with ``on_refusal=end_episode`` (sim only) it ends the simulated episode instead and says why. With
+``reach_fallbacks=true`` a refused action's alternatives (``reach_fallbacks.py``) are tried first, through the
+same checks.
 
 Observation (``observation_features``): the 12 joint angles (rad) ``right_joint_1.pos`` ..
 ``left_joint_6.pos``, the 2 gripper positions ``right_gripper.pos`` / ``left_gripper.pos`` (0 open .. 1
@@ -31,6 +33,7 @@ from lerobot.utils.errors import DeviceAlreadyConnectedError, DeviceNotConnected
 
 from .config_dual_kinova import VIEW_TARGET, DualKinovaConfig
 from .planning import ARMS, GRIPPER_OPEN, Plan, PrimitivePlanner, camera_pose_from_flange, view_joints
+from .reach_fallbacks import first_accepted
 from .sim_backend import register, unregister
 
 logger = logging.getLogger(__name__)
@@ -154,9 +157,10 @@ class DualKinova(Robot):
         return self.planner
 
     # ---------------------------------------------------------------------------------------- episodes
-    def reset_episode(self, seed: int | None = None) -> None:
+    def reset_episode(self, seed: int | None = None, pose: str = "drop") -> None:
         """Bring both arms home (open, ready: a checked plan) and, in sim, drop a new bag (seed ``seed`` or
-        ``config.seed + episode``). On the real robot a person resets the bag."""
+        ``config.seed + episode``; ``pose="upright"`` sets it down standing). On the real robot a person
+        resets the bag."""
         planner = self._require()
         try:
             self._run(planner.check(planner.plan_home(self.q, self.gripper)))
@@ -171,7 +175,7 @@ class DualKinova(Robot):
             self.gripper = {arm: GRIPPER_OPEN for arm in self.gripper}
             self._plan_cache = None
         if self.config.backend == "sim":
-            self.backend.reset(seed)
+            self.backend.reset(seed, pose)
 
     @property
     def episode_over(self) -> bool:
@@ -264,18 +268,26 @@ class DualKinova(Robot):
         ``planned_duration_s`` and ``result`` (sim: the env's step info; kortex: the executed commands)."""
         self._require()
         vec = self.action_vector(action)
+        chosen: dict[str, str] = {}
         try:
             plan = self.plan_action(vec)
         except (UnreachableError, SafetyError) as e:
-            logger.warning("dual_kinova refused the action: %s", e)
-            if self.config.on_refusal == "end_episode" and self.config.backend == "sim":
-                reason = f"{type(e).__name__}: {e}"
-                self.backend.end_episode(reason)
-                return {**{k: float(vec[i]) for i, k in enumerate(ACTION_NAMES)}, "refused": reason}
-            raise
+            reason = f"{type(e).__name__}: {e}"
+            found = first_accepted(vec, self.refusal) if self.config.reach_fallbacks else None
+            if found is None:
+                logger.warning("dual_kinova refused the action: %s", reason)
+                if self.config.on_refusal == "end_episode" and self.config.backend == "sim":
+                    self.backend.end_episode(reason)
+                    return {**{k: float(vec[i]) for i, k in enumerate(ACTION_NAMES)}, "refused": reason}
+                raise
+            logger.warning("dual_kinova refused the action (%s); executing a fallback: %s", reason, found[0])
+            vec = found[1].astype(np.float64)
+            plan = self.plan_action(vec)
+            chosen = {"fallback": found[0], "refused_as_sent": reason}
         result = self._run(plan, vec)
         return {
             **{k: float(vec[i]) for i, k in enumerate(ACTION_NAMES)},
+            **chosen,
             "plan": plan.summary(),
             "max_tilt_deg": plan.max_tilt_deg,
             "planned_duration_s": plan.duration,

@@ -165,13 +165,14 @@ class SimBackend:
         self._posed.add(id(w.model))
 
     # ------------------------------------------------------------------------------------- episodes
-    def reset(self, seed: int | None = None) -> None:
-        """Start the next episode (seed ``config.seed + episode`` unless given): a new random drop."""
+    def reset(self, seed: int | None = None, pose: str = "drop") -> None:
+        """Start the next episode (seed ``config.seed + episode`` unless given): a new random drop, or with
+        ``pose="upright"`` the bag set down standing (the env's reset option)."""
         assert self.env is not None
         self.episode += 1
         self.seed = int(self.config.seed + self.episode if seed is None else seed)
         posed_before = set(self._posed)
-        obs, info = self.env.reset(seed=self.seed)
+        obs, info = self.env.reset(seed=self.seed, options={"pose": pose})
         self._after(obs, info, id(self.world.model) in posed_before)
         self.done = False
 

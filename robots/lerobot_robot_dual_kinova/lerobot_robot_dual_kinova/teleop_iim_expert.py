@@ -5,17 +5,14 @@ of ``sim_backend``, since LeRobot's teleoperator API passes no observation) and 
 action (``iim_lerobot.sim.expert.expert_action_from_state``) as a dict keyed by ``ACTION_NAMES``.
 
 Reachability fallbacks (``fallbacks=True``, the default): the scripted expert knows nothing of the arms, and
-some of its actions cannot be executed by them (typically a lift to 0.55 m above a grasp near the far edge of
-the table). When the robot would refuse the expert's action (IK or safety, checked without moving), the
-teleoperator tries, in order, the same primitive released in place (no transit to a place point), then p1 on
-each grasp point of a p2 (the right arm takes it; with the chosen place side, then in place), and for the
-insert-and-lift a cone of insertion directions around the expert's one arm at a time (``INSERT_CONE_DEG``,
-same aim point), the insertion through a ring from its other side (right, left, both), carrying the
-standing bag back to the nearer placing point by both handles (``expert.carry_back``) and finally to keep
-adjusting (the paper's standing pose is one that allows a valid insert-and-lift), and returns the first one
-the robot accepts; whether that alternative then works is the simulation's call, as for any action.
-``last_choice`` says which was taken; when none is accepted the expert's own action is returned and the robot
-refuses it.
+some of its actions cannot be executed by them. When the robot would refuse the expert's action (IK or safety,
+checked without moving), the teleoperator tries the stateless alternatives of ``reach_fallbacks`` (released
+in place, p1 instead of p2, a cone of insertion directions, a ring entered from its other side) and then, for
+an insert-and-lift, two that need the ground truth: carrying the standing bag back to the nearer placing
+point by both handles (``expert.carry_back``) and finally to keep adjusting (the paper's standing pose is one
+that allows a valid insert-and-lift). It returns the first one the robot accepts; whether that alternative
+then works is the simulation's call, as for any action. ``last_choice`` says which was taken; when none is
+accepted the expert's own action is returned and the robot refuses it.
 """
 
 from __future__ import annotations
@@ -25,14 +22,10 @@ from typing import Any
 
 import numpy as np
 from iim_lerobot import actions as A
-from iim_lerobot.planning.insertion import turned
 from lerobot.teleoperators.config import TeleoperatorConfig
 
+from .reach_fallbacks import first_accepted, reach_alternatives
 from .teleop_common import MacroActionTeleop
-
-# (yaw, pitch) offsets in degrees of the insertion cone searched before entering a ring from its other side,
-# nearest first; 30 deg keeps the finger within the ring's opening for the loops the expert accepts.
-INSERT_CONE_DEG = ((15, 0), (-15, 0), (0, 15), (0, -15), (30, 0), (-30, 0), (15, 15), (-15, 15))
 
 
 def adjusting_action(state: np.ndarray) -> np.ndarray:
@@ -63,54 +56,23 @@ def adjusting_action(state: np.ndarray) -> np.ndarray:
 
 
 def fallback_actions(vec: np.ndarray, state: np.ndarray | None = None) -> list[tuple[str, np.ndarray]]:
-    """Executable-looking alternatives of an expert action, most faithful first (see the module docstring);
-    with the state, an unexecutable insert-and-lift falls back to adjusting further."""
+    """Executable-looking alternatives of an expert action, most faithful first: the stateless ones of
+    ``reach_fallbacks.reach_alternatives`` and, with the state, for an unexecutable insert-and-lift, carrying
+    the standing bag back and then adjusting further (each with its own stateless alternatives)."""
     v = np.asarray(vec, dtype=np.float32)
-    kind = int(round(float(v[A.KIND])))
-    out: list[tuple[str, np.ndarray]] = []
+    out = reach_alternatives(v)
+    if int(round(float(v[A.KIND]))) == A.Primitive.END and state is not None:
+        from iim_lerobot.envs.state import decode_state
+        from iim_lerobot.sim.expert import carry_back
 
-    def variant(**fields: Any) -> np.ndarray:
-        w = v.copy()
-        for name, value in fields.items():
-            w[getattr(A, name)] = value
-        return w
-
-    place = int(round(float(v[A.PLACE])))
-    if kind in (A.Primitive.P1, A.Primitive.P2) and place != 0:
-        out.append(("same primitive, released in place", variant(PLACE=0)))
-    if kind == A.Primitive.P2:
-        for label, pt, yaw in (("right", v[A.R], v[A.THETA_R]), ("left", v[A.L], v[A.THETA_L])):
-            p1 = variant(KIND=float(A.Primitive.P1), R=pt, THETA_R=yaw, L=np.zeros(3), THETA_L=0.0)
-            out.append((f"p1 on the {label} grasp point", p1))
-            if place != 0:
-                p1s = p1.copy()
-                p1s[A.PLACE] = 0.0
-                out.append((f"p1 on the {label} grasp point, released in place", p1s))
-    if kind == A.Primitive.END:
-        # A cone of directions around the expert's: the aim point stays, so the finger still crosses the ring
-        # opening there, but the approach pose (0.1 m before it) moves, often back into the arm's reach.
-        for yaw_deg, tilt_deg in INSERT_CONE_DEG:
-            for arm, key in (("right", "N_R"), ("left", "N_L")):
-                n = turned(v[getattr(A, key)], np.radians(yaw_deg), np.radians(tilt_deg))
-                out.append((f"insert the {arm} gripper turned {yaw_deg:+g} deg, pitched {tilt_deg:+g} deg",
-                            variant(**{key: n})))  # fmt: skip
-        # A handle ring is a loop: it can be entered from either side. The expert always enters from outside
-        # the bag, which often means from the far side of the table, out of the arms' reach.
-        out.append(("insert the right gripper from the other side", variant(N_R=-v[A.N_R])))
-        out.append(("insert the left gripper from the other side", variant(N_L=-v[A.N_L])))
-        out.append(("insert both grippers from the other side", variant(N_R=-v[A.N_R], N_L=-v[A.N_L])))
-        if state is not None:
-            from iim_lerobot.envs.state import decode_state
-            from iim_lerobot.sim.expert import carry_back
-
-            back = carry_back(decode_state(state).vertices)
-            if back is not None:
-                carry = A.encode(back)
-                out.append(("carry the standing bag back by both handles", carry))
-                out += [(f"carry back: {label}", alt) for label, alt in fallback_actions(carry)]
-            adjust = adjusting_action(state)
-            out.append(("keep adjusting", adjust))
-            out += [(f"keep adjusting: {label}", alt) for label, alt in fallback_actions(adjust)]
+        back = carry_back(decode_state(state).vertices)
+        if back is not None:
+            carry = A.encode(back)
+            out.append(("carry the standing bag back by both handles", carry))
+            out += [(f"carry back: {label}", alt) for label, alt in reach_alternatives(carry)]
+        adjust = adjusting_action(state)
+        out.append(("keep adjusting", adjust))
+        out += [(f"keep adjusting: {label}", alt) for label, alt in reach_alternatives(adjust)]
     return out
 
 
@@ -126,9 +88,9 @@ def expert_action_for(robot: Any, fallbacks: bool = True) -> tuple[np.ndarray, s
     why = robot.refusal(vec)
     if why is None:
         return vec, "expert"
-    for label, alt in fallback_actions(vec, state):
-        if robot.refusal(alt) is None:
-            return alt, f"fallback: {label} (expert refused: {why})"
+    found = first_accepted(vec, robot.refusal, fallback_actions(vec, state))
+    if found is not None:
+        return found[1], f"fallback: {found[0]} (expert refused: {why})"
     return vec, f"expert, refused: {why}"
 
 
