@@ -156,6 +156,16 @@ def test_errors_name_what_is_wrong() -> None:
         pol.select_action(obs)
     with pytest.raises(KeyError, match="observation.state"):
         pol.select_action({k: v for k, v in observation(held=False).items() if k != "observation.state"})
+    # the robot's joint state (14) reaching the loop unconverted (a bundle without the step) is not read as
+    # agent_pos; the step itself refuses any other width
+    obs = observation(held=False)
+    obs["observation.state"] = torch.zeros(1, 14)
+    with pytest.raises(ValueError, match="iim_robot_state_to_agent_pos"):
+        pol.select_action(obs)
+    from lerobot_policy_iim.processor_robot_state import RobotStateToAgentPosStep
+
+    with pytest.raises(ValueError, match="has 5 values"):
+        RobotStateToAgentPosStep().observation({"observation.state": torch.zeros(1, 5)})
 
 
 def test_end_step_from_exact_detections_is_the_experts_insertion(white_world) -> None:

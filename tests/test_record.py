@@ -122,3 +122,69 @@ def test_record_demos_resumes_after_a_crash_and_keeps_finished_episodes(tmp_path
     side = json.loads((root / "meta" / "iim_record_demos.json").read_text())
     assert [e["seed"] for e in side["episodes"]] == [0, 1]  # the crashed attempt (seed 1) was recorded again
     assert np.all(np.isfinite(item["observation.environment_state"].numpy()))
+
+
+def test_lerobot_record_runs_an_iim_bundle_on_the_sim_robot(tmp_path: Path) -> None:
+    """The learned loop on the robot: ``lerobot-record --policy.path=<iim bundle>`` with the sim robot. The
+    policy reads the joint state through the preprocessor's forward kinematics, and the recorded decision is
+    the one the same bundle makes in this process from the robot's first observation."""
+    import torch
+    from lerobot.datasets.utils import build_dataset_frame
+    from lerobot.policies.factory import make_pre_post_processors
+    from lerobot.utils.constants import OBS_STATE
+    from lerobot.utils.control_utils import predict_action
+    from lerobot_policy_iim.modeling_iim import IIMPolicy, save_bundle
+    from lerobot_robot_dual_kinova import DualKinova, DualKinovaConfig
+    from lerobot_robot_dual_kinova.planning import READY_TCP
+    from test_iim import make_policy
+
+    from iim_lerobot.actions import Primitive
+
+    torch.set_num_threads(1)
+    bundle = save_bundle(make_policy("iim"), tmp_path / "iim_bundle")  # tiny untrained parts, fixed depth
+    root = tmp_path / "eval_iim_robot"
+    cmd = [
+        str(VENV_BIN / "lerobot-record"),
+        "--robot.type=dual_kinova",
+        "--robot.backend=sim",
+        "--robot.seed=5",
+        "--robot.reach_fallbacks=true",
+        "--robot.on_refusal=end_episode",
+        f"--policy.path={bundle}",
+        "--policy.device=cpu",
+        "--dataset.repo_id=local/eval_iim_robot",  # lerobot-record wants eval_ names with a policy
+        f"--dataset.root={root}",
+        "--dataset.single_task=Knot the plastic bag",
+        "--dataset.fps=1",
+        "--dataset.num_episodes=1",
+        "--dataset.episode_time_s=1",  # one decision
+        "--dataset.reset_time_s=0",
+        "--dataset.push_to_hub=false",
+        "--dataset.video=true",
+        "--display_data=false",
+        "--play_sounds=false",
+    ]
+    out = subprocess.run(cmd, env=_env(), capture_output=True, text=True, timeout=600, cwd=tmp_path)
+    assert out.returncode == 0, out.stderr[-4000:]
+    ds = LeRobotDataset("local/eval_iim_robot", root=root, video_backend="pyav")
+    assert ds.features["observation.state"]["shape"] == (14,)
+    recorded = np.asarray(ds.hf_dataset[0]["action"], dtype=np.float32)
+
+    robot = DualKinova(DualKinovaConfig(id="test_iim_on_robot", seed=5))
+    robot.connect()
+    try:
+        obs = robot.get_observation()
+    finally:
+        robot.disconnect()
+    policy = IIMPolicy.from_pretrained(bundle)
+    pre, post = make_pre_post_processors(policy.config, pretrained_path=str(bundle))
+    frame = build_dataset_frame(ds.features, obs, prefix="observation")
+    # the preprocessor puts the parked grippers where the planner parks them, holding nothing
+    state = pre({OBS_STATE: torch.from_numpy(frame[OBS_STATE])})[OBS_STATE][0].numpy()
+    np.testing.assert_allclose(state[:6], [*READY_TCP["right"], *READY_TCP["left"]], atol=2e-3)
+    assert state[6:].tolist() == [0.0, 0.0]
+    action = predict_action(frame, policy, torch.device("cpu"), pre, post, use_amp=False,
+                            task="Knot the plastic bag", robot_type="dual_kinova")  # fmt: skip
+    assert policy.last_decisions[0]["kind"] in ("P1", "P2", "END")  # adjusting: the bag is on the table
+    np.testing.assert_allclose(action.numpy().reshape(-1), recorded, atol=1e-5)
+    assert int(round(float(recorded[0]))) in (Primitive.P1, Primitive.P2, Primitive.END)

@@ -266,6 +266,7 @@ def test_reach_fallbacks_execute_the_first_accepted_alternative_of_a_refused_ins
     from lerobot_robot_dual_kinova.reach_fallbacks import reach_alternatives
 
     from iim_lerobot.envs.state import STAGE_KNOT1
+    from iim_lerobot.kinematics.robot_state import agent_pos_from_robot_state
     from iim_lerobot.sim.expert import expert_action_from_state
 
     robot = DualKinova(DualKinovaConfig(id="test_reach", seed=0, **SMALL))
@@ -296,6 +297,13 @@ def test_reach_fallbacks_execute_the_first_accepted_alternative_of_a_refused_ins
         # the world executed the alternative: the bag is lifted by its handles and the knot stage is next
         assert out["result"]["insert_and_lift"]["success"], out["result"]["insert_and_lift"]
         assert robot.backend.env.stage == STAGE_KNOT1
+        # the joint state says where the grippers hold the handles (iim's preprocessor reads it so)
+        obs = robot.get_observation()
+        pos = agent_pos_from_robot_state(np.array([obs[k] for k in STATE_NAMES]))
+        for k, arm in enumerate(("right", "left")):
+            held_at = robot.backend.world.gripper_pos(arm)
+            np.testing.assert_allclose(pos[3 * k : 3 * k + 3], held_at, atol=2e-3)
+        assert pos[6:].tolist() == [1.0, 1.0]
     finally:
         robot.disconnect()
 

@@ -22,6 +22,7 @@ from iim_lerobot.envs.state import (
     encode_state,
     world_state,
 )
+from iim_lerobot.kinematics.robot_state import AGENT_POS_DIM
 from iim_lerobot.sim import cameras as rig
 from iim_lerobot.sim.variants import BagParams, resolve_bag
 from iim_lerobot.sim.world import ARMS, BagWorld
@@ -30,7 +31,6 @@ MAX_GRASPS = 10
 TASKS = ("full", "adjust", "knot")
 MAX_STEPS = {"full": MAX_GRASPS + 3, "adjust": MAX_GRASPS + 1, "knot": 2}
 MIN_GRASP_SEPARATION = A.MIN_GRASP_SEPARATION  # re-exported: the env refuses closer p2 grasps
-AGENT_POS_DIM = 8  # right gripper xyz, left gripper xyz, right held, left held
 
 
 class PlasticBagEnv(gym.Env):

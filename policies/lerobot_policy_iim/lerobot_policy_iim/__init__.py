@@ -64,3 +64,6 @@ from .configuration_iim_gcn import IIMGcnConfig as IIMGcnConfig  # noqa: E402
 from .configuration_iim_primitive import IIMPrimitiveConfig as IIMPrimitiveConfig  # noqa: E402
 from .configuration_iim_sam import IIMSamConfig as IIMSamConfig  # noqa: E402
 from .configuration_iim_vbe import IIMVbeConfig as IIMVbeConfig  # noqa: E402
+
+# A saved iim preprocessor names this step: it must be registered before LeRobot loads one.
+from .processor_robot_state import RobotStateToAgentPosStep as RobotStateToAgentPosStep  # noqa: E402

@@ -36,6 +36,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from iim_lerobot.actions import ACTION_DIM
+from iim_lerobot.kinematics.robot_state import AGENT_POS_DIM
 from iim_lerobot.sim.cameras import NUM_SIDE_VIEWS, SIDE_SIZE, TOP_SIZE, WRIST_SIZE, side_view_names
 from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.envs.configs import EnvConfig
@@ -48,15 +49,13 @@ GYM_IDS: dict[str, str] = {
     "knot": "iim/PlasticBagKnot-v0",  # knot actions from the in-air initial stage (KSR)
 }
 ENV_PACKAGE = "iim_lerobot.envs"
-AGENT_POS_DIM = 8  # fallback only: the env's ``agent_pos`` length when iim_lerobot.envs.state does not say
 
 
 def _state_dims() -> tuple[int, int]:
     """(environment_state, agent_pos) lengths, imported lazily from the env package."""
-    from iim_lerobot.envs import plastic_bag, state  # lazy: the env package imports MuJoCo
+    from iim_lerobot.envs import state  # lazy: the env package imports MuJoCo
 
-    agent = getattr(state, "AGENT_POS_DIM", getattr(plastic_bag, "AGENT_POS_DIM", AGENT_POS_DIM))
-    return int(state.STATE_DIM), int(agent)
+    return int(state.STATE_DIM), AGENT_POS_DIM
 
 
 def parse_bag(bag: str) -> str | dict[str, Any]:

@@ -218,8 +218,12 @@ class IIMPolicy(PreTrainedPolicy):
         """One decision for one observation row -> (action (19,), what was decided and the timings).
         ``category`` (0 p1, 1 p2, 2 end) overrides G's answer (the decision-time benchmark times picks)."""
         state = self._need(row, OBS_STATE, "the stage").detach().cpu().double().numpy()
-        if state.shape[0] < 8:
-            raise ValueError(f"iim: '{OBS_STATE}' must hold at least 8 values (agent_pos), got {state.shape}")
+        if state.shape != (8,):
+            raise ValueError(
+                f"iim: '{OBS_STATE}' must hold the 8 values of the env's agent_pos, got shape {state.shape}; "
+                "the dual_kinova joint state (14) is converted by the iim preprocessor's "
+                "'iim_robot_state_to_agent_pos' step (a bundle saved without it: save it again)"
+            )
         if state[6] > 0.5 and state[7] > 0.5:
             return self._knot(row, state, mem)
         return self._adjust(row, mem, category)

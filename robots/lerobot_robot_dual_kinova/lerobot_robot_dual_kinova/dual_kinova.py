@@ -25,6 +25,7 @@ import numpy as np
 from iim_lerobot.actions import ACTION_DIM, ACTION_NAMES
 from iim_lerobot.kinematics.frames import JOINT_NAMES
 from iim_lerobot.kinematics.ik import UnreachableError
+from iim_lerobot.kinematics.robot_state import STATE_NAMES
 from iim_lerobot.kinematics.safety import SafetyError
 from iim_lerobot.sim.cameras import side_view_names
 from lerobot.processor import RobotAction, RobotObservation
@@ -38,9 +39,6 @@ from .sim_backend import register, unregister
 
 logger = logging.getLogger(__name__)
 
-JOINT_KEYS: tuple[str, ...] = tuple(f"{arm}_{j}.pos" for arm in ARMS for j in JOINT_NAMES)
-GRIPPER_KEYS: tuple[str, ...] = tuple(f"{arm}_gripper.pos" for arm in ARMS)
-STATE_NAMES: tuple[str, ...] = JOINT_KEYS + GRIPPER_KEYS  # the order of ``observation.state``
 PARKED_TOL = 1e-3  # rad: an arm this close to its ready joints counts as parked
 
 

@@ -52,6 +52,7 @@ from iim_lerobot import actions as A
 from iim_lerobot.kinematics import frames as F
 from iim_lerobot.kinematics.gripper import body_lowest_z
 from iim_lerobot.kinematics.ik import DualArmKinematics, UnreachableError
+from iim_lerobot.kinematics.robot_state import ROBOT_ARMS
 from iim_lerobot.kinematics.safety import (
     DEFAULT_LIMITS,
     SafetyError,
@@ -78,7 +79,7 @@ from iim_lerobot.sim.world import (
 )
 from scipy.spatial.transform import Rotation, Slerp
 
-ARMS: tuple[str, ...] = ("right", "left")  # the order of every per-arm vector of the robot (right first)
+ARMS = ROBOT_ARMS  # the order of every per-arm vector of the robot (right first)
 GRIPPER_OPEN, GRIPPER_CLOSED = 0.0, 1.0  # Kortex's gripper position convention: 0 open, 1 closed
 # Where each arm waits: tool down 40 cm above the table, just outside the top image (|x| > 0.377 m) so that it
 # neither hides the bag from C_right nor stands in the left arm's side-view sweep.
