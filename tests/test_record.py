@@ -134,7 +134,7 @@ def test_lerobot_record_runs_an_iim_bundle_on_the_sim_robot(tmp_path: Path) -> N
     from lerobot.utils.constants import OBS_STATE
     from lerobot.utils.control_utils import predict_action
     from lerobot_policy_iim.modeling_iim import IIMPolicy, save_bundle
-    from lerobot_robot_dual_kinova import DualKinova, DualKinovaConfig
+    from lerobot_robot_dual_kinova import DualKinova, DualKinovaConfig, side_cameras
     from lerobot_robot_dual_kinova.planning import READY_TCP
     from test_iim import make_policy
 
@@ -142,6 +142,8 @@ def test_lerobot_record_runs_an_iim_bundle_on_the_sim_robot(tmp_path: Path) -> N
 
     torch.set_num_threads(1)
     bundle = save_bundle(make_policy("iim"), tmp_path / "iim_bundle")  # tiny untrained parts, fixed depth
+    cams = tmp_path / "side_cameras.json"  # the robot's view poses are not the rig's
+    assert side_cameras.main(["--out", str(cams)]) == 0
     root = tmp_path / "eval_iim_robot"
     cmd = [
         str(VENV_BIN / "lerobot-record"),
@@ -151,6 +153,7 @@ def test_lerobot_record_runs_an_iim_bundle_on_the_sim_robot(tmp_path: Path) -> N
         "--robot.reach_fallbacks=true",
         "--robot.on_refusal=end_episode",
         f"--policy.path={bundle}",
+        f"--policy.calibration_file={cams}",
         "--policy.device=cpu",
         "--dataset.repo_id=local/eval_iim_robot",  # lerobot-record wants eval_ names with a policy
         f"--dataset.root={root}",
@@ -177,6 +180,7 @@ def test_lerobot_record_runs_an_iim_bundle_on_the_sim_robot(tmp_path: Path) -> N
     finally:
         robot.disconnect()
     policy = IIMPolicy.from_pretrained(bundle)
+    policy.config.calibration_file = str(cams)
     pre, post = make_pre_post_processors(policy.config, pretrained_path=str(bundle))
     frame = build_dataset_frame(ds.features, obs, prefix="observation")
     # the preprocessor puts the parked grippers where the planner parks them, holding nothing
@@ -186,5 +190,6 @@ def test_lerobot_record_runs_an_iim_bundle_on_the_sim_robot(tmp_path: Path) -> N
     action = predict_action(frame, policy, torch.device("cpu"), pre, post, use_amp=False,
                             task="Knot the plastic bag", robot_type="dual_kinova")  # fmt: skip
     assert policy.last_decisions[0]["kind"] in ("P1", "P2", "END")  # adjusting: the bag is on the table
+    # the recorded decision used the robot's cameras (an end step triangulates, a pick reconstructs with them)
     np.testing.assert_allclose(action.numpy().reshape(-1), recorded, atol=1e-5)
     assert int(round(float(recorded[0]))) in (Primitive.P1, Primitive.P2, Primitive.END)

@@ -218,6 +218,33 @@ def test_side_cameras_sit_at_the_fk_pose_of_the_left_wrist(sim_robot: DualKinova
         assert np.allclose(cal.R_world_camera, T[:3, :3], atol=1e-6)  # OpenCV camera frame = flange frame
 
 
+def test_the_exported_side_calibrations_are_what_the_sim_cameras_see(sim_robot: DualKinova, tmp_path) -> None:
+    from lerobot_robot_dual_kinova.side_cameras import main, robot_side_calibrations
+
+    from iim_lerobot.geometry.camera import load_calibrations
+
+    w = sim_robot.backend.world
+    cams = sim_robot.side_calibrations()
+    assert list(cams) == sim_robot.side_cameras
+    for name, cal in cams.items():
+        # the world projects its true keypoints through MuJoCo's posed camera; the export must agree
+        truth = w.calibration(name)
+        np.testing.assert_allclose(cal.K, truth.K, atol=1e-6)
+        np.testing.assert_allclose(cal.T_world_camera, truth.T_world_camera, atol=1e-6)
+        uv, _ = cal.project(w.keypoints_3d())
+        np.testing.assert_allclose(uv, truth.project(w.keypoints_3d())[0], atol=1e-3)
+    rig_side = rig.side_calibrations((48, 64), 3)
+    moved = [np.linalg.norm(cams[n].camera_center - rig_side[n].camera_center) for n in cams]
+    assert max(moved) > 0.05, moved  # why the rig's calibrations are wrong on the robot
+    # written without connecting a robot, for --policy.calibration_file
+    out = tmp_path / "side_cameras.json"
+    argv = ["--out", str(out), "--side-views", "3", "--side-height", "48", "--side-width", "64"]
+    assert main(argv) == 0
+    loaded = load_calibrations(out, required=list(cams))
+    assert all(loaded[n] == cams[n] for n in cams)
+    assert all(robot_side_calibrations(sim_robot.config)[n] == cams[n] for n in cams)
+
+
 def test_expert_p1_in_sim_moves_the_bag_and_returns_the_plan(sim_robot: DualKinova) -> None:
     obs = sim_robot.get_observation()
     assert obs["top"].shape == (48, 64, 3) and obs["side_00"].shape == (48, 64, 3)

@@ -38,6 +38,7 @@ from iim_lerobot.kinematics import frames as F
 from scipy.spatial.transform import Rotation
 
 from .planning import ARMS, ArmMove, Capture, GripperMove, Plan
+from .side_cameras import D435I_COLOR_VFOV_DEG
 
 if TYPE_CHECKING:
     from iim_lerobot.geometry.camera import CameraCalibration
@@ -55,7 +56,6 @@ KORTEX_INSTALL = (
     "package needs a newer one)."
 )
 CALIBRATION_TOL_M = 0.01  # m between Kortex's reported TCP and our FK of the measured joints
-D435I_COLOR_VFOV_DEG = 42.0  # nominal vertical field of view of the D435i colour camera
 GRIPPER_SETTLE_S = 0.1
 GRIPPER_TOL = 0.02
 

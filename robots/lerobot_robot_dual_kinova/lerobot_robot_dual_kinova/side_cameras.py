@@ -1,0 +1,91 @@
+"""The side cameras of the ``dual_kinova`` robot: where the left wrist camera is at each view pose, as the
+calibrations the decision policy triangulates with (``--policy.calibration_file``).
+
+The robot's view poses are not the simulated rig's (only 6 of its 15 are reachable by the left arm, see
+``config_dual_kinova.VIEW_POSITIONS``), so the ``iim`` loop must not use ``sim.cameras.side_calibrations``
+on the robot: its triangulated skeleton and its SfM grasp depth both read the cameras' poses. Each
+calibration here is the forward kinematics of the view joints (the flange frame is the OpenCV camera frame,
+as ``planning.camera_pose_from_flange`` and the kortex top view take it) with the simulated wrist camera's
+field of view (sim) or the D435i's nominal one (kortex: calibrate the real camera's intrinsics and its offset
+from the flange before trusting a triangulation).
+
+    python -m lerobot_robot_dual_kinova.side_cameras --out outputs/dual_kinova_side_cameras.json
+    lerobot-record --robot.type=dual_kinova ... --policy.path=<iim bundle> \\
+        --policy.calibration_file=outputs/dual_kinova_side_cameras.json
+"""
+
+from __future__ import annotations
+
+import argparse
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from iim_lerobot.geometry.camera import CameraCalibration, intrinsics_from_fovy, save_calibrations
+from iim_lerobot.sim.cameras import SIDE_FOVY_DEG, side_view_names
+
+from .config_dual_kinova import VIEW_TARGET, DualKinovaConfig
+
+D435I_COLOR_VFOV_DEG = 42.0  # nominal vertical field of view of the D435i colour camera
+
+
+def view_calibrations(
+    kinematics: Any,
+    view_q: Sequence[np.ndarray],
+    size: tuple[int, int],
+    fovy_deg: float,
+    names: Sequence[str] | None = None,
+) -> dict[str, CameraCalibration]:
+    """``side_XX`` -> calibration of the left wrist camera at each view's joints (``kinematics``: anything
+    with ``fk(arm, q, frame="flange")``; ``size``: (height, width) of the side images)."""
+    h, w = size
+    names = list(side_view_names(len(view_q)) if names is None else names)
+    if len(names) != len(view_q):
+        raise ValueError(f"{len(names)} camera names for {len(view_q)} view poses")
+    K = intrinsics_from_fovy(w, h, fovy_deg)
+    return {
+        n: CameraCalibration(
+            n, w, h, K, kinematics.fk("left", np.asarray(q, float), frame="flange"), np.zeros(5)
+        )
+        for n, q in zip(names, view_q, strict=True)
+    }
+
+
+def robot_side_calibrations(config: DualKinovaConfig) -> dict[str, CameraCalibration]:
+    """The side cameras of a robot with this config, without connecting it (the view joints are solved from
+    ``config.side_view_positions()`` exactly as ``DualKinova.connect`` solves them)."""
+    from iim_lerobot.kinematics.ik import DualArmKinematics
+
+    from .planning import view_joints
+
+    kin = DualArmKinematics()
+    view_q = view_joints(kin, config.side_view_positions(), np.array(VIEW_TARGET))
+    fovy = SIDE_FOVY_DEG if config.backend == "sim" else D435I_COLOR_VFOV_DEG
+    return view_calibrations(kin, view_q, (config.side_height, config.side_width), fovy)
+
+
+def main(argv: list[str] | None = None) -> int:
+    d = DualKinovaConfig()
+    ap = argparse.ArgumentParser(prog="python -m lerobot_robot_dual_kinova.side_cameras", description=__doc__)
+    ap.add_argument("--out", required=True, help="calibration JSON to write (iim-camera-v1)")
+    ap.add_argument("--backend", default=d.backend, choices=["sim", "kortex"])
+    ap.add_argument("--side-views", type=int, default=d.side_views)
+    ap.add_argument("--side-height", type=int, default=d.side_height)
+    ap.add_argument("--side-width", type=int, default=d.side_width)
+    args = ap.parse_args(argv)
+    cfg = DualKinovaConfig(
+        backend=args.backend,
+        side_views=args.side_views,
+        side_height=args.side_height,
+        side_width=args.side_width,
+    )
+    cams = robot_side_calibrations(cfg)
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    save_calibrations(args.out, cams)
+    print(f"wrote {len(cams)} side cameras of dual_kinova ({args.backend}) to {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
