@@ -25,6 +25,19 @@ SMALL = ["--side-views", "3", "--top-size", "48x64", "--side-size", "48x64", "--
 CAMERAS = ["top", "side_00", "side_01", "side_02", "wrist_right", "wrist_left"]
 
 
+# What every headless lerobot-record run here shares. 0.4.4 drops image features from the dataset when
+# video=false: keep the default (video) on.
+RECORD_FLAGS = [
+    "--dataset.single_task=Knot the plastic bag",
+    "--dataset.fps=1",
+    "--dataset.reset_time_s=0",
+    "--dataset.push_to_hub=false",
+    "--dataset.video=true",
+    "--display_data=false",
+    "--play_sounds=false",
+]
+
+
 def _env() -> dict[str, str]:
     env = dict(os.environ)
     env.update(HF_HUB_OFFLINE="1", MUJOCO_GL="egl", OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
@@ -50,16 +63,9 @@ def test_lerobot_record_with_the_sim_robot_and_the_expert_teleop(tmp_path: Path)
         "--teleop.type=iim_expert",
         "--dataset.repo_id=local/iim_demos_test",
         f"--dataset.root={root}",
-        "--dataset.single_task=Knot the plastic bag",
-        "--dataset.fps=1",
         "--dataset.num_episodes=2",
         "--dataset.episode_time_s=6",  # one or two macro actions: episodes end on time, not on the task
-        "--dataset.reset_time_s=0",
-        "--dataset.push_to_hub=false",
-        # 0.4.4 drops image features from the dataset when video=false: keep the default (video) on
-        "--dataset.video=true",
-        "--display_data=false",
-        "--play_sounds=false",
+        *RECORD_FLAGS,
     ]
     out = subprocess.run(cmd, env=_env(), capture_output=True, text=True, timeout=400, cwd=tmp_path)
     assert out.returncode == 0, out.stderr[-4000:]
@@ -157,15 +163,9 @@ def test_lerobot_record_runs_an_iim_bundle_on_the_sim_robot(tmp_path: Path) -> N
         "--policy.device=cpu",
         "--dataset.repo_id=local/eval_iim_robot",  # lerobot-record wants eval_ names with a policy
         f"--dataset.root={root}",
-        "--dataset.single_task=Knot the plastic bag",
-        "--dataset.fps=1",
         "--dataset.num_episodes=1",
         "--dataset.episode_time_s=1",  # one decision
-        "--dataset.reset_time_s=0",
-        "--dataset.push_to_hub=false",
-        "--dataset.video=true",
-        "--display_data=false",
-        "--play_sounds=false",
+        *RECORD_FLAGS,
     ]
     out = subprocess.run(cmd, env=_env(), capture_output=True, text=True, timeout=600, cwd=tmp_path)
     assert out.returncode == 0, out.stderr[-4000:]
