@@ -28,7 +28,7 @@ from iim_lerobot.kinematics.frames import JOINT_NAMES
 from iim_lerobot.kinematics.ik import UnreachableError
 from iim_lerobot.kinematics.robot_state import STATE_NAMES
 from iim_lerobot.kinematics.safety import SafetyError
-from iim_lerobot.sim.cameras import SIDE_FOVY_DEG, side_view_names
+from iim_lerobot.sim.cameras import side_view_names
 from lerobot.processor import RobotAction, RobotObservation
 from lerobot.robots.robot import Robot
 from lerobot.utils.errors import DeviceAlreadyConnectedError, DeviceNotConnectedError
@@ -36,7 +36,7 @@ from lerobot.utils.errors import DeviceAlreadyConnectedError, DeviceNotConnected
 from .config_dual_kinova import VIEW_TARGET, DualKinovaConfig
 from .planning import ARMS, GRIPPER_OPEN, Plan, PrimitivePlanner, camera_pose_from_flange, view_joints
 from .reach_fallbacks import first_accepted
-from .side_cameras import D435I_COLOR_VFOV_DEG, view_calibrations
+from .side_cameras import side_fovy_deg, view_calibrations
 from .sim_backend import register, unregister
 
 logger = logging.getLogger(__name__)
@@ -320,8 +320,8 @@ class DualKinova(Robot):
         """``side_XX`` -> the left wrist camera's calibration at each view pose (``side_cameras.py``): what
         a policy that triangulates the side views must use on this robot (``--policy.calibration_file``)."""
         planner = self._require()
-        fovy = SIDE_FOVY_DEG if self.config.backend == "sim" else D435I_COLOR_VFOV_DEG
         size = (self.config.side_height, self.config.side_width)
+        fovy = side_fovy_deg(self.config.backend)
         return view_calibrations(planner, self.view_q, size, fovy, self.side_cameras)
 
     # ---------------------------------------------------------------------------------- click support

@@ -30,6 +30,11 @@ from .config_dual_kinova import VIEW_TARGET, DualKinovaConfig
 D435I_COLOR_VFOV_DEG = 42.0  # nominal vertical field of view of the D435i colour camera
 
 
+def side_fovy_deg(backend: str) -> float:
+    """Vertical field of view of the left wrist camera: the simulated one's, or the D435i's nominal one."""
+    return SIDE_FOVY_DEG if backend == "sim" else D435I_COLOR_VFOV_DEG
+
+
 def view_calibrations(
     kinematics: Any,
     view_q: Sequence[np.ndarray],
@@ -61,8 +66,8 @@ def robot_side_calibrations(config: DualKinovaConfig) -> dict[str, CameraCalibra
 
     kin = DualArmKinematics()
     view_q = view_joints(kin, config.side_view_positions(), np.array(VIEW_TARGET))
-    fovy = SIDE_FOVY_DEG if config.backend == "sim" else D435I_COLOR_VFOV_DEG
-    return view_calibrations(kin, view_q, (config.side_height, config.side_width), fovy)
+    size = (config.side_height, config.side_width)
+    return view_calibrations(kin, view_q, size, side_fovy_deg(config.backend))
 
 
 def main(argv: list[str] | None = None) -> int:
