@@ -301,6 +301,7 @@ def test_reach_fallbacks_execute_the_first_accepted_alternative_of_a_refused_ins
     try:
         # A bag set down standing: the expert's insert-and-lift brings the two TCPs too close as it lifts.
         robot.reset_episode(seed=0, pose="upright")
+        snap = robot.backend.world.snapshot()
         vec = expert_action_from_state(robot.environment_state())
         assert int(round(vec[A.KIND])) == A.Primitive.END
         why = robot.refusal(vec)
@@ -331,6 +332,17 @@ def test_reach_fallbacks_execute_the_first_accepted_alternative_of_a_refused_ins
             held_at = robot.backend.world.gripper_pos(arm)
             np.testing.assert_allclose(pos[3 * k : 3 * k + 3], held_at, atol=2e-3)
         assert pos[6:].tolist() == [1.0, 1.0]
+        # iim-benchmark end-step --robot replays a stored state: the arms back at ready, the bag back down,
+        # the env adjusting again (a knot-stage env would refuse the end step), the same outcome twice
+        from lerobot_policy_iim.end_step import robot_end_step
+
+        for _ in range(2):
+            assert robot_end_step(robot, snap, vec) == (accepted[0], True)
+        robot.config.on_refusal = "end_episode"  # as iim-benchmark's robot has it
+        same = vec.copy()
+        same[A.L] = same[A.R]  # both fingers into one point: every alternative keeps the aims
+        how, lifted = robot_end_step(robot, snap, same)
+        assert how.startswith("refused: ") and not lifted
     finally:
         robot.disconnect()
 

@@ -12,6 +12,11 @@ drop until it declares the end (adjust task), the world is snapshotted, and from
 
 and the skeleton's error is printed as the mean distance to the true keypoints under the best of the bag's
 four mirror labellings (a front/back or left/right swap is not an error the end step cares about).
+
+The world's insert-and-lift does not model the arms. With ``--robot`` each plan is also sent, from the
+same state and the ready pose, through the sim ``dual_kinova`` robot with ``reach_fallbacks`` on
+(``robot_end_step``): whether the arms executed it as sent, through which fallback, or refused it, and
+whether the bag then lifted.
 """
 
 from __future__ import annotations
@@ -43,13 +48,39 @@ def skeleton_error_mm(points: np.ndarray, truth: np.ndarray) -> float:
     return best
 
 
+def sim_robot(variant: str) -> Any:
+    """A connected sim ``dual_kinova`` that tries its reach fallbacks and ends the episode on a refusal
+    (small images: only its checks and its world are used)."""
+    from lerobot_robot_dual_kinova import DualKinova, DualKinovaConfig
+
+    small = {f"{k}_{d}": v for k in ("top", "side", "wrist") for d, v in (("height", 48), ("width", 64))}
+    robot = DualKinova(DualKinovaConfig(id=f"end_step_{variant}", bag=variant, reach_fallbacks=True,
+                                        on_refusal="end_episode", side_views=3, **small))  # fmt: skip
+    robot.connect()
+    return robot
+
+
+def robot_end_step(robot: Any, snapshot: Any, vec: np.ndarray) -> tuple[str, bool]:
+    """(how the arms took the end step: ``as sent``, the fallback's label or ``refused: <reason>``; did the
+    bag lift) for ``vec`` sent from ``snapshot`` and the ready pose through ``robot.send_action``."""
+    from iim_lerobot.actions import ACTION_NAMES
+
+    robot.restore_world(snapshot)
+    out = robot.send_action({k: float(vec[i]) for i, k in enumerate(ACTION_NAMES)})
+    if "refused" in out:
+        return f"refused: {out['refused']}", False
+    lifted = bool((out["result"].get("insert_and_lift") or {}).get("success"))
+    return out.get("fallback", "as sent"), lifted
+
+
 def measure(
-    detector: Any, variant: str, seeds: range, normals: tuple[str, ...] = ("tls",)
+    detector: Any, variant: str, seeds: range, normals: tuple[str, ...] = ("tls",), robot: Any = None
 ) -> list[dict[str, Any]]:
     """One record per end state: whether the end step from the detector's skeleton lifted the bag (per
     insertion normal), whether it lifted from the exact keypoints, the skeleton's error and each plan's
     reason. ``detector`` is an ``IIMKeypointPolicy`` (f); the end step is the ``iim`` policy's own
-    (``modeling_iim.plan_end_step``) on the simulated rig's calibrations."""
+    (``modeling_iim.plan_end_step``) on the simulated rig's calibrations. With ``robot`` (``sim_robot``) each
+    plan also goes through the arms (``robot_<normal>``, ``robot_lifted_<normal>``)."""
     import torch
     from iim_lerobot.actions import decode
     from iim_lerobot.cli.benchmark import expert_end_states
@@ -77,6 +108,9 @@ def measure(
             w.restore(snap)
             rec[f"lifted_{h}"] = bool(vec is not None and w.insert_and_lift(decode(vec).rings())["success"])
             rec[f"reason_{h}"] = info["end_reason"]
+            if robot is not None:
+                how, lifted = ("no plan", False) if vec is None else robot_end_step(robot, snap, vec)
+                rec[f"robot_{h}"], rec[f"robot_lifted_{h}"] = how, lifted
         exact = next((h for h in normals if h in SKELETON_NORMALS), "tls")
         act, _ = end_action_from_skeleton(truth, normal=exact)
         w.restore(snap)
@@ -95,6 +129,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--states", type=int, default=12, help="seeds 0..N-1 per bag (the expert's end states)")
     ap.add_argument("--normals", nargs="+", default=["tls"], choices=INSERT_NORMALS)
     ap.add_argument("--output", type=Path, default=None, help="write the per-state records here (JSON)")
+    robot_help = "also send each plan through the sim dual_kinova robot (reach fallbacks on)"
+    ap.add_argument("--robot", action="store_true", help=robot_help)
     return ap
 
 
@@ -109,7 +145,12 @@ def main(argv: list[str] | None = None) -> int:
     normals = tuple(args.normals)
     records = []
     for v in args.variants:
-        recs = measure(detector, v, range(args.states), normals)
+        robot = sim_robot(v) if args.robot else None
+        try:
+            recs = measure(detector, v, range(args.states), normals, robot)
+        finally:
+            if robot is not None:
+                robot.disconnect()
         records += recs
         n, err = len(recs), [r["skeleton_error_mm"] for r in recs]
         lifts = ", ".join(f"{h} {sum(r[f'lifted_{h}'] for r in recs)}/{n}" for h in normals)
@@ -118,6 +159,15 @@ def main(argv: list[str] | None = None) -> int:
             f"{sum(r['lifted_exact'] for r in recs)}/{n}; skeleton error median "
             f"{np.median(err) if err else float('nan'):.0f} mm (best mirror labelling)"
         )
+        if robot is not None:
+            for h in normals:
+                how = [r[f"robot_{h}"] for r in recs]
+                sent, refused = how.count("as sent"), sum(x.startswith(("refused", "no plan")) for x in how)
+                lifted = sum(r[f"robot_lifted_{h}"] for r in recs)
+                print(
+                    f"        {h} through the robot: executed as sent {sent}, through a fallback "
+                    f"{n - sent - refused}, refused {refused}; lifted {lifted}/{n}"
+                )
     if args.output is not None:
         args.output.write_text(json.dumps(records, indent=1))
     return 0

@@ -177,6 +177,18 @@ class DualKinova(Robot):
         if self.config.backend == "sim":
             self.backend.reset(seed, pose)
 
+    def restore_world(self, snapshot: Any) -> None:
+        """Sim only: the arms at their ready pose (open) and the world put back into ``snapshot`` (a
+        ``BagWorld.snapshot()`` of this robot's bag variant), adjusting: for benchmarks that send a planned
+        action from a stored state through this robot's checks."""
+        planner = self._require()
+        if self.config.backend != "sim":
+            raise RuntimeError("restore_world is for the sim backend: a real bag is not restored")
+        self.q = {arm: planner.ready_q[arm].copy() for arm in self.q}
+        self.gripper = dict.fromkeys(self.gripper, GRIPPER_OPEN)
+        self._plan_cache = None
+        self.backend.restore(snapshot)
+
     @property
     def episode_over(self) -> bool:
         """Sim: the simulated episode has ended (task done, failed, or an action refused)."""
