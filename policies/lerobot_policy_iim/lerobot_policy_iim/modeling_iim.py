@@ -44,6 +44,7 @@ from iim_lerobot.actions import (
     encode,
 )
 from iim_lerobot.geometry.camera import CameraCalibration, load_calibrations
+from iim_lerobot.kinematics.robot_state import AGENT_POS_DIM, ROBOT_STATE_DIM
 from iim_lerobot.perception.segmentation import segment_bag
 from iim_lerobot.planning import grasp_selection as gs
 from iim_lerobot.planning.insertion import end_action_from_skeleton
@@ -218,11 +219,11 @@ class IIMPolicy(PreTrainedPolicy):
         """One decision for one observation row -> (action (19,), what was decided and the timings).
         ``category`` (0 p1, 1 p2, 2 end) overrides G's answer (the decision-time benchmark times picks)."""
         state = self._need(row, OBS_STATE, "the stage").detach().cpu().double().numpy()
-        if state.shape != (8,):
+        if state.shape != (AGENT_POS_DIM,):
             raise ValueError(
-                f"iim: '{OBS_STATE}' must hold the 8 values of the env's agent_pos, got shape {state.shape}; "
-                "the dual_kinova joint state (14) is converted by the iim preprocessor's "
-                "'iim_robot_state_to_agent_pos' step (a bundle saved without it: save it again)"
+                f"iim: '{OBS_STATE}' must hold the {AGENT_POS_DIM} values of the env's agent_pos, got shape "
+                f"{state.shape}; the dual_kinova joint state ({ROBOT_STATE_DIM}) is converted by the iim "
+                "preprocessor's 'iim_robot_state_to_agent_pos' step (save a bundle without it again)"
             )
         if state[6] > 0.5 and state[7] > 0.5:
             return self._knot(row, state, mem)

@@ -7,6 +7,7 @@ same bundle runs under ``lerobot-eval --env.type=plastic_bag`` and ``lerobot-rec
 from __future__ import annotations
 
 import torch
+from lerobot.processor import AddBatchDimensionProcessorStep
 
 from .configuration_iim import IIMConfig
 from .processor_common import PrePost, make_standard_pre_post_processors
@@ -18,6 +19,6 @@ def make_iim_pre_post_processors(
 ) -> PrePost:
     pre, post = make_standard_pre_post_processors(config, dataset_stats)
     # after the batch dimension is added, before the device move (forward kinematics runs on the CPU)
-    at = next(i for i, s in enumerate(pre.steps) if type(s).__name__ == "AddBatchDimensionProcessorStep") + 1
+    at = next(i for i, s in enumerate(pre.steps) if isinstance(s, AddBatchDimensionProcessorStep)) + 1
     pre.steps.insert(at, RobotStateToAgentPosStep())
     return pre, post
