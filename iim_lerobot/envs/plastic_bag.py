@@ -127,6 +127,13 @@ class PlasticBagEnv(gym.Env):
             self.stage = STAGE_ADJUST
         return self._obs(), self._info(False)
 
+    def restore(self, snapshot) -> tuple[dict, dict]:
+        """Put the world back into a ``BagWorld.snapshot()`` (same bag variant) in the adjusting stage with
+        no grasp used, as ``reset`` would leave it: benchmarks replay a stored state. Returns (obs, info)."""
+        self.world.restore(snapshot)
+        self.stage, self.grasps = STAGE_ADJUST, 0
+        return self._obs(), self._info(False)
+
     def _reset_in_air(self, seed: int) -> None:
         """The knot task starts from the in-air initial stage the whole task reaches: a dropped bag adjusted
         by the expert and lifted by its insert-and-lift. A bag set upright by hand and lifted is not that

@@ -171,9 +171,7 @@ class DualKinova(Robot):
             # checks refuse (a joint move from a knot pose can swing the wrist above the box) is logged,
             # and the arms are put at their ready pose directly.
             logger.warning("the way home is refused (%s); the sim puts both arms at their ready pose", e)
-            self.q = {arm: planner.ready_q[arm].copy() for arm in self.q}
-            self.gripper = {arm: GRIPPER_OPEN for arm in self.gripper}
-            self._plan_cache = None
+            self._put_at_ready()
         if self.config.backend == "sim":
             self.backend.reset(seed, pose)
 
@@ -181,13 +179,17 @@ class DualKinova(Robot):
         """Sim only: the arms at their ready pose (open) and the world put back into ``snapshot`` (a
         ``BagWorld.snapshot()`` of this robot's bag variant), adjusting: for benchmarks that send a planned
         action from a stored state through this robot's checks."""
-        planner = self._require()
+        self._require()
         if self.config.backend != "sim":
             raise RuntimeError("restore_world is for the sim backend: a real bag is not restored")
-        self.q = {arm: planner.ready_q[arm].copy() for arm in self.q}
+        self._put_at_ready()
+        self.backend.restore(snapshot)
+
+    def _put_at_ready(self) -> None:
+        """Sim only: the kinematic arms at their ready pose, open, without a plan."""
+        self.q = {arm: self._require().ready_q[arm].copy() for arm in self.q}
         self.gripper = dict.fromkeys(self.gripper, GRIPPER_OPEN)
         self._plan_cache = None
-        self.backend.restore(snapshot)
 
     @property
     def episode_over(self) -> bool:

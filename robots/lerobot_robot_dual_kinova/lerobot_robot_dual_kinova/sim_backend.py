@@ -185,13 +185,10 @@ class SimBackend:
     def restore(self, snapshot: Any) -> None:
         """Put the world back into a ``BagWorld.snapshot()`` of the same bag variant, in the adjusting stage
         with no grasp used: a benchmark replays a stored state through the robot's checks."""
-        from iim_lerobot.envs.state import STAGE_ADJUST
-
         assert self.env is not None
         posed_before = set(self._posed)
-        self.world.restore(snapshot)
-        self.env.stage, self.env.grasps = STAGE_ADJUST, 0
-        self._after(self.env._obs(), {}, id(self.world.model) in posed_before)
+        obs, info = self.env.restore(snapshot)
+        self._after(obs, info, id(self.world.model) in posed_before)
         self.done = False
 
     def end_episode(self, reason: str) -> None:
