@@ -14,7 +14,17 @@ from lerobot_policy_iim.configuration_iim_sam import IIMSamConfig
 from lerobot_policy_iim.configuration_iim_vbe import IIMVbeConfig
 from lerobot_policy_iim.modeling_iim import IIMPolicy, encode_part_config, plan_end_step, save_bundle
 
-from iim_lerobot.actions import GOAL, KIND, WORKSPACE_HIGH, WORKSPACE_LOW, L, Primitive, R
+from iim_lerobot.actions import (
+    GOAL,
+    KIND,
+    WORKSPACE_HIGH,
+    WORKSPACE_LOW,
+    L,
+    MacroAction,
+    Primitive,
+    R,
+    encode,
+)
 from iim_lerobot.perception.segmentation import segment_bag
 from iim_lerobot.planning.grasp_selection import table_point_to_pixel
 from iim_lerobot.sim.cameras import SIDE_SIZE, TOP_SIZE, WRIST_SIZE, side_calibrations, top_calibration
@@ -120,6 +130,28 @@ def test_di_ends_at_once_and_the_grasp_budget_forces_the_end() -> None:
         kinds.append(pol.last_decisions[0]["kind"])
     assert kinds[2] == "END" and all(k in ("P1", "P2", "END") for k in kinds)
     assert pol.last_decisions[0]["category"] == "END"
+
+
+def test_an_end_step_that_lifted_nothing_is_followed_by_an_adjusting_pick() -> None:
+    from lerobot_policy_iim.modeling_iim import EpisodeMemory
+
+    end = encode(MacroAction(Primitive.END, R=np.array([0.1, 0.0, 0.1]), L=np.array([-0.1, 0.0, 0.1]),
+                             n_R=np.array([0.0, 1.0, 0.0]), n_L=np.array([0.0, 1.0, 0.0])))  # fmt: skip
+    kinds = {}
+    for baseline in ("iim", "di"):
+        pol = make_policy(baseline)
+        pol._end = lambda views, keypoints, ms: (end.copy(), {"end_reason": "ok", "points": None})
+        mem, lying, hanging = EpisodeMemory(), observation(held=False), observation(held=True)
+        rows = {k: {n: v[0] for n, v in obs.items()} for k, obs in (("lying", lying), ("hanging", hanging))}
+        seq = []
+        for obs in ("lying", "lying", "lying", "hanging"):  # the robot skipped the first end step
+            vec, info = pol.decide(rows[obs], mem, category=2)  # G says end every time
+            seq.append((Primitive(int(round(vec[0]))).name, info.get("note", "")))
+        kinds[baseline] = seq
+    (k0, _), (k1, why), (k2, _), (k3, _) = kinds["iim"]
+    assert (k0, k1, k2, k3) == ("END", "P1", "END", "KNOT1")  # adjusts once, then tries the end again
+    assert "lifted nothing" in why
+    assert [k for k, _ in kinds["di"]] == ["END", "END", "END", "KNOT1"]  # DI never adjusts
 
 
 def test_bundle_round_trip_reproduces_the_decisions(tmp_path) -> None:

@@ -292,7 +292,7 @@ def test_end_fallbacks_search_a_cone_around_the_insertion_before_the_other_side(
 def test_reach_fallbacks_execute_the_first_accepted_alternative_of_a_refused_insert_and_lift() -> None:
     from lerobot_robot_dual_kinova.reach_fallbacks import reach_alternatives
 
-    from iim_lerobot.envs.state import STAGE_KNOT1
+    from iim_lerobot.envs.state import STAGE_ADJUST, STAGE_KNOT1
     from iim_lerobot.kinematics.robot_state import agent_pos_from_robot_state
     from iim_lerobot.sim.expert import expert_action_from_state
 
@@ -310,6 +310,12 @@ def test_reach_fallbacks_execute_the_first_accepted_alternative_of_a_refused_ins
         with pytest.raises(SafetyError, match="minimum TCP distance"):
             robot.send_action(_as_dict(vec))  # reach_fallbacks is off by default
         _assert_unchanged(before, robot)
+        robot.config.on_refusal = "skip"  # the refusal is returned and the episode goes on, unchanged
+        skipped = robot.send_action(_as_dict(vec))
+        assert skipped["refused"] == why and "result" not in skipped
+        _assert_unchanged(before, robot)
+        assert not robot.backend.done and robot.backend.env.stage == STAGE_ADJUST
+        robot.config.on_refusal = "raise"
 
         alts = reach_alternatives(vec)
         accepted = [label for label, alt in alts if robot.refusal(alt) is None]
@@ -468,6 +474,15 @@ def test_kortex_sequencing_against_a_recording_fake_client() -> None:
     robot.disconnect()
     assert ("right", "stop") in log and ("left", "stop") in log
     assert log.index(("right", "stop")) < log.index(("right", "disconnect"))
+
+
+def test_on_refusal_choices_per_backend() -> None:
+    cams = {k: RealSenseCameraConfig(s, fps=30, width=640, height=480) for k, s in SERIALS.items()}
+    assert DualKinovaConfig(backend="kortex", cameras=cams, on_refusal="skip").on_refusal == "skip"
+    with pytest.raises(ValueError, match="on_refusal=end_episode is for the sim backend"):
+        DualKinovaConfig(backend="kortex", cameras=cams, on_refusal="end_episode")
+    with pytest.raises(ValueError, match=r"robot.on_refusal='ignore' must be one of \('raise', 'skip'"):
+        DualKinovaConfig(on_refusal="ignore")
 
 
 @pytest.mark.skipif(importlib.util.find_spec("kortex_api") is not None, reason="kortex_api is installed")

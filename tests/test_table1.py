@@ -106,6 +106,29 @@ def test_a_rerun_resumes_without_redoing_a_stage(quick_run: Path, capsys) -> Non
     assert (quick_run / "eval" / "IIM.jsonl").read_text() == before  # no episode evaluated twice
 
 
+def test_a_rerun_with_another_row_trains_only_the_part_it_adds(quick_run: Path, capsys) -> None:
+    parts = quick_run / "parts"
+    before = {p: (parts / p / "model.safetensors").read_bytes() for p in ("gcn", "sam", "primitive")}
+    episodes = (quick_run / "eval" / "IIM.jsonl").read_text()
+    rows = (*ROWS, "VBE-T")
+    no_episodes = ["--episodes", "0", "--grey-episodes", "0", "--knot-episodes", "0"]
+    argv = ["--quick", "--output-dir", str(quick_run), "--rows", *rows, "--eval-bags", *BAGS, *no_episodes]
+    assert table1.main(argv) == 0
+    printed = capsys.readouterr().out
+    for stage in ("keypoint", "record", "annotate"):
+        assert f"[{stage}] done before" in printed
+    assert "[train] done before" not in printed  # VBE-T needs a part the first run did not train
+    assert (parts / "vbe_t" / "model.safetensors").stat().st_size > 0
+    assert not (parts / "vbe_s").exists()
+    for p, weights in before.items():
+        assert (parts / p / "model.safetensors").read_bytes() == weights, f"{p} was trained again"
+    train = json.loads((quick_run / "stages.json").read_text())["train"]
+    assert set(train["covers"]["parts"]) == table1.parts_for(rows)
+    assert {"gcn", "sam", "primitive", "vbe_t"} <= set(train)  # the first run's training reports are kept
+    assert (quick_run / "eval" / "IIM.jsonl").read_text() == episodes
+    assert not (quick_run / "eval" / "VBE-T.jsonl").exists()  # no episode asked for
+
+
 def test_lerobot_eval_runs_a_bundle_of_the_trained_parts(quick_run: Path, tmp_path: Path) -> None:
     from lerobot_policy_iim.configuration_iim import IIMConfig
     from lerobot_policy_iim.modeling_iim import IIMPolicy, save_bundle
@@ -142,3 +165,21 @@ def test_an_interrupted_recording_is_redone_not_taken_as_finished(tmp_path: Path
     assert table1._needs_recording(root, 3)  # 1 of 3: removed, to be recorded from its first seed
     assert not root.exists() and "1 of 3 episodes" in capsys.readouterr().out
     assert table1._needs_recording(root, 3)  # nothing there yet
+
+
+def test_a_stage_is_done_only_when_it_covered_what_the_rerun_needs(tmp_path: Path) -> None:
+    stages = table1.Stages(tmp_path)
+    stages.mark("record", 10.0, {"demos": 3, "knot_demos": 0}, white={"episodes": 3})
+    stages.mark("train", 5.0, {"parts": ["gcn", "sam"]}, gcn={"loss": 1.0})
+    again = table1.Stages(tmp_path)  # read back from stages.json
+    assert again.done("record", {"demos": 3, "knot_demos": 0}) and again.done("record", {"demos": 2})
+    assert not again.done("record", {"demos": 4})
+    assert not again.done("record", {"demos": 3, "knot_demos": 6})
+    assert again.done("train", {"parts": ["sam"]}) and not again.done("train", {"parts": ["sam", "vbe_t"]})
+    assert not again.done("annotate") and again.done("train")
+    # a stage run before this record existed (no "covers") is redone when a rerun names what it needs
+    again.data["annotate"] = {"wall_s": 1.0}
+    assert again.done("annotate") and not again.done("annotate", {"demos": 1})
+    again.mark("train", 2.5, {"parts": ["gcn", "sam", "vbe_t"]}, vbe_t={"loss": 2.0})
+    train = table1.Stages(tmp_path).data["train"]
+    assert train["wall_s"] == 7.5 and train["gcn"] == {"loss": 1.0} and train["vbe_t"] == {"loss": 2.0}

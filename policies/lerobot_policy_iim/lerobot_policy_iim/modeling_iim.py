@@ -16,7 +16,9 @@ One call of ``select_action`` is one decision of Fig. 2, per batch row:
    random pixels of the bag mask instead of φ.
 5. End: the detections are put in one labelling across views and triangulated
    (``geometry.correspondence``), each ring's TLS plane gives the insertion direction and its opening the
-   aim point (``planning.insertion.end_action_from_skeleton``).
+   aim point (``planning.insertion.end_action_from_skeleton``). An end step after which the grippers hold
+   nothing lifted nothing (a robot with ``on_refusal=skip`` refused it; the env ends the episode on a miss):
+   the next decision adjusts instead of sending the same end step again.
 
 Nothing here reads ``observation.environment_state``: the privileged state is for ``iim_oracle`` only.
 The parts are submodules, so one ``model.safetensors`` holds every weight and ``config.parts`` every
@@ -83,6 +85,9 @@ class EpisodeMemory:
 
     grasps: int = 0
     knot_actions: int = 0
+    # The last decision was an end step. If the next observation holds nothing, it lifted nothing: a robot
+    # with ``on_refusal=skip`` refused it, or it missed (the env ends the episode on a miss instead).
+    end_sent: bool = False
     rng: np.random.Generator = field(default_factory=np.random.default_rng)
 
 
@@ -226,8 +231,10 @@ class IIMPolicy(PreTrainedPolicy):
                 "preprocessor's 'iim_robot_state_to_agent_pos' step (save a bundle without it again)"
             )
         if state[6] > 0.5 and state[7] > 0.5:
+            mem.end_sent = False
             return self._knot(row, state, mem)
-        return self._adjust(row, mem, category)
+        end_failed, mem.end_sent = mem.end_sent, False
+        return self._adjust(row, mem, category, end_failed)
 
     def _knot(self, row: dict[str, Tensor], state: np.ndarray, mem: EpisodeMemory) -> tuple[np.ndarray, dict]:
         t0 = time.perf_counter()
@@ -250,7 +257,7 @@ class IIMPolicy(PreTrainedPolicy):
         return vec, info
 
     def _adjust(
-        self, row: dict[str, Tensor], mem: EpisodeMemory, forced: int | None = None
+        self, row: dict[str, Tensor], mem: EpisodeMemory, forced: int | None = None, end_failed: bool = False
     ) -> tuple[np.ndarray, dict]:
         cfg = self.config
         ms: dict[str, float] = {}
@@ -278,6 +285,11 @@ class IIMPolicy(PreTrainedPolicy):
         if mem.grasps >= cfg.max_grasps:
             category = 2
             info["note"] = f"{cfg.max_grasps} grasps used: end"
+        elif end_failed and category == 2 and cfg.baseline != "di":
+            # The same observation would give the same end step again: change the bag's pose first, as a
+            # person adjusts a bag the arms cannot lift as it stands (DI never adjusts).
+            category = 0
+            info["note"] = "the last end step lifted nothing (refused or missed): adjust first"
         info["progress"] = None if proba is None else proba.cpu().numpy()
         info["category"] = CATEGORY_TO_PRIMITIVE[category].name
 
@@ -289,6 +301,7 @@ class IIMPolicy(PreTrainedPolicy):
                     vec = self._blind_end(end_info.get("points"))
                     info["note"] = f"end planned blind: {end_info['end_reason']}"
                 info["kind"] = Primitive.END.name
+                mem.end_sent = True
                 return vec, info
             info["note"] = f"end not plannable ({end_info['end_reason']}): pick instead"
             category = 0

@@ -1,7 +1,8 @@
 """``iim-benchmark table1``: the paper's experiment (Table 1, Fig. 7) in simulation, resumable stage by stage.
 
-Stages, each skipped when its result is already in ``--output-dir`` (``stages.json`` records what ran and
-its wall time; delete a stage's folder to redo it):
+Stages, each skipped when its result is already in ``--output-dir`` and covers what the run asks for
+(``stages.json`` records what ran, what it covered and its wall time; a rerun with more rows trains the
+parts they add, one with more demonstrations records them; delete a part's or a bag's folder to redo it):
 
 1. ``keypoint``: generate a PBPose dataset of the trained bags and train the RLE detector f (or take
    ``--keypoint-path``).
@@ -25,7 +26,7 @@ its wall time; delete a stage's folder to redo it):
    ``iim_episode.png`` (a strip of one IIM episode).
 
 ``--quick`` sizes everything down to CI time; the default size is the paper's (100 demonstrations per bag,
-60 + 20 evaluated episodes per row) and takes hours on one core.
+60 + 20 evaluated whole-task episodes per row, 60 + 20 knot-task ones for KSR) and takes hours on one core.
 """
 
 from __future__ import annotations
@@ -90,7 +91,7 @@ SIZES = {
     "quick": Size(2, 3, 30, 1, 30, 3, 4, 1, 1, 1, 1, pbpose_adjusted_pct=0),
     # φ's step is the costly one (16 rotated copies of each image through the FCN, ~5 s per batch of 8 on
     # one core), so it gets fewer, smaller steps than the other parts
-    "full": Size(40, 12, 2400, 100, 1500, 400, 32, 20, 20, 7, 0),
+    "full": Size(40, 12, 2400, 100, 1500, 400, 32, 20, 20, 20, 0),
 }
 
 
@@ -112,17 +113,39 @@ def obs_to_batch(obs: dict[str, Any]) -> dict[str, Any]:
 
 
 class Stages:
-    """``stages.json``: which stages are done and how long they took."""
+    """``stages.json``: which stages are done, what they covered and how long they took.
+
+    A stage records what it covered (``covers``: counts such as the demonstrations per bag, or the set of
+    parts trained). A rerun skips it only when that covers the rerun's own needs, so a rerun with more rows
+    trains the parts they add and one with more demonstrations records them. The stages themselves skip
+    the bags and parts already on disk, so a redone stage costs only what is new."""
 
     def __init__(self, out: Path):
         self.path = out / "stages.json"
         self.data: dict[str, Any] = json.loads(self.path.read_text()) if self.path.exists() else {}
 
-    def done(self, name: str) -> bool:
-        return name in self.data
+    def done(self, name: str, covers: dict[str, Any] | None = None) -> bool:
+        rec = self.data.get(name)
+        if rec is None:
+            return False
+        have = rec.get("covers", {})
+        for key, need in (covers or {}).items():
+            if key not in have:
+                return False
+            if isinstance(need, list | tuple | set) and not set(need) <= set(have[key]):
+                return False
+            if isinstance(need, int | float) and have[key] < need:
+                return False
+        return True
 
-    def mark(self, name: str, wall_s: float, **extra: Any) -> None:
-        self.data[name] = {"wall_s": round(wall_s, 1), **extra}
+    def mark(self, name: str, wall_s: float, covers: dict[str, Any] | None = None, **extra: Any) -> None:
+        """Record a stage's run. When it ran before, the earlier record's entries are kept under the new
+        ones and the wall times add up (the time spent in the stage over all runs)."""
+        old = self.data.get(name, {})
+        rec = {**old, **extra, "wall_s": round(old.get("wall_s", 0.0) + wall_s, 1)}
+        if covers is not None:
+            rec["covers"] = covers
+        self.data[name] = rec
         self.path.write_text(json.dumps(self.data, indent=2))
 
 
@@ -610,13 +633,13 @@ def main(argv: list[str] | None = None) -> int:
     stages = Stages(out)
     rows = tuple(args.rows)
 
-    def run(name: str, fn: Any, **extra: Any) -> None:
-        if stages.done(name):
+    def run(name: str, fn: Any, covers: dict[str, Any] | None = None) -> None:
+        if stages.done(name, covers):
             print(f"[{name}] done before ({stages.data[name]['wall_s']} s), skipped")
             return
         t0 = time.perf_counter()
         result = fn()
-        stages.mark(name, time.perf_counter() - t0, **extra, **(result if isinstance(result, dict) else {}))
+        stages.mark(name, time.perf_counter() - t0, covers, **(result if isinstance(result, dict) else {}))
         print(f"[{name}] {stages.data[name]['wall_s']} s")
 
     kp_path = out / "parts" / "keypoint"
@@ -641,7 +664,7 @@ def main(argv: list[str] | None = None) -> int:
                 )
         return res
 
-    run("record", record)
+    run("record", record, {"demos": size.demos, "knot_demos": size.knot_demos})
 
     def annotate() -> dict:
         from lerobot.datasets.lerobot_dataset import LeRobotDataset
@@ -658,12 +681,11 @@ def main(argv: list[str] | None = None) -> int:
                 res[bag] = annotate_dataset(detector, src, f"local/iim_demos_{bag}_kp", dst, progress=False)
         return res
 
-    run("annotate", annotate)
-    run("train", lambda: stage_train(out, size, args.seed, rows))
+    run("annotate", annotate, {"demos": size.demos})
+    run("train", lambda: stage_train(out, size, args.seed, rows), {"parts": sorted(parts_for(rows))})
     t0 = time.perf_counter()
     stage_evaluate(out, size, rows, tuple(args.eval_bags))
-    stages.data.setdefault("evaluate", {"wall_s": 0.0})["wall_s"] += round(time.perf_counter() - t0, 1)
-    stages.mark("evaluate", stages.data["evaluate"]["wall_s"])
+    stages.mark("evaluate", time.perf_counter() - t0)
     text = write_report(out, rows, stages)
     print(
         "\nTable 1 in simulation (rows as in the paper; 'paper, real' are the paper's real-robot numbers)\n"

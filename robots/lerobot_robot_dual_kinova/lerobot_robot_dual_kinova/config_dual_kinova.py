@@ -24,6 +24,7 @@ if TYPE_CHECKING:
     from iim_lerobot.kinematics.safety import SafetyLimits
 
 BACKENDS = ("sim", "kortex")
+ON_REFUSAL = ("raise", "skip", "end_episode")
 
 # The 15 side-view positions of the left wrist camera (table frame, m), each looking at ``SIDE_TARGET`` with
 # the image upright. They are the reachable positions nearest to the rig's 15 views
@@ -78,9 +79,11 @@ class DualKinovaConfig(RobotConfig):
         auto_reset: sim only: when the simulated episode is over, the next ``get_observation`` starts a new
             one (needed by ``lerobot-record``, whose episodes end on time, not on the task).
         on_refusal: what ``send_action`` does with an action that IK or the safety checks refuse (nothing
-            moves either way): ``raise`` (default; always on the real robot) or, sim only, ``end_episode``:
-            the simulated episode ends as a failure, as the env does with an action that does not fit its
-            stage, and the refusal is returned (lets a long ``lerobot-record`` session go on).
+            moves in any case): ``raise`` (default), ``skip``: the refusal is returned and the episode goes
+            on, so the policy decides again from an unchanged world (``iim`` then adjusts before it tries
+            another end step; LeRobot gives a policy no other word of a refusal), or, sim only,
+            ``end_episode``: the simulated episode ends as a failure, as the env does with an action that
+            does not fit its stage, and the refusal is returned (a long ``lerobot-record`` session goes on).
         reach_fallbacks: when IK or the safety checks refuse an action, first try its alternatives of
             ``reach_fallbacks.reach_alternatives`` (released in place, p1 instead of p2, the insertion turned
             through a cone or entered from the ring's other side) and execute the first one the same checks
@@ -153,11 +156,11 @@ class DualKinovaConfig(RobotConfig):
         if self.backend not in BACKENDS:
             raise ValueError(f"robot.backend={self.backend!r} must be one of {BACKENDS}")
         view_subset(self.side_views)  # range check
-        if self.on_refusal not in ("raise", "end_episode"):
-            raise ValueError(f"robot.on_refusal={self.on_refusal!r} must be 'raise' or 'end_episode'")
+        if self.on_refusal not in ON_REFUSAL:
+            raise ValueError(f"robot.on_refusal={self.on_refusal!r} must be one of {ON_REFUSAL}")
         if self.on_refusal == "end_episode" and self.backend != "sim":
             raise ValueError(
-                "robot.on_refusal=end_episode is for the sim backend; the real robot always raises"
+                "robot.on_refusal=end_episode is for the sim backend; on the real robot use 'raise' or 'skip'"
             )
         if self.view_positions is not None and len(self.view_positions) != self.side_views:
             raise ValueError(

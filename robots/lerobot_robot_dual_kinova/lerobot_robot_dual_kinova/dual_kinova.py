@@ -4,7 +4,8 @@ One ``send_action`` executes one macro action (``iim_lerobot.actions``): the who
 through IK (``planning.py``), every waypoint and every joint-trajectory sample is checked against the safety
 limits (joint limits, speed, workspace box, minimum TCP distance), and only then does anything move. A refused
 action moves nothing and raises ``UnreachableWaypointError`` (IK) or ``SafetyError`` (a limit, named in the
-message); with ``on_refusal=end_episode`` (sim only) it ends the simulated episode instead and says why. With
+message); with ``on_refusal=skip`` it returns the refusal and the episode goes on, with
+``on_refusal=end_episode`` (sim only) it ends the simulated episode instead and says why. With
 ``reach_fallbacks=true`` a refused action's alternatives (``reach_fallbacks.py``) are tried first, through the
 same checks.
 
@@ -290,10 +291,11 @@ class DualKinova(Robot):
             found = first_accepted(vec, self.refusal) if self.config.reach_fallbacks else None
             if found is None:
                 logger.warning("dual_kinova refused the action: %s", reason)
+                if self.config.on_refusal == "raise":
+                    raise
                 if self.config.on_refusal == "end_episode" and self.config.backend == "sim":
                     self.backend.end_episode(reason)
-                    return {**{k: float(vec[i]) for i, k in enumerate(ACTION_NAMES)}, "refused": reason}
-                raise
+                return {**{k: float(vec[i]) for i, k in enumerate(ACTION_NAMES)}, "refused": reason}
             logger.warning("dual_kinova refused the action (%s); executing a fallback: %s", reason, found[0])
             vec = found[1].astype(np.float64)
             plan = self.plan_action(vec)
