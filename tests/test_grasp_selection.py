@@ -242,3 +242,21 @@ def test_segmentation_input_errors() -> None:
         segment_bag(np.zeros((H, W)))
     with pytest.raises(ValueError, match="NaN"):
         segment_bag(np.full((H, W, 3), np.nan))
+
+
+def test_refused_grasps_are_blanked_in_every_map_and_the_rest_rescaled() -> None:
+    v = np.zeros((16, 40, 50))
+    v[3, 10, 10] = 1.0  # the refused grasp
+    v[7, 10, 15] = 0.95  # exactly 5 px from it, in another map: blanked too
+    v[9, 14, 14] = 0.45  # 5.7 px away: kept
+    v[12, 30, 40] = 0.5
+    out = gs.blank_refused(v, [(10, 10)])
+    assert out[3, 10, 10] == 0 and out[7, 10, 15] == 0
+    assert out[12, 30, 40] == 1.0 and out[9, 14, 14] == pytest.approx(
+        0.9
+    )  # rescaled: the rule's 0.8 is relative
+    choice = gs.select_grasps(out, want_p2=True)
+    assert (choice.R.row, choice.R.col, choice.R.k) == (30, 40, 12)
+    assert choice.kind is Primitive.P2 and (choice.L.row, choice.L.col) == (14, 14)
+    assert gs.select_grasps(v, want_p2=False).R.col == 10  # without the refusal the same grasp again
+    assert np.array_equal(gs.blank_refused(v, []), v)

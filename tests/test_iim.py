@@ -26,6 +26,7 @@ from iim_lerobot.actions import (
     encode,
 )
 from iim_lerobot.perception.segmentation import segment_bag
+from iim_lerobot.planning import grasp_selection as gs
 from iim_lerobot.planning.grasp_selection import table_point_to_pixel
 from iim_lerobot.sim.cameras import SIDE_SIZE, TOP_SIZE, WRIST_SIZE, side_calibrations, top_calibration
 
@@ -152,6 +153,25 @@ def test_an_end_step_that_lifted_nothing_is_followed_by_an_adjusting_pick() -> N
     assert (k0, k1, k2, k3) == ("END", "P1", "END", "KNOT1")  # adjusts once, then tries the end again
     assert "lifted nothing" in why
     assert [k for k, _ in kinds["di"]] == ["END", "END", "END", "KNOT1"]  # DI never adjusts
+
+
+def test_a_pick_the_robot_refused_is_not_chosen_again_from_the_same_view() -> None:
+    from lerobot_policy_iim.modeling_iim import EpisodeMemory
+
+    pol, mem = make_policy("iim"), EpisodeMemory()
+    top = np.full((*TOP_SIZE, 3), 90, np.uint8)
+    top[30:70, 70:130] = (230, 60, 60)  # the bag moved
+    lying = {k: v[0] for k, v in observation(held=False).items()}
+    moved = {k: v[0] for k, v in observation(held=False, top=top).items()}
+    picks = []
+    for row in (lying, lying, moved, lying):  # the robot refused the first pick, then ran the second
+        _, info = pol.decide(row, mem, category=0)
+        r = info["plan"]["choice"].R
+        picks.append(((r.row, r.col), info["depth_notes"]))
+    (p0, n0), (p1, n1), _, (p3, n3) = picks
+    assert np.hypot(p1[0] - p0[0], p1[1] - p0[1]) > gs.BLANK_RADIUS_PX  # away from the refused grasp
+    assert any("left out" in n for n in n1) and not any("left out" in n for n in n0 + n3)
+    assert p3 == p0  # the world changed in between: nothing is left out any more
 
 
 def test_bundle_round_trip_reproduces_the_decisions(tmp_path) -> None:

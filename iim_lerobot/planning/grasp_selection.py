@@ -34,7 +34,7 @@ value 1 and L passes when φ finds it at least 0.8 times as likely as R to be th
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from functools import lru_cache
 from typing import TYPE_CHECKING, Any
@@ -265,6 +265,22 @@ def _best(values: np.ndarray) -> GraspPixel:
     return GraspPixel(
         int(col), int(row), int(k), bin_to_theta(int(k), values.shape[0]), float(values[k, row, col])
     )
+
+
+def blank_refused(
+    values: Any, pixels: Sequence[tuple[int, int]], radius: float = BLANK_RADIUS_PX
+) -> np.ndarray:
+    """(n, H, W) values with every pixel within ``radius`` of a refused grasp pixel (row, col) zeroed in all
+    maps, rescaled so the best remaining value is 1 again (the selection rule's 0.8 is relative to R).
+
+    Why: a robot that refuses a pick (``dual_kinova`` with ``on_refusal=skip``) leaves the world as it was,
+    so the same maps would choose the same grasp again; the next best grasp away from it is what is left."""
+    v = np.array(values, dtype=np.float64)
+    rows, cols = np.ogrid[: v.shape[1], : v.shape[2]]
+    for r, c in pixels:
+        v[:, (rows - r) ** 2 + (cols - c) ** 2 <= radius**2] = 0.0
+    top = v.max()
+    return v / top if top > 0 else v
 
 
 def select_grasps(

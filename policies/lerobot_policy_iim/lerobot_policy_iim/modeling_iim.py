@@ -79,6 +79,11 @@ def decode_part_config(data: dict[str, Any]) -> PreTrainedConfig:
     return draccus.decode(PreTrainedConfig.get_choice_class(kind), data)
 
 
+# Mean absolute difference (images in [0, 1]) under which two top views show the same world. In simulation a
+# refused action leaves the rendering identical (0); a pick that ran moves the bag in the view.
+UNCHANGED_TOP_TOL = 0.01
+
+
 @dataclass
 class EpisodeMemory:
     """What the loop remembers of its own actions in one episode (the real robot knows this too)."""
@@ -88,6 +93,11 @@ class EpisodeMemory:
     # The last decision was an end step. If the next observation holds nothing, it lifted nothing: a robot
     # with ``on_refusal=skip`` refused it, or it missed (the env ends the episode on a miss instead).
     end_sent: bool = False
+    # The top view at the last decision, the grasp pixels (row, col) of the last pick, and the picks refused
+    # in the world as it now is: an unchanged top view means the last action did not run.
+    last_top: np.ndarray | None = None
+    last_pick_px: list[tuple[int, int]] = field(default_factory=list)
+    refused_px: list[tuple[int, int]] = field(default_factory=list)
     rng: np.random.Generator = field(default_factory=np.random.default_rng)
 
 
@@ -230,11 +240,32 @@ class IIMPolicy(PreTrainedPolicy):
                 f"{state.shape}; the dual_kinova joint state ({ROBOT_STATE_DIM}) is converted by the iim "
                 "preprocessor's 'iim_robot_state_to_agent_pos' step (save a bundle without it again)"
             )
+        self._note_refused_picks(row, mem)
         if state[6] > 0.5 and state[7] > 0.5:
             mem.end_sent = False
             return self._knot(row, state, mem)
         end_failed, mem.end_sent = mem.end_sent, False
         return self._adjust(row, mem, category, end_failed)
+
+    def _note_refused_picks(self, row: dict[str, Tensor], mem: EpisodeMemory) -> None:
+        """An action that ran moved the bag, and a refused one moved nothing: when the top view is the last
+        decision's (mean absolute difference under ``UNCHANGED_TOP_TOL``), the last pick was refused and its
+        grasp pixels are left out of the next one (``grasp_selection.blank_refused``)."""
+        top = row.get(self._top_key())
+        if top is None:
+            return
+        now = top.detach().float().cpu().numpy()
+        last, mem.last_top = mem.last_top, now
+        same = (
+            last is not None
+            and last.shape == now.shape
+            and float(np.abs(now - last).mean()) < UNCHANGED_TOP_TOL
+        )
+        if not same:
+            mem.refused_px = []
+        else:
+            mem.refused_px.extend(mem.last_pick_px)
+        mem.last_pick_px = []
 
     def _knot(self, row: dict[str, Tensor], state: np.ndarray, mem: EpisodeMemory) -> tuple[np.ndarray, dict]:
         t0 = time.perf_counter()
@@ -364,7 +395,13 @@ class IIMPolicy(PreTrainedPolicy):
             vec, plan = self._random_pick(top[0], want_p2, mem.rng, depth_fn)
         else:
             values, masks = sam.predict_heatmaps(top)
-            vec, plan = sam.plan_from_values(values[0].numpy(), masks[0].numpy(), want_p2, depth_fn)
+            v = values[0].numpy()
+            if mem.refused_px:
+                v = gs.blank_refused(v, mem.refused_px, sam.config.blank_radius_px)
+                notes.append(f"{len(mem.refused_px)} grasp pixel(s) the robot refused in this state left out")
+            vec, plan = sam.plan_from_values(v, masks[0].numpy(), want_p2, depth_fn)
+        choice = plan["choice"]
+        mem.last_pick_px = [(p.row, p.col) for p in (choice.R, choice.L) if p is not None]
         ms["grasp"] = _ms(t0)
         return vec, {"kind": plan["choice"].kind.name, "plan": plan, "depth_notes": notes}
 
