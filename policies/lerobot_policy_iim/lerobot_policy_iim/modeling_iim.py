@@ -13,7 +13,8 @@ One call of ``select_action`` is one decision of Fig. 2, per batch row:
 4. p1 / p2: φ (``iim_sam``) scores every (pixel, yaw) of the segmented top view, the selection rule picks R
    (and L for p2, when it is worth at least 0.8 of R), the grasp height is the paper's SfM cylinder rule
    on a COLMAP cloud of the side views (``perception.sfm``), the place side the mask-area rule. RP takes
-   random pixels of the bag mask instead of φ.
+   random pixels of the bag mask instead of φ. A pick the robot refused (the top view unchanged at the next
+   decision) is left out of φ's maps for the next one.
 5. End: the detections are put in one labelling across views and triangulated
    (``geometry.correspondence``), each ring's TLS plane gives the insertion direction and its opening the
    aim point (``planning.insertion.end_action_from_skeleton``). An end step after which the grippers hold
