@@ -4,7 +4,6 @@ per-view relabellings, the table-frame convention, a rendered world state, and i
 import numpy as np
 import pytest
 
-from iim_lerobot import skeleton as sk
 from iim_lerobot.geometry.camera import CameraCalibration
 from iim_lerobot.geometry.correspondence import NUM_SLOTS, SLOT_NAMES, relabel, skeleton_from_detections
 from iim_lerobot.geometry.triangulation import triangulate_points
@@ -14,6 +13,7 @@ from iim_lerobot.perception.pbpose import (
     mirror_permutations,
     project_keypoints,
 )
+from iim_lerobot.task import skeleton as sk
 
 K = sk.KEYPOINT_INDEX
 BACK = {k: sk.NUM_KEYPOINTS + j for j, k in enumerate(sk.FRONT_LAYER_POINTS)}  # back-film slots

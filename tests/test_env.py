@@ -5,11 +5,11 @@ import numpy as np
 import pytest
 
 import iim_lerobot.envs  # noqa: F401  (registers the envs)
-from iim_lerobot import actions as A
 from iim_lerobot.envs.plastic_bag import PlasticBagEnv
-from iim_lerobot.envs.state import decode_state
-from iim_lerobot.sim.expert import expert_action_from_state
+from iim_lerobot.expert import expert_action_from_state
 from iim_lerobot.sim.variants import resolve_bag
+from iim_lerobot.task import actions as A
+from iim_lerobot.task.state import decode_state
 
 SMALL = {"side_views": 3, "top_size": (48, 64), "side_size": (48, 64), "wrist_size": (48, 64)}
 
@@ -74,23 +74,15 @@ def test_the_knot_task_starts_where_the_whole_task_knots():
     loop hangs on its finger: the sealed top rests on the upper side of the level, outward-pointing finger
     where the path crossed the ring (INSERT_DEPTH back from the tip), not where the finger met the loop.
     The right wrist camera sees knot action 1's goal."""
-    from iim_lerobot.envs.state import STAGE_KNOT1, STAGE_KNOT2
+    from iim_lerobot.expert.expert import KNOT_GOAL_CLEARANCE, knot1_clearance, knot2_clearance
+    from iim_lerobot.geometry.rotations import quat_matrix as _quat_matrix
     from iim_lerobot.kinematics.frames import KNOT_MIN_TCP_DISTANCE
     from iim_lerobot.kinematics.gripper import FINGER_RADIUS
     from iim_lerobot.sim.bag import layer_triangles
-    from iim_lerobot.sim.expert import (
-        KNOT_GOAL_CLEARANCE,
-        KNOT_GRASP_OFFSETS,
-        knot1_clearance,
-        knot2_clearance,
-    )
-    from iim_lerobot.sim.world import (
-        FILM_RADIUS,
-        INSERT_DEPTH,
-        KNOT_TOLERANCE,
-        _quat_matrix,
-        knot_wrist_calibrations,
-    )
+    from iim_lerobot.sim.world import FILM_RADIUS, KNOT_TOLERANCE
+    from iim_lerobot.task.cameras import knot_wrist_calibrations
+    from iim_lerobot.task.primitives import INSERT_DEPTH, KNOT_GRASP_OFFSETS
+    from iim_lerobot.task.state import STAGE_KNOT1, STAGE_KNOT2
 
     tiny = {"side_views": 1, "top_size": (24, 32), "side_size": (24, 32), "wrist_size": (24, 32)}
     knot = PlasticBagEnv(task="knot", bag="white", **tiny)
@@ -319,7 +311,7 @@ def test_action_point_off_the_table_names_the_field(small_env):
 
 
 def test_a_bad_ring_code_in_the_state_is_named():
-    from iim_lerobot.envs.state import STATE_DIM
+    from iim_lerobot.sim.state import STATE_DIM
 
     vec = np.zeros(STATE_DIM, np.float32)
     vec[15:17] = (1, 5)

@@ -10,11 +10,11 @@ import numpy as np
 import pytest
 import torch
 
-from iim_lerobot.actions import PlaceSide, Primitive
 from iim_lerobot.perception.segmentation import segment_bag
 from iim_lerobot.planning import grasp_selection as gs
 from iim_lerobot.planning.placement import placement_side
-from iim_lerobot.sim.cameras import TOP_SIZE, top_calibration
+from iim_lerobot.task.actions import PlaceSide, Primitive
+from iim_lerobot.task.cameras import TOP_SIZE, top_calibration
 
 torch.set_num_threads(1)
 N = gs.NUM_ROTATIONS

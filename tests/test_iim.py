@@ -14,7 +14,10 @@ from lerobot_policy_iim.configuration_iim_sam import IIMSamConfig
 from lerobot_policy_iim.configuration_iim_vbe import IIMVbeConfig
 from lerobot_policy_iim.modeling_iim import IIMPolicy, encode_part_config, plan_end_step, save_bundle
 
-from iim_lerobot.actions import (
+from iim_lerobot.perception.segmentation import segment_bag
+from iim_lerobot.planning import grasp_selection as gs
+from iim_lerobot.planning.grasp_selection import table_point_to_pixel
+from iim_lerobot.task.actions import (
     GOAL,
     KIND,
     WORKSPACE_HIGH,
@@ -25,10 +28,7 @@ from iim_lerobot.actions import (
     R,
     encode,
 )
-from iim_lerobot.perception.segmentation import segment_bag
-from iim_lerobot.planning import grasp_selection as gs
-from iim_lerobot.planning.grasp_selection import table_point_to_pixel
-from iim_lerobot.sim.cameras import SIDE_SIZE, TOP_SIZE, WRIST_SIZE, side_calibrations, top_calibration
+from iim_lerobot.task.cameras import SIDE_SIZE, TOP_SIZE, WRIST_SIZE, side_calibrations, top_calibration
 
 torch.set_num_threads(1)
 
@@ -224,13 +224,13 @@ def test_end_step_from_exact_detections_is_the_experts_insertion(white_world) ->
     """Ground-truth view-canonical keypoints (as PBPose labels them) in place of f: the loop's end step
     (cross-view relabelling, triangulation with the world-free rig, ring planes, aim points) must give the
     expert's insert-and-lift, and that insert-and-lift must hang the bag in the world."""
-    from iim_lerobot.envs.state import EnvState, encode_state
+    from iim_lerobot.expert import expert_action
     from iim_lerobot.perception.pbpose import (
         canonical_keypoint_vertices,
         mirror_permutations,
         project_keypoints,
     )
-    from iim_lerobot.sim.expert import expert_action
+    from iim_lerobot.task.state import EnvState, encode_state
 
     w = white_world
     w.reset(1, pose="upright")
@@ -302,7 +302,7 @@ def test_p2_grasps_closer_than_two_jaws_fall_back_to_p1(gap_px: int, kind: Primi
 def test_end_step_skeleton_error_ignores_mirror_labellings() -> None:
     from lerobot_policy_iim.end_step import skeleton_error_mm
 
-    from iim_lerobot.skeleton import SYMMETRY_PERMUTATIONS
+    from iim_lerobot.task.skeleton import SYMMETRY_PERMUTATIONS
 
     truth = np.random.default_rng(0).normal(0.0, 0.1, (19, 3))
     swapped = truth[list(SYMMETRY_PERMUTATIONS["both"])]

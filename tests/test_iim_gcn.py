@@ -15,9 +15,9 @@ from lerobot_policy_iim.configuration_iim_gcn import KEYPOINTS_KEY, IIMGcnConfig
 from lerobot_policy_iim.modeling_iim_gcn import IIMGcnPolicy, normalized_adjacency
 from lerobot_policy_iim.processor_iim_gcn import make_iim_gcn_pre_post_processors
 
-from iim_lerobot.actions import ACTION_DIM
-from iim_lerobot.sim.cameras import SIDE_SIZE
-from iim_lerobot.skeleton import KEYPOINT_INDEX, LEFT_RING, NUM_KEYPOINTS, RIGHT_RING, adjacency
+from iim_lerobot.task.actions import ACTION_DIM
+from iim_lerobot.task.cameras import SIDE_SIZE
+from iim_lerobot.task.skeleton import KEYPOINT_INDEX, LEFT_RING, NUM_KEYPOINTS, RIGHT_RING, adjacency
 
 torch.set_num_threads(1)
 V = 15

@@ -20,7 +20,7 @@ from lerobot_policy_iim.configuration_iim_primitive import (
 from lerobot_policy_iim.modeling_iim_primitive import IIMPrimitivePolicy, mean_knot_goals
 from lerobot_policy_iim.processor_iim_primitive import make_iim_primitive_pre_post_processors
 
-from iim_lerobot.actions import ACTION_DIM, GOAL, Primitive
+from iim_lerobot.task.actions import ACTION_DIM, GOAL, Primitive
 
 torch.set_num_threads(1)
 SIZE = (48, 64)

@@ -19,9 +19,9 @@ from lerobot.utils.constants import ACTION
 from lerobot_policy_iim.configuration_iim_sam import TOP_IMAGE_KEY, IIMSamConfig
 from lerobot_policy_iim.modeling_iim_sam import IIMSamPolicy, grasp_targets
 
-from iim_lerobot.actions import ACTION_DIM, ACTION_NAMES, PlaceSide, Primitive, decode
 from iim_lerobot.planning import grasp_selection as gs
-from iim_lerobot.sim.cameras import TOP_SIZE, top_calibration
+from iim_lerobot.task.actions import ACTION_DIM, ACTION_NAMES, PlaceSide, Primitive, decode
+from iim_lerobot.task.cameras import TOP_SIZE, top_calibration
 
 torch.set_num_threads(1)
 REPO = Path(__file__).resolve().parents[1]
@@ -236,7 +236,7 @@ def _tiny_demo_dataset(root: Path) -> None:
     3 synthetic p1 / p2 frames."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    from iim_lerobot.envs.state import STATE_DIM
+    from iim_lerobot.sim.state import STATE_DIM
 
     def img(h: int, w: int) -> dict:
         return {"dtype": "image", "shape": (h, w, 3), "names": ["height", "width", "channels"]}

@@ -15,8 +15,8 @@ from lerobot_policy_iim.configuration_iim_vbe import TOP_KEY, IIMVbeConfig, side
 from lerobot_policy_iim.modeling_iim_vbe import IIMVbePolicy, shrink_views
 from lerobot_policy_iim.processor_iim_vbe import make_iim_vbe_pre_post_processors
 
-from iim_lerobot.actions import ACTION_DIM
-from iim_lerobot.sim.cameras import NUM_SIDE_VIEWS, SIDE_SIZE, TOP_SIZE
+from iim_lerobot.task.actions import ACTION_DIM
+from iim_lerobot.task.cameras import NUM_SIDE_VIEWS, SIDE_SIZE, TOP_SIZE
 
 torch.set_num_threads(1)
 V = NUM_SIDE_VIEWS

@@ -35,7 +35,7 @@ J1_Z = 0.15643
 FLANGE_Z = -0.061525
 TCP = 0.15
 LIMITS = {2: 2.24, 3: 2.57, 5: 2.09}
-ARMS = ("left", "right")
+from iim_lerobot.task.primitives import ARMS  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -62,7 +62,8 @@ def test_urdf_joints_offsets_and_bases_read_with_pinocchio(model):
         model.names[i] for i in range(1, model.njoints) if model.joints[i].shortname() == "JointModelRZ"
     ]
     assert len(revolute) == 12 and model.nq == 12
-    assert revolute == [f"{a}_joint_{i}" for a in ARMS for i in range(1, 7)]
+    # pinocchio orders the two arms' joint chains by link name, whatever the URDF's text order
+    assert revolute == [f"{a}_joint_{i}" for a in sorted(ARMS) for i in range(1, 7)]
     for arm in ARMS:
         for i, (xyz, rpy) in KORTEX.items():
             M = model.jointPlacements[model.getJointId(f"{arm}_joint_{i}")]

@@ -20,7 +20,7 @@ from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.envs.configs import EnvConfig
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 
-from iim_lerobot.actions import ACTION_DIM
+from iim_lerobot.task.actions import ACTION_DIM
 
 torch.set_num_threads(1)
 REPO = Path(__file__).resolve().parents[1]
@@ -103,7 +103,7 @@ def test_env_config_features_and_gym_kwargs() -> None:
     from lerobot.envs.utils import env_to_policy_features
     from lerobot_policy_iim.env_config import PlasticBagEnv
 
-    from iim_lerobot.envs.state import STATE_DIM
+    from iim_lerobot.sim.state import STATE_DIM
 
     for task, gym_id in [
         ("full", "iim/PlasticBag-v0"),
@@ -182,8 +182,8 @@ def test_oracle_select_action_matches_expert() -> None:
     from lerobot_policy_iim.modeling_iim_oracle import IIMOraclePolicy
 
     import iim_lerobot.envs  # noqa: F401
-    from iim_lerobot.envs.state import STATE_DIM
-    from iim_lerobot.sim.expert import expert_action_from_state
+    from iim_lerobot.expert import expert_action_from_state
+    from iim_lerobot.sim.state import STATE_DIM
 
     env = gym.make("iim/PlasticBag-v0", bag="white")
     try:

@@ -30,7 +30,7 @@ from iim_lerobot.perception.pbpose import (
     scene_plans,
     split_episodes,
 )
-from iim_lerobot.skeleton import KEYPOINT_INDEX, LEFT_RING, NUM_KEYPOINTS, RIGHT_RING
+from iim_lerobot.task.skeleton import KEYPOINT_INDEX, LEFT_RING, NUM_KEYPOINTS, RIGHT_RING
 
 REPO = Path(__file__).resolve().parents[1]
 # Two variants, two scenes each; the first scenes are upright and lifted so every path of the generator runs.

@@ -16,8 +16,8 @@ import numpy as np
 import pytest
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-from iim_lerobot.actions import ACTION_NAMES
-from iim_lerobot.envs.state import STATE_DIM
+from iim_lerobot.sim.state import STATE_DIM
+from iim_lerobot.task.actions import ACTION_NAMES
 
 REPO = Path(__file__).resolve().parents[1]
 VENV_BIN = Path(sys.executable).parent
@@ -144,7 +144,7 @@ def test_lerobot_record_runs_an_iim_bundle_on_the_sim_robot(tmp_path: Path) -> N
     from lerobot_robot_dual_kinova.planning import READY_TCP
     from test_iim import make_policy
 
-    from iim_lerobot.actions import Primitive
+    from iim_lerobot.task.actions import Primitive
 
     torch.set_num_threads(1)
     bundle = save_bundle(make_policy("iim"), tmp_path / "iim_bundle")  # tiny untrained parts, fixed depth

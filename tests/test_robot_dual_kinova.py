@@ -49,10 +49,10 @@ from lerobot_robot_dual_kinova.teleop_iim_click import (
 )
 from lerobot_robot_dual_kinova.teleop_iim_expert import expert_action_for, fallback_actions
 
-from iim_lerobot import actions as A
 from iim_lerobot.kinematics.ik import DualArmKinematics
 from iim_lerobot.kinematics.safety import SafetyError
-from iim_lerobot.sim import cameras as rig
+from iim_lerobot.task import actions as A
+from iim_lerobot.task import cameras as rig
 
 SERIALS = {"wrist_right": "111111111111", "wrist_left": "222222222222"}  # serials: no device lookup
 SMALL = dict(
@@ -292,9 +292,9 @@ def test_end_fallbacks_search_a_cone_around_the_insertion_before_the_other_side(
 def test_reach_fallbacks_execute_the_first_accepted_alternative_of_a_refused_insert_and_lift() -> None:
     from lerobot_robot_dual_kinova.reach_fallbacks import reach_alternatives
 
-    from iim_lerobot.envs.state import STAGE_ADJUST, STAGE_KNOT1
+    from iim_lerobot.expert import expert_action_from_state
     from iim_lerobot.kinematics.robot_state import agent_pos_from_robot_state
-    from iim_lerobot.sim.expert import expert_action_from_state
+    from iim_lerobot.task.state import STAGE_ADJUST, STAGE_KNOT1
 
     robot = DualKinova(DualKinovaConfig(id="test_reach", seed=0, **SMALL))
     robot.connect()

@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
-from iim_lerobot.actions import PlaceSide
 from iim_lerobot.geometry.planes import fit_ring_plane, point_in_polygon, ring_aim_point
 from iim_lerobot.planning.placement import placement_side
+from iim_lerobot.task.actions import PlaceSide
 
 
 def _mask(left_px: int, right_px: int, h: int = 20, w: int = 40) -> np.ndarray:
@@ -108,8 +108,8 @@ def test_ring_aim_point_is_the_centre_of_a_circle_and_respects_bounds():
 
 
 def test_expert_aims_inside_the_workspace_and_finds_a_clear_insertion_path():
-    from iim_lerobot.actions import WORKSPACE_HIGH
-    from iim_lerobot.sim.expert import _MESH, aim_in_reach, film_crosses, insertion_path
+    from iim_lerobot.expert.expert import _MESH, aim_in_reach, film_crosses, insertion_path
+    from iim_lerobot.task.actions import WORKSPACE_HIGH
 
     ring = _circle_ring(np.array([0.39, 0.0, 0.12]), 0.04)
     aim, clear = aim_in_reach(ring, fit_ring_plane(ring))
@@ -134,7 +134,7 @@ def test_expert_aims_inside_the_workspace_and_finds_a_clear_insertion_path():
 def _narrow_skeleton() -> np.ndarray:
     """Two handle loops standing in the planes x = -0.12 and x = +0.12 (their normals along x, as at a
     standing bag's end state): tall (8 cm) and narrow (2.4 cm across), the body between them."""
-    from iim_lerobot.skeleton import BODY, NUM_KEYPOINTS, RINGS
+    from iim_lerobot.task.skeleton import BODY, NUM_KEYPOINTS, RINGS
 
     pts = np.zeros((NUM_KEYPOINTS, 3))
     loop = np.array(

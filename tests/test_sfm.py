@@ -219,7 +219,7 @@ def test_fast_temporary_folder_is_removed(fast):
 
 
 def test_neighbour_pairs_of_the_side_views():
-    from iim_lerobot.sim.cameras import side_calibrations
+    from iim_lerobot.task.cameras import side_calibrations
 
     cals = list(side_calibrations().values())
     pairs = neighbour_pairs(cals, 4)

@@ -17,7 +17,7 @@ from iim_lerobot.planning.sightline import (
     ring_sight_lines,
     see_through_holes,
 )
-from iim_lerobot.sim.cameras import side_calibrations
+from iim_lerobot.task.cameras import side_calibrations
 
 TABLE = (150, 120, 90)  # a beige table
 BAG = (235, 235, 240)
@@ -80,9 +80,9 @@ def test_sight_lines_lift_a_standing_bag_whose_skeleton_has_no_ring_planes(white
     """The learned skeleton's failure, made on purpose: each ring collapsed onto its long axis (half its
     length) and moved 2.3 cm. Its TLS planes are then arbitrary and the paper's end step misses, but the
     ring centres still pick the side views' lines through the openings, and those lift the bag."""
-    from iim_lerobot.actions import decode, encode
     from iim_lerobot.planning.insertion import end_action_from_skeleton
-    from iim_lerobot.skeleton import RINGS
+    from iim_lerobot.task.actions import decode, encode
+    from iim_lerobot.task.skeleton import RINGS
 
     w = white_world
     w.reset(2, pose="upright")

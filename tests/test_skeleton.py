@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from iim_lerobot import skeleton as sk
+from iim_lerobot.task import skeleton as sk
 
 
 def test_nineteen_unique_names():

@@ -7,7 +7,7 @@ import pytest
 from iim_lerobot.geometry.camera import CameraCalibration
 from iim_lerobot.geometry.planes import fit_ring_plane
 from iim_lerobot.geometry.triangulation import ring_planes, skeleton_3d, triangulate_points
-from iim_lerobot.skeleton import BODY, LEFT_RING, NUM_KEYPOINTS, RIGHT_RING
+from iim_lerobot.task.skeleton import BODY, LEFT_RING, NUM_KEYPOINTS, RIGHT_RING
 
 
 def look_at(name, eye, target=(0.0, 0.0, 0.1), size=(320, 240), f=380.0, dist=None):

@@ -56,8 +56,9 @@ def test_drop_is_deterministic_per_seed(white_world):
 def test_snapshot_restores_the_bag_across_filler_models(white_world):
     """restore puts the bag back even after a reset switched to the other filler's model, and the same
     pick-and-place from the restored state ends where it ended the first time."""
-    from iim_lerobot.envs.state import encode_state, world_state
-    from iim_lerobot.sim.expert import expert_action
+    from iim_lerobot.expert import expert_action
+    from iim_lerobot.sim.state import world_state
+    from iim_lerobot.task.state import encode_state
 
     w = white_world
     # reset draws the seed's filler first: one seed per filler model
@@ -134,7 +135,7 @@ def test_top_camera_field_of_view_at_table_height(white_world):
 
 
 def test_world_free_top_calibration_matches_the_scene_camera(white_world):
-    from iim_lerobot.sim.cameras import top_calibration
+    from iim_lerobot.task.cameras import top_calibration
 
     scene = white_world.calibration("top")
     free = top_calibration((scene.height, scene.width))
@@ -144,7 +145,7 @@ def test_world_free_top_calibration_matches_the_scene_camera(white_world):
 
 def test_expert_top_mask_matches_the_rendered_mask(white_world):
     """The expert's rasterised silhouette (placement rule input) against MuJoCo's segmentation render."""
-    from iim_lerobot.sim.expert import top_mask
+    from iim_lerobot.expert import top_mask
 
     white_world.reset(0, pose="drop")
     rendered = white_world.bag_mask("top")
@@ -174,9 +175,9 @@ def test_jaw_capture_misses_above_film_and_catches_below_a_vertex(white_world):
 def test_insert_and_lift_needs_an_opening_that_admits_the_finger(white_world):
     """The same standing loop is entered at its deepest point and refused at a crossing 6 mm inside its rim,
     which the closed finger (radius 8 mm) cannot pass without pushing the loop aside."""
+    from iim_lerobot.expert import end_action
     from iim_lerobot.geometry.planes import fit_ring_plane, point_in_polygon
     from iim_lerobot.kinematics.gripper import FINGER_RADIUS
-    from iim_lerobot.sim.expert import end_action
     from iim_lerobot.sim.world import INSERT_MIN_CLEARANCE, RINGS, aimed_ring
 
     assert INSERT_MIN_CLEARANCE >= FINGER_RADIUS
@@ -212,7 +213,7 @@ def test_a_level_insertion_into_a_loop_on_the_table_is_refused(white_world):
     lifted this bag before the body was checked)."""
     from iim_lerobot.kinematics.gripper import TABLE_CLEARANCE, gripper_lowest_z
     from iim_lerobot.planning.insertion import end_action_from_skeleton
-    from iim_lerobot.sim.world import INSERT_APPROACH
+    from iim_lerobot.task.primitives import INSERT_APPROACH
 
     w = white_world
     w.reset(1001, pose="drop")

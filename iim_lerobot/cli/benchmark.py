@@ -18,10 +18,10 @@ import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
-from iim_lerobot.envs.plastic_bag import MAX_GRASPS  # noqa: E402
 from iim_lerobot.planning.insertion import SKELETON_NORMALS  # noqa: E402
 from iim_lerobot.sim.variants import VARIANTS  # noqa: E402
-from iim_lerobot.sim.world import ARMS, FILLER_OUTSIDE_NOTE, BagWorld  # noqa: E402
+from iim_lerobot.sim.world import FILLER_OUTSIDE_NOTE, BagWorld  # noqa: E402
+from iim_lerobot.task.primitives import ARMS, MAX_GRASPS
 
 PROTOTYPE_PICK_PLACE_S = 6.0  # DESIGN.md section 6: the ~240-vertex prototype, one pick-and-place
 
@@ -42,8 +42,8 @@ def di_rate(variant: str, drops: int, seed0: int = 1000) -> dict[str, int]:
       condition: deepest point of each opening, levelled, a search for a path no other film crosses).
       It reads the whole mesh, which no method from images has; no path counts as a failure.
     """
+    from iim_lerobot.expert import end_action
     from iim_lerobot.planning.insertion import end_action_from_skeleton
-    from iim_lerobot.sim.expert import end_action
 
     w = BagWorld(VARIANTS[variant])
     ok = {"tls_centre": 0, "end_step": 0, "expert": 0, "drops": drops}
@@ -101,9 +101,9 @@ def expert_end_states(variant: str, seeds: range, **env_kwargs: Any) -> Iterator
     """Yield (seed, env, obs) at each state where the expert declares the end of ``variant``'s adjust task,
     before it acts (seeds it does not stand within the grasp limit are skipped). ``env_kwargs`` go to
     ``PlasticBagEnv`` (image sizes, views); the env is closed when the generator is."""
-    from iim_lerobot.actions import Primitive, decode
     from iim_lerobot.envs.plastic_bag import PlasticBagEnv
-    from iim_lerobot.sim.expert import expert_action_from_state
+    from iim_lerobot.expert import expert_action_from_state
+    from iim_lerobot.task.actions import Primitive, decode
 
     env = PlasticBagEnv(task="adjust", bag=variant, **env_kwargs)
     try:
@@ -159,7 +159,7 @@ def end_step_noise(
 
 def speed(variant: str = "white", n: int = 3) -> dict:
     from iim_lerobot.envs.plastic_bag import PlasticBagEnv
-    from iim_lerobot.sim.expert import expert_action
+    from iim_lerobot.expert import expert_action
 
     env = PlasticBagEnv(task="adjust", bag=variant)
     w = env.world

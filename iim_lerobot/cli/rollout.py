@@ -7,7 +7,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from iim_lerobot.skeleton import EDGES
+from iim_lerobot.task.skeleton import EDGES
 
 
 @dataclass
@@ -48,7 +48,7 @@ def snapshot(env, side: str = "side_00") -> np.ndarray:
 
 
 def run_expert_episode(env, variant: str, seed: int, record: bool = False) -> Episode:
-    from iim_lerobot.sim.expert import expert_action_from_state
+    from iim_lerobot.expert import expert_action_from_state
 
     ep = Episode(variant, seed)
     obs, info = env.reset(seed=seed)

@@ -1,4 +1,4 @@
-"""Gymnasium envs of the bag world. One step executes one whole primitive (see ``iim_lerobot.actions``).
+"""Gymnasium envs of the bag world. One step executes one whole primitive (see ``iim_lerobot.task.actions``).
 
 Tasks: ``full`` (drop -> standing pose -> insert-and-lift -> knot), ``adjust`` (drop -> standing pose, ends
 with the insert-and-lift that decides success: the paper's ASR) and ``knot`` (from the in-air initial
@@ -11,23 +11,23 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from iim_lerobot import actions as A
-from iim_lerobot.envs.state import (
+from iim_lerobot.expert import expert_adjust  # the knot task starts where the expert stands the bag
+from iim_lerobot.kinematics.robot_state import AGENT_POS_DIM
+from iim_lerobot.sim.state import STATE_DIM, world_state
+from iim_lerobot.sim.variants import BagParams, resolve_bag
+from iim_lerobot.sim.world import BagWorld
+from iim_lerobot.task import actions as A
+from iim_lerobot.task import cameras as rig
+from iim_lerobot.task.primitives import ARMS, MAX_GRASPS
+from iim_lerobot.task.state import (
     STAGE_ADJUST,
     STAGE_DONE,
     STAGE_KNOT1,
     STAGE_KNOT2,
-    STATE_DIM,
     EnvState,
     encode_state,
-    world_state,
 )
-from iim_lerobot.kinematics.robot_state import AGENT_POS_DIM
-from iim_lerobot.sim import cameras as rig
-from iim_lerobot.sim.variants import BagParams, resolve_bag
-from iim_lerobot.sim.world import ARMS, BagWorld
 
-MAX_GRASPS = 10
 TASKS = ("full", "adjust", "knot")
 MAX_STEPS = {"full": MAX_GRASPS + 3, "adjust": MAX_GRASPS + 1, "knot": 2}
 MIN_GRASP_SEPARATION = A.MIN_GRASP_SEPARATION  # re-exported: the env refuses closer p2 grasps
@@ -75,7 +75,7 @@ class PlasticBagEnv(gym.Env):
         return world_state(self.world, self.stage, self.grasps)
 
     def environment_state(self) -> np.ndarray:
-        """The privileged ``environment_state`` row (layout in ``iim_lerobot.envs.state``) of the current
+        """The privileged ``environment_state`` row (layout in ``iim_lerobot.task.state``) of the current
         world, without rendering: what the expert reads."""
         return encode_state(self._state())
 
@@ -140,8 +140,6 @@ class PlasticBagEnv(gym.Env):
         stage: its loops flop outwards and are entered from above, where an adjusted bag's stand and are
         entered level, so its handles hang differently. Sub-seeds are tried until the expert lifts one
         cleanly."""
-        from iim_lerobot.sim.expert import expert_adjust  # here: the expert imports this package's state
-
         w = self.world
         for k in range(20):
             w.reset(seed * 31 + k, pose="drop")

@@ -5,7 +5,7 @@ The keypoint detector is trained on PBPose labels that are *view-canonical* (see
 image's left and the "front" points lie on the film layer facing the camera. Across the side views, label
 ``i`` therefore names one of up to four physical points: view ``v``'s labels are the bag's own ones
 permuted by one of the bag's symmetries ``s_v`` (``SYMMETRY_NAMES``: identity, left_right, front_back,
-both; the index permutations are :data:`iim_lerobot.skeleton.SYMMETRY_PERMUTATIONS`). Triangulating them
+both; the index permutations are :data:`iim_lerobot.task.skeleton.SYMMETRY_PERMUTATIONS`). Triangulating them
 as they come mixes the two handles. :func:`skeleton_from_detections` finds, for every view, the
 relabelling ``g_v`` that makes all views agree, and triangulates the relabelled keypoints with the robust,
 confidence-weighted :func:`iim_lerobot.geometry.triangulation.triangulate_points`.
@@ -42,7 +42,7 @@ pairwise costs (where their correspondence depends on the relabelling being test
 Output frame (table-frame canonicalisation)
 -------------------------------------------
 Relabelling every view by the same symmetry gives an equally consistent answer (the bag is
-mirror-symmetric), so the result is fixed in the table frame of :mod:`iim_lerobot.actions` (x to the
+mirror-symmetric), so the result is fixed in the table frame of :mod:`iim_lerobot.task.actions` (x to the
 robot's right, y away from the robot, z up; the calibrations must be in that frame, as ``BagWorld``'s
 are): the **right** ring is the one whose centre (mean of its triangulated points) has the larger x, the
 ring the right arm takes; the **front** layer is the one nearer the robot, i.e. with the smaller mean y of
@@ -70,7 +70,7 @@ from iim_lerobot.geometry.triangulation import (
     ring_planes,
     triangulate_points,
 )
-from iim_lerobot.skeleton import (
+from iim_lerobot.task.skeleton import (
     FRONT_LAYER_POINTS,
     KEYPOINT_INDEX,
     KEYPOINT_NAMES,

@@ -32,7 +32,7 @@ from scipy.optimize import least_squares
 
 from iim_lerobot.geometry.camera import CameraCalibration
 from iim_lerobot.geometry.planes import fit_ring_plane
-from iim_lerobot.skeleton import BODY, NUM_KEYPOINTS, RINGS
+from iim_lerobot.task.skeleton import BODY, NUM_KEYPOINTS, RINGS
 
 __all__ = [
     "Triangulation",
@@ -373,7 +373,7 @@ def skeleton_3d(
         calibrations: V calibrations in the same view order.
 
     Returns:
-        The :class:`Triangulation` of the 19 keypoints (in :data:`iim_lerobot.skeleton.KEYPOINT_NAMES`
+        The :class:`Triangulation` of the 19 keypoints (in :data:`iim_lerobot.task.skeleton.KEYPOINT_NAMES`
         order).
     """
     kp = np.asarray(keypoints_views, dtype=np.float64)

@@ -3,185 +3,6 @@
      Regenerate: python -m iim_lerobot.kinematics.urdf -->
 <robot name="dual_gen3">
   <link name="world"/>
-  <!-- left arm: Kinova Gen3 6-DoF with a Robotiq 2F-85 -->
-  <joint name="left_base_mount" type="fixed">
-    <parent link="world"/>
-    <child link="left_base_link"/>
-    <origin xyz="-0.256 -0.38 0" rpy="0 0 1.570796327"/>
-  </joint>
-  <link name="left_base_link">
-    <inertial>
-      <origin xyz="0 0 0.078215" rpy="0 0 -1.570796327"/>
-      <mass value="1.697"/>
-      <inertia ixx="0.004521139608" ixy="0" ixz="0" iyy="0.004521139608" iyz="0" izz="0.00212125"/>
-    </inertial>
-    <visual>
-      <origin xyz="0 0 0.078215" rpy="0 0 -1.570796327"/>
-      <geometry><cylinder radius="0.05" length="0.15643"/></geometry>
-    </visual>
-    <collision>
-      <origin xyz="0 0 0.078215" rpy="0 0 -1.570796327"/>
-      <geometry><cylinder radius="0.05" length="0.15643"/></geometry>
-    </collision>
-  </link>
-  <link name="left_shoulder_link">
-    <inertial>
-      <origin xyz="0 0.0026875 -0.06419" rpy="3.141592654 -0.0418434542 1.570796327"/>
-      <mass value="1.377"/>
-      <inertia ixx="0.002687710649" ixy="0" ixz="0" iyy="0.002687710649" iyz="0" izz="0.001586304"/>
-    </inertial>
-    <visual>
-      <origin xyz="0 0.0026875 -0.06419" rpy="3.141592654 -0.0418434542 1.570796327"/>
-      <geometry><cylinder radius="0.048" length="0.1284924707"/></geometry>
-    </visual>
-    <collision>
-      <origin xyz="0 0.0026875 -0.06419" rpy="3.141592654 -0.0418434542 1.570796327"/>
-      <geometry><cylinder radius="0.048" length="0.1284924707"/></geometry>
-    </collision>
-  </link>
-  <link name="left_bicep_link">
-    <inertial>
-      <origin xyz="0 -0.205 0" rpy="0 1.570796327 -1.570796327"/>
-      <mass value="1.262"/>
-      <inertia ixx="0.01831740417" ixy="0" ixz="0" iyy="0.01831740417" iyz="0" izz="0.001277775"/>
-    </inertial>
-    <visual>
-      <origin xyz="0 -0.205 0" rpy="0 1.570796327 -1.570796327"/>
-      <geometry><cylinder radius="0.045" length="0.41"/></geometry>
-    </visual>
-    <collision>
-      <origin xyz="0 -0.205 0" rpy="0 1.570796327 -1.570796327"/>
-      <geometry><cylinder radius="0.045" length="0.41"/></geometry>
-    </collision>
-  </link>
-  <link name="left_forearm_link">
-    <inertial>
-      <origin xyz="0 0.104215 -0.0031875" rpy="3.141592654 -1.540220051 1.570796327"/>
-      <mass value="0.93"/>
-      <inertia ixx="0.003741987178" ixy="0" ixz="0" iyy="0.003741987178" iyz="0" izz="0.000744"/>
-    </inertial>
-    <visual>
-      <origin xyz="0 0.104215 -0.0031875" rpy="3.141592654 -1.540220051 1.570796327"/>
-      <geometry><cylinder radius="0.04" length="0.2085274695"/></geometry>
-    </visual>
-    <collision>
-      <origin xyz="0 0.104215 -0.0031875" rpy="3.141592654 -1.540220051 1.570796327"/>
-      <geometry><cylinder radius="0.04" length="0.2085274695"/></geometry>
-    </collision>
-  </link>
-  <link name="left_spherical_wrist_1_link">
-    <inertial>
-      <origin xyz="0 -8.7525e-05 -0.052965" rpy="3.141592654 0.001652504868 1.570796327"/>
-      <mass value="0.678"/>
-      <inertia ixx="0.0008536695482" ixy="0" ixz="0" iyy="0.0008536695482" iyz="0" izz="0.000439344"/>
-    </inertial>
-    <visual>
-      <origin xyz="0 -8.7525e-05 -0.052965" rpy="3.141592654 0.001652504868 1.570796327"/>
-      <geometry><cylinder radius="0.036" length="0.1059301446"/></geometry>
-    </visual>
-    <collision>
-      <origin xyz="0 -8.7525e-05 -0.052965" rpy="3.141592654 0.001652504868 1.570796327"/>
-      <geometry><cylinder radius="0.036" length="0.1059301446"/></geometry>
-    </collision>
-  </link>
-  <link name="left_spherical_wrist_2_link">
-    <inertial>
-      <origin xyz="0 0.052965 -8.7525e-05" rpy="3.141592654 -1.569143822 1.570796327"/>
-      <mass value="0.678"/>
-      <inertia ixx="0.0008536695482" ixy="0" ixz="0" iyy="0.0008536695482" iyz="0" izz="0.000439344"/>
-    </inertial>
-    <visual>
-      <origin xyz="0 0.052965 -8.7525e-05" rpy="3.141592654 -1.569143822 1.570796327"/>
-      <geometry><cylinder radius="0.036" length="0.1059301446"/></geometry>
-    </visual>
-    <collision>
-      <origin xyz="0 0.052965 -8.7525e-05" rpy="3.141592654 -1.569143822 1.570796327"/>
-      <geometry><cylinder radius="0.036" length="0.1059301446"/></geometry>
-    </collision>
-  </link>
-  <link name="left_bracelet_link">
-    <inertial>
-      <origin xyz="0 0 -0.0307625" rpy="3.141592654 0 1.570796327"/>
-      <mass value="0.364"/>
-      <inertia ixx="0.000232757544" ixy="0" ixz="0" iyy="0.000232757544" iyz="0" izz="0.000235872"/>
-    </inertial>
-    <visual>
-      <origin xyz="0 0 -0.0307625" rpy="3.141592654 0 1.570796327"/>
-      <geometry><cylinder radius="0.036" length="0.061525"/></geometry>
-    </visual>
-    <collision>
-      <origin xyz="0 0 -0.0307625" rpy="3.141592654 0 1.570796327"/>
-      <geometry><cylinder radius="0.036" length="0.061525"/></geometry>
-    </collision>
-  </link>
-  <joint name="left_joint_1" type="revolute">
-    <parent link="left_base_link"/>
-    <child link="left_shoulder_link"/>
-    <origin xyz="0 0 0.15643" rpy="3.141592654 0 0"/>
-    <axis xyz="0 0 1"/>
-    <limit lower="-6.283185307" upper="6.283185307" effort="39" velocity="1.3963"/>
-  </joint>
-  <joint name="left_joint_2" type="revolute">
-    <parent link="left_shoulder_link"/>
-    <child link="left_bicep_link"/>
-    <origin xyz="0 0.005375 -0.12838" rpy="1.570796327 0 0"/>
-    <axis xyz="0 0 1"/>
-    <limit lower="-2.24" upper="2.24" effort="39" velocity="1.3963"/>
-  </joint>
-  <joint name="left_joint_3" type="revolute">
-    <parent link="left_bicep_link"/>
-    <child link="left_forearm_link"/>
-    <origin xyz="0 -0.41 0" rpy="3.141592654 0 0"/>
-    <axis xyz="0 0 1"/>
-    <limit lower="-2.57" upper="2.57" effort="39" velocity="1.3963"/>
-  </joint>
-  <joint name="left_joint_4" type="revolute">
-    <parent link="left_forearm_link"/>
-    <child link="left_spherical_wrist_1_link"/>
-    <origin xyz="0 0.20843 -0.006375" rpy="1.570796327 0 0"/>
-    <axis xyz="0 0 1"/>
-    <limit lower="-6.283185307" upper="6.283185307" effort="9" velocity="1.2218"/>
-  </joint>
-  <joint name="left_joint_5" type="revolute">
-    <parent link="left_spherical_wrist_1_link"/>
-    <child link="left_spherical_wrist_2_link"/>
-    <origin xyz="0 -0.00017505 -0.10593" rpy="-1.570796327 0 0"/>
-    <axis xyz="0 0 1"/>
-    <limit lower="-2.09" upper="2.09" effort="9" velocity="1.2218"/>
-  </joint>
-  <joint name="left_joint_6" type="revolute">
-    <parent link="left_spherical_wrist_2_link"/>
-    <child link="left_bracelet_link"/>
-    <origin xyz="0 0.10593 -0.00017505" rpy="1.570796327 0 0"/>
-    <axis xyz="0 0 1"/>
-    <limit lower="-6.283185307" upper="6.283185307" effort="9" velocity="1.2218"/>
-  </joint>
-  <link name="left_end_effector_link"/>
-  <joint name="left_end_effector" type="fixed">
-    <parent link="left_bracelet_link"/>
-    <child link="left_end_effector_link"/>
-    <origin xyz="0 0 -0.061525" rpy="3.141592654 0 3.141592654"/>
-  </joint>
-  <link name="left_tcp">
-    <inertial>
-      <origin xyz="0 0 -0.07" rpy="0 0 0"/>
-      <mass value="0.925"/>
-      <inertia ixx="0.002299010417" ixy="0" ixz="0" iyy="0.002669010417" iyz="0" izz="0.001021354167"/>
-    </inertial>
-    <visual>
-      <origin xyz="0 0 -0.07" rpy="0 0 0"/>
-      <geometry><box size="0.095 0.065 0.16"/></geometry>
-    </visual>
-    <collision>
-      <origin xyz="0 0 -0.07" rpy="0 0 0"/>
-      <geometry><box size="0.095 0.065 0.16"/></geometry>
-    </collision>
-  </link>
-  <joint name="left_tcp_joint" type="fixed">
-    <parent link="left_end_effector_link"/>
-    <child link="left_tcp"/>
-    <origin xyz="0 0 0.15" rpy="0 0 0"/>
-  </joint>
   <!-- right arm: Kinova Gen3 6-DoF with a Robotiq 2F-85 -->
   <joint name="right_base_mount" type="fixed">
     <parent link="world"/>
@@ -359,6 +180,185 @@
   <joint name="right_tcp_joint" type="fixed">
     <parent link="right_end_effector_link"/>
     <child link="right_tcp"/>
+    <origin xyz="0 0 0.15" rpy="0 0 0"/>
+  </joint>
+  <!-- left arm: Kinova Gen3 6-DoF with a Robotiq 2F-85 -->
+  <joint name="left_base_mount" type="fixed">
+    <parent link="world"/>
+    <child link="left_base_link"/>
+    <origin xyz="-0.256 -0.38 0" rpy="0 0 1.570796327"/>
+  </joint>
+  <link name="left_base_link">
+    <inertial>
+      <origin xyz="0 0 0.078215" rpy="0 0 -1.570796327"/>
+      <mass value="1.697"/>
+      <inertia ixx="0.004521139608" ixy="0" ixz="0" iyy="0.004521139608" iyz="0" izz="0.00212125"/>
+    </inertial>
+    <visual>
+      <origin xyz="0 0 0.078215" rpy="0 0 -1.570796327"/>
+      <geometry><cylinder radius="0.05" length="0.15643"/></geometry>
+    </visual>
+    <collision>
+      <origin xyz="0 0 0.078215" rpy="0 0 -1.570796327"/>
+      <geometry><cylinder radius="0.05" length="0.15643"/></geometry>
+    </collision>
+  </link>
+  <link name="left_shoulder_link">
+    <inertial>
+      <origin xyz="0 0.0026875 -0.06419" rpy="3.141592654 -0.0418434542 1.570796327"/>
+      <mass value="1.377"/>
+      <inertia ixx="0.002687710649" ixy="0" ixz="0" iyy="0.002687710649" iyz="0" izz="0.001586304"/>
+    </inertial>
+    <visual>
+      <origin xyz="0 0.0026875 -0.06419" rpy="3.141592654 -0.0418434542 1.570796327"/>
+      <geometry><cylinder radius="0.048" length="0.1284924707"/></geometry>
+    </visual>
+    <collision>
+      <origin xyz="0 0.0026875 -0.06419" rpy="3.141592654 -0.0418434542 1.570796327"/>
+      <geometry><cylinder radius="0.048" length="0.1284924707"/></geometry>
+    </collision>
+  </link>
+  <link name="left_bicep_link">
+    <inertial>
+      <origin xyz="0 -0.205 0" rpy="0 1.570796327 -1.570796327"/>
+      <mass value="1.262"/>
+      <inertia ixx="0.01831740417" ixy="0" ixz="0" iyy="0.01831740417" iyz="0" izz="0.001277775"/>
+    </inertial>
+    <visual>
+      <origin xyz="0 -0.205 0" rpy="0 1.570796327 -1.570796327"/>
+      <geometry><cylinder radius="0.045" length="0.41"/></geometry>
+    </visual>
+    <collision>
+      <origin xyz="0 -0.205 0" rpy="0 1.570796327 -1.570796327"/>
+      <geometry><cylinder radius="0.045" length="0.41"/></geometry>
+    </collision>
+  </link>
+  <link name="left_forearm_link">
+    <inertial>
+      <origin xyz="0 0.104215 -0.0031875" rpy="3.141592654 -1.540220051 1.570796327"/>
+      <mass value="0.93"/>
+      <inertia ixx="0.003741987178" ixy="0" ixz="0" iyy="0.003741987178" iyz="0" izz="0.000744"/>
+    </inertial>
+    <visual>
+      <origin xyz="0 0.104215 -0.0031875" rpy="3.141592654 -1.540220051 1.570796327"/>
+      <geometry><cylinder radius="0.04" length="0.2085274695"/></geometry>
+    </visual>
+    <collision>
+      <origin xyz="0 0.104215 -0.0031875" rpy="3.141592654 -1.540220051 1.570796327"/>
+      <geometry><cylinder radius="0.04" length="0.2085274695"/></geometry>
+    </collision>
+  </link>
+  <link name="left_spherical_wrist_1_link">
+    <inertial>
+      <origin xyz="0 -8.7525e-05 -0.052965" rpy="3.141592654 0.001652504868 1.570796327"/>
+      <mass value="0.678"/>
+      <inertia ixx="0.0008536695482" ixy="0" ixz="0" iyy="0.0008536695482" iyz="0" izz="0.000439344"/>
+    </inertial>
+    <visual>
+      <origin xyz="0 -8.7525e-05 -0.052965" rpy="3.141592654 0.001652504868 1.570796327"/>
+      <geometry><cylinder radius="0.036" length="0.1059301446"/></geometry>
+    </visual>
+    <collision>
+      <origin xyz="0 -8.7525e-05 -0.052965" rpy="3.141592654 0.001652504868 1.570796327"/>
+      <geometry><cylinder radius="0.036" length="0.1059301446"/></geometry>
+    </collision>
+  </link>
+  <link name="left_spherical_wrist_2_link">
+    <inertial>
+      <origin xyz="0 0.052965 -8.7525e-05" rpy="3.141592654 -1.569143822 1.570796327"/>
+      <mass value="0.678"/>
+      <inertia ixx="0.0008536695482" ixy="0" ixz="0" iyy="0.0008536695482" iyz="0" izz="0.000439344"/>
+    </inertial>
+    <visual>
+      <origin xyz="0 0.052965 -8.7525e-05" rpy="3.141592654 -1.569143822 1.570796327"/>
+      <geometry><cylinder radius="0.036" length="0.1059301446"/></geometry>
+    </visual>
+    <collision>
+      <origin xyz="0 0.052965 -8.7525e-05" rpy="3.141592654 -1.569143822 1.570796327"/>
+      <geometry><cylinder radius="0.036" length="0.1059301446"/></geometry>
+    </collision>
+  </link>
+  <link name="left_bracelet_link">
+    <inertial>
+      <origin xyz="0 0 -0.0307625" rpy="3.141592654 0 1.570796327"/>
+      <mass value="0.364"/>
+      <inertia ixx="0.000232757544" ixy="0" ixz="0" iyy="0.000232757544" iyz="0" izz="0.000235872"/>
+    </inertial>
+    <visual>
+      <origin xyz="0 0 -0.0307625" rpy="3.141592654 0 1.570796327"/>
+      <geometry><cylinder radius="0.036" length="0.061525"/></geometry>
+    </visual>
+    <collision>
+      <origin xyz="0 0 -0.0307625" rpy="3.141592654 0 1.570796327"/>
+      <geometry><cylinder radius="0.036" length="0.061525"/></geometry>
+    </collision>
+  </link>
+  <joint name="left_joint_1" type="revolute">
+    <parent link="left_base_link"/>
+    <child link="left_shoulder_link"/>
+    <origin xyz="0 0 0.15643" rpy="3.141592654 0 0"/>
+    <axis xyz="0 0 1"/>
+    <limit lower="-6.283185307" upper="6.283185307" effort="39" velocity="1.3963"/>
+  </joint>
+  <joint name="left_joint_2" type="revolute">
+    <parent link="left_shoulder_link"/>
+    <child link="left_bicep_link"/>
+    <origin xyz="0 0.005375 -0.12838" rpy="1.570796327 0 0"/>
+    <axis xyz="0 0 1"/>
+    <limit lower="-2.24" upper="2.24" effort="39" velocity="1.3963"/>
+  </joint>
+  <joint name="left_joint_3" type="revolute">
+    <parent link="left_bicep_link"/>
+    <child link="left_forearm_link"/>
+    <origin xyz="0 -0.41 0" rpy="3.141592654 0 0"/>
+    <axis xyz="0 0 1"/>
+    <limit lower="-2.57" upper="2.57" effort="39" velocity="1.3963"/>
+  </joint>
+  <joint name="left_joint_4" type="revolute">
+    <parent link="left_forearm_link"/>
+    <child link="left_spherical_wrist_1_link"/>
+    <origin xyz="0 0.20843 -0.006375" rpy="1.570796327 0 0"/>
+    <axis xyz="0 0 1"/>
+    <limit lower="-6.283185307" upper="6.283185307" effort="9" velocity="1.2218"/>
+  </joint>
+  <joint name="left_joint_5" type="revolute">
+    <parent link="left_spherical_wrist_1_link"/>
+    <child link="left_spherical_wrist_2_link"/>
+    <origin xyz="0 -0.00017505 -0.10593" rpy="-1.570796327 0 0"/>
+    <axis xyz="0 0 1"/>
+    <limit lower="-2.09" upper="2.09" effort="9" velocity="1.2218"/>
+  </joint>
+  <joint name="left_joint_6" type="revolute">
+    <parent link="left_spherical_wrist_2_link"/>
+    <child link="left_bracelet_link"/>
+    <origin xyz="0 0.10593 -0.00017505" rpy="1.570796327 0 0"/>
+    <axis xyz="0 0 1"/>
+    <limit lower="-6.283185307" upper="6.283185307" effort="9" velocity="1.2218"/>
+  </joint>
+  <link name="left_end_effector_link"/>
+  <joint name="left_end_effector" type="fixed">
+    <parent link="left_bracelet_link"/>
+    <child link="left_end_effector_link"/>
+    <origin xyz="0 0 -0.061525" rpy="3.141592654 0 3.141592654"/>
+  </joint>
+  <link name="left_tcp">
+    <inertial>
+      <origin xyz="0 0 -0.07" rpy="0 0 0"/>
+      <mass value="0.925"/>
+      <inertia ixx="0.002299010417" ixy="0" ixz="0" iyy="0.002669010417" iyz="0" izz="0.001021354167"/>
+    </inertial>
+    <visual>
+      <origin xyz="0 0 -0.07" rpy="0 0 0"/>
+      <geometry><box size="0.095 0.065 0.16"/></geometry>
+    </visual>
+    <collision>
+      <origin xyz="0 0 -0.07" rpy="0 0 0"/>
+      <geometry><box size="0.095 0.065 0.16"/></geometry>
+    </collision>
+  </link>
+  <joint name="left_tcp_joint" type="fixed">
+    <parent link="left_end_effector_link"/>
+    <child link="left_tcp"/>
     <origin xyz="0 0 0.15" rpy="0 0 0"/>
   </joint>
 </robot>

@@ -3,7 +3,7 @@
 Everything kinematic (the generated URDF, the IK, the safety checks, the reachability map) reads these
 numbers; nothing else in the project should hard-code a base pose, a link offset or a joint limit.
 
-Frames (all in the table frame of ``iim_lerobot.actions``: origin at the table centre on its surface, x to the
+Frames (all in the table frame of ``task.actions``: origin at the table centre on its surface, x to the
 robot's right, y away from the robot, z up; the bag is centred at the origin and the top-down camera sees
 x in [-0.377, 0.377], y in [-0.283, 0.283]):
 
@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-ARMS: tuple[str, ...] = ("left", "right")
+from iim_lerobot.task.primitives import ARMS
 
 # ----------------------------------------------------------------------------------------------- base poses
 # The bases are 51.2 cm apart along x and stand on the table top 7 cm in from its near edge (y = -0.45), both
@@ -107,7 +107,7 @@ HOME_Q = np.array([0.0, 0.15, -1.82, 0.0, -1.17, 0.0])
 
 # ------------------------------------------------------------------------------------------- the workspace
 # Where the TCP may ever go (table frame, m). It is larger than the action workspace (the top-down image,
-# ``iim_lerobot.actions.WORKSPACE_LOW/HIGH``) because the side-view poses sit 0.62 m from the bag and the
+# ``iim_lerobot.task.actions.WORKSPACE_LOW/HIGH``) because the side-view poses sit 0.62 m from the bag and the
 # place / lift motions leave the image; z stays 1 cm above the table top.
 TCP_WORKSPACE_LOW = np.array([-0.75, -0.55, 0.01])
 TCP_WORKSPACE_HIGH = np.array([0.75, 0.75, 0.95])

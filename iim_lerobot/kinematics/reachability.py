@@ -19,10 +19,10 @@ from pathlib import Path
 
 import numpy as np
 
-from iim_lerobot.actions import WORKSPACE_HIGH, WORKSPACE_LOW
 from iim_lerobot.kinematics import frames as F
 from iim_lerobot.kinematics.ik import DualArmKinematics
-from iim_lerobot.sim.world import INSERT_LIFT_HEIGHT, INSERT_SPACING, LIFT_HEIGHT, PLACE_POINTS
+from iim_lerobot.task.actions import WORKSPACE_HIGH, WORKSPACE_LOW
+from iim_lerobot.task.primitives import INSERT_LIFT_HEIGHT, INSERT_SPACING, LIFT_HEIGHT, PLACE_POINTS
 
 GRASP_Z = 0.02  # m, a grasp just above the table (the film lies on it)
 YAWS_DEG = (0.0, 45.0, 90.0, 135.0)  # the 2F-85 is symmetric: these four cover yaw in steps of 45 deg
@@ -156,7 +156,7 @@ def primitive_poses(kin: DualArmKinematics) -> list[tuple[str, str, str]]:
 def side_views(kin: DualArmKinematics) -> list[tuple[int, np.ndarray, bool, bool]]:
     """(index, position, pose reachable, position reachable) of the side-view poses for the left arm's wrist
     camera, taken as the flange frame looking at the bag (the Gen3 camera sits in the bracelet)."""
-    from iim_lerobot.sim.cameras import SIDE_TARGET, side_view_positions
+    from iim_lerobot.task.cameras import SIDE_TARGET, side_view_positions
 
     out = []
     for i, p in enumerate(side_view_positions()):

@@ -14,10 +14,10 @@ from typing import Any
 import numpy as np
 
 from iim_lerobot.kinematics.frames import JOINT_NAMES
+from iim_lerobot.task.primitives import ARMS
 
-ROBOT_ARMS: tuple[str, ...] = ("right", "left")  # the order of every per-arm vector of the robot
-JOINT_KEYS: tuple[str, ...] = tuple(f"{arm}_{j}.pos" for arm in ROBOT_ARMS for j in JOINT_NAMES)
-GRIPPER_KEYS: tuple[str, ...] = tuple(f"{arm}_gripper.pos" for arm in ROBOT_ARMS)
+JOINT_KEYS: tuple[str, ...] = tuple(f"{arm}_{j}.pos" for arm in ARMS for j in JOINT_NAMES)
+GRIPPER_KEYS: tuple[str, ...] = tuple(f"{arm}_gripper.pos" for arm in ARMS)
 STATE_NAMES: tuple[str, ...] = JOINT_KEYS + GRIPPER_KEYS  # the order of the robot's ``observation.state``
 ROBOT_STATE_DIM = len(STATE_NAMES)
 AGENT_POS_DIM = 8  # the env's agent_pos: right gripper xyz, left gripper xyz, right held, left held
@@ -43,7 +43,7 @@ def agent_pos_from_robot_state(state: np.ndarray, kinematics: Any | None = None)
     out = np.zeros((flat.shape[0], AGENT_POS_DIM))
     n = len(JOINT_NAMES)
     for row, q in zip(out, flat, strict=True):
-        for k, arm in enumerate(ROBOT_ARMS):
+        for k, arm in enumerate(ARMS):
             row[3 * k : 3 * k + 3] = kinematics.fk(arm, q[n * k : n * (k + 1)])[:3, 3]
             row[6 + k] = float(q[2 * n + k] > HELD_GRIPPER_POSITION)
     return out.reshape(*s.shape[:-1], AGENT_POS_DIM)

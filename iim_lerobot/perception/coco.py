@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from iim_lerobot.skeleton import EDGES, KEYPOINT_NAMES, NUM_KEYPOINTS
+from iim_lerobot.task.skeleton import EDGES, KEYPOINT_NAMES, NUM_KEYPOINTS
 
 # OKS needs a per-keypoint spread kappa_i = 2 sigma_i. COCO's person sigmas run from 0.025 (eyes) to 0.107
 # (hips); bag keypoints sit on limp film without crisp landmarks, so one mid value is used for all.

@@ -126,7 +126,7 @@ def _ring_angles(points: np.ndarray, X_gt: np.ndarray) -> tuple[list[float], int
     """
     from iim_lerobot.geometry.planes import fit_ring_plane
     from iim_lerobot.geometry.triangulation import ring_planes
-    from iim_lerobot.skeleton import RINGS
+    from iim_lerobot.task.skeleton import RINGS
 
     est = ring_planes(points)
     out, skipped = [], 0

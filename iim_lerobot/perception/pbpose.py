@@ -40,9 +40,9 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 
-from iim_lerobot.sim import cameras as rig  # noqa: E402
 from iim_lerobot.sim.variants import VARIANTS, Filler  # noqa: E402
-from iim_lerobot.skeleton import (  # noqa: E402
+from iim_lerobot.task import cameras as rig  # noqa: E402
+from iim_lerobot.task.skeleton import (  # noqa: E402
     EDGES,
     KEYPOINT_INDEX,
     KEYPOINT_NAMES,
@@ -386,8 +386,8 @@ class SceneGenerator:
         """Reset (retrying seeds drawn from ``rng`` while the world reports a failure), optionally adjust
         (at most ``adjust_steps`` expert steps), optionally lift. Returns the knot state and the number of
         expert pick-and-place steps executed."""
+        from iim_lerobot.expert import expert_adjust
         from iim_lerobot.geometry.planes import ring_aim_point
-        from iim_lerobot.sim.expert import expert_adjust
         from iim_lerobot.sim.world import ring_geometry
 
         for _ in range(8):

@@ -23,7 +23,7 @@ on the simulated side views, 320 x 240):
 * Two-view tracks are kept: with known poses a two-view point is as metric as any, and the cylinder
   rule needs density more than long tracks.
 * Points more than 5 mm below the table top (``min_z``; z = 0 is the table surface in the table frame of
-  :mod:`iim_lerobot.actions`) are dropped: nothing under the opaque table can be seen, so they are
+  :mod:`iim_lerobot.task.actions`) are dropped: nothing under the opaque table can be seen, so they are
   mismatches, mostly between repeats of the bag's checker print, and they otherwise end up inside grasp
   cylinders where the top film is sparsely reconstructed (they were the main source of large errors).
 * Everything runs on ``num_threads`` threads (default 1) with fixed random seeds, so a run is repeatable.

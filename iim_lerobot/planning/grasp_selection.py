@@ -3,7 +3,7 @@
 Rotations
 ---------
 φ sees ``NUM_ROTATIONS`` = 16 rotated copies of the top-down image, at ``a_k = k * 22.5°`` (k = 0..15).
-Angles are yaws in the table frame of :mod:`iim_lerobot.actions` (counter-clockwise seen from above,
+Angles are yaws in the table frame of :mod:`iim_lerobot.task.actions` (counter-clockwise seen from above,
 from +x). C_right maps table +x to image right and table +y to image up (``sim.cameras.TOP_XYAXES``), so a
 table yaw is the same counter-clockwise angle on the screen; in image coordinates (u right, v down) a
 direction of yaw a is ``(cos a, -sin a)``.
@@ -41,8 +41,8 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from iim_lerobot.actions import WORKSPACE_HIGH, WORKSPACE_LOW, Primitive
 from iim_lerobot.geometry.camera import CameraCalibration
+from iim_lerobot.task.actions import WORKSPACE_HIGH, WORKSPACE_LOW, Primitive
 
 if TYPE_CHECKING:  # torch is imported inside the functions that need it: the rule itself is numpy only
     from torch import Tensor

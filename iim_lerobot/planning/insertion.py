@@ -7,9 +7,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from iim_lerobot.actions import WORKSPACE_HIGH, WORKSPACE_LOW, MacroAction, Primitive
 from iim_lerobot.geometry.planes import fit_ring_plane, ring_aim_point
-from iim_lerobot.skeleton import BODY, NUM_KEYPOINTS, RINGS
+from iim_lerobot.task.actions import WORKSPACE_HIGH, WORKSPACE_LOW, MacroAction, Primitive
+from iim_lerobot.task.skeleton import BODY, NUM_KEYPOINTS, RINGS
 
 MAX_INSERT_TILT_DEG = 45.0
 # How the learned end step orients each insertion. "tls": the paper's TLS-plane normal. "ring_axis": the

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from iim_lerobot.actions import PlaceSide
+from iim_lerobot.task.actions import PlaceSide
 
 
 def placement_side(mask: np.ndarray, low: float = 0.5, high: float = 2.0) -> PlaceSide:

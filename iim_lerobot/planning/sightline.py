@@ -26,10 +26,10 @@ from typing import Any
 import cv2
 import numpy as np
 
-from iim_lerobot.actions import WORKSPACE_HIGH, WORKSPACE_LOW, MacroAction, Primitive
 from iim_lerobot.geometry.camera import CameraCalibration
 from iim_lerobot.perception.segmentation import BORDER_PX, as_rgb_uint8, lab_distance
-from iim_lerobot.skeleton import NUM_KEYPOINTS, RINGS
+from iim_lerobot.task.actions import WORKSPACE_HIGH, WORKSPACE_LOW, MacroAction, Primitive
+from iim_lerobot.task.skeleton import NUM_KEYPOINTS, RINGS
 
 # Looser than the segmentation's 12: the table seen through a ring is often in the bag's shadow.
 TABLE_THRESHOLD = 15.0

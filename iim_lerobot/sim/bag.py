@@ -11,7 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from iim_lerobot.sim.variants import BagParams
-from iim_lerobot.skeleton import KEYPOINT_NAMES, RING_POINTS
+from iim_lerobot.task.skeleton import KEYPOINT_NAMES, RING_POINTS
 
 BODY_ROWS = 7  # rows of quads from the bottom seam to the mouth
 HANDLE_ROWS = 4  # rows of quads from the mouth to the sealed handle top

@@ -26,63 +26,39 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
-from scipy.spatial.transform import Rotation, Slerp  # noqa: E402
+from scipy.spatial.transform import Rotation  # noqa: E402
 
 from iim_lerobot.geometry.camera import CameraCalibration, from_mujoco_camera  # noqa: E402
 from iim_lerobot.geometry.enclosure import outside_depth  # noqa: E402
+from iim_lerobot.geometry.rotations import quat_from_minus_z, quat_matrix, slerp  # noqa: E402
 from iim_lerobot.kinematics.gripper import FINGER_LENGTH, FINGER_RADIUS, TABLE_CLEARANCE, gripper_lowest_z  # noqa: E402
-from iim_lerobot.sim import cameras as rig  # noqa: E402
 from iim_lerobot.sim.bag import BagMesh, build_bag_mesh, layer_surface, layer_triangles  # noqa: E402
 from iim_lerobot.sim.variants import BagParams, Filler  # noqa: E402
-from iim_lerobot.skeleton import BODY, RINGS  # noqa: E402
+from iim_lerobot.task import cameras as rig  # noqa: E402
+from iim_lerobot.task.cameras import wrist_camera_mount  # noqa: E402
+from iim_lerobot.task.primitives import (  # noqa: E402
+    ARMS,
+    HOME,
+    INSERT_APPROACH,
+    INSERT_DEPTH,
+    INSERT_LIFT_HEIGHT,
+    KNOT_BACK_OFF,
+    KNOT_DRAW,
+    KNOT_OUTWARDS,
+    KNOT_PULL,
+    LIFT_HEIGHT,
+    PLACE_POINTS,
+    RELEASE_HEIGHT,
+    RELEASE_HEIGHT_P2,
+    SET_DOWN_SPEED,
+    knot_tcp,
+)
+from iim_lerobot.task.skeleton import BODY, RINGS  # noqa: E402
 
 TIMESTEP = 0.004
-LIFT_HEIGHT = 0.55  # p1 / p2 lift height (paper)
-RELEASE_HEIGHT = 0.45  # gripper height at the place point before opening: the bag bottom just above the table
-RELEASE_HEIGHT_P2 = 0.25  # lowest p2 set-down height: it stops earlier, when the filler rests on the table
-SET_DOWN_SPEED = 0.25  # m/s
-# The left / right placing positions are fixed points of the table frame (the paper's Figure 4): a bag
-# carried there is re-centred in the view, which keeps repeated pick-and-places from walking it off the
-# table. "stay" releases in situ, above the grasp point.
-PLACE_POINTS = {-1: np.array([-0.15, 0.0]), 1: np.array([0.15, 0.0])}
-INSERT_APPROACH = 0.10  # m, start of the insertion before the ring centre (paper)
-INSERT_DEPTH = 0.05  # m, how far past the ring centre the gripper goes
-INSERT_SPACING = 0.25  # m, gripper distance while lifting (paper)
-# The knot's working height, a parameter of insert_and_lift: the paper's 0.5 m. From 2026-12-12 to -13 it
-# was 0.55 m: while a lifted loop stayed tied wherever the finger met it and a knotting gripper let its own
-# loop go, the longest, most stretched bag (black, after adjusting) hung 2-3 cm above the table at 0.5 m and
-# knot action 1's draw lowered it onto the table (expert full-task FSR 5/12 on black, seeds 2000-2011, all
-# failures the held check). Since the loops hang on the fingers and stay there, black ties 12/12 at 0.5 m,
-# its lowest film at least 15 cm above the table after the knot.
-INSERT_LIFT_HEIGHT = 0.50  # m
-KNOT_POINT = (0.0, 0.0)  # table xy under the midpoint of the two grippers after insert-and-lift
-# The knot pose: on the way up from the insertion each finger turns level, its tip pointing outwards (away
-# from the other gripper), whatever side its loop was entered from. A finger whose tip points down would let
-# the loop slide off; and one pose for every bag keeps the loops INSERT_DEPTH inward of the two TCPs. Turned
-# level along each insertion's own direction instead, the knot-1 goal relative to the left gripper spread
-# 6.4 cm (rms, 45 in-air starts), as the loops hung 5 cm in front of or behind the TCP.
-KNOT_OUTWARDS = {"right": np.array([1.0, 0.0, 0.0]), "left": np.array([-1.0, 0.0, 0.0])}  # finger tips
-# The wrist cameras are fixed in their gripper's frame, as a camera on a wrist is. Until 2026-12-13 they
-# turned to track the filler, which re-aimed them at every frame and hid from the knot primitive where a
-# handle hangs relative to the gripper. They are mounted for the knot. In the knot pose the right one looks
-# from in front of the left loop, level with it, at knot action 1's goal (its rear layer); the left one,
-# which backs off after action 1, looks down from above its own palm at where the right handle then hangs
-# (action 2's goal). Mounted in front of and above its own TCP instead (the first fixed mount tried), the
-# goal's pixel showed the bag in 55 % (action 1) and 49 % (action 2) of 175 in-air starts, the rest hidden by
-# a palm; with these mounts in 88 % and 78 % of 222 (2026-12-13).
-# Offsets from the TCP in the knot pose: (inwards, towards the other gripper; +y; up), m.
-WRIST_EYE = {"right": (0.12, -0.20, 0.03), "left": (0.12, -0.04, 0.20)}
-WRIST_LOOK_AT = {"right": (0.205, 0.0, -0.03), "left": (0.14, 0.09, 0.0)}
 JAW_HALF = np.array([0.04, 0.011])  # closing axis, pad width (m)
 JAW_BELOW, JAW_ABOVE = 0.005, 0.035
 KNOT_TOLERANCE = 0.025  # m
-# The knot's motions, shared by the world's proxy, the robot's planner and the expert's choice of goal:
-# the robot's approach before a knot goal (the planner's pre_goal, along +y), knot 1's draw of the right
-# gripper and back-off of the left one, and how far each gripper pulls outwards in knot 2.
-KNOT_APPROACH = 0.06  # m
-KNOT_DRAW = np.array([0.06, 0.0, 0.02])
-KNOT_BACK_OFF = np.array([-0.06, -0.08, 0.0])
-KNOT_PULL = 0.08  # m
 # After the pull the bag must still hang: its lowest film above this (film resting on the table sits at
 # its 3 mm radius; a long bag hanging from the knot height just clears the table, so 2 cm would fail held
 # bags)
@@ -91,16 +67,14 @@ FILM_RADIUS = 0.003  # the flex's collision radius (``radius`` in the scene XML)
 FILLER_OUTSIDE_NOTE = 0.01  # m: a filler poking out farther than this gets a note in ``info``
 RING_MIN_AREA = 8e-4  # m^2 of ring opening on its plane: below this the loop has collapsed flat
 # The closed finger enters a loop only where the opening admits it: its path must cross the ring polygon
-# at least a finger radius (plus 2 mm) inside the rim. Our film is far stiffer than a real bag's 15-20 um,
-# so a dropped loop stays propped 1-3 cm open where a real one lies flat, and with the earlier 2 mm rule
-# (limp layers spread for the finger) a privileged insert-and-lift right after the drop succeeded in
-# 26-45% of drops against the paper's DI 4%. A loop pressed flat (area below RING_MIN_AREA) fails too.
+# at least a finger radius (plus 2 mm) inside the rim. The film is far stiffer than a real bag's 15-20 um,
+# so a dropped loop stays propped 1-3 cm open where a real one lies flat; with a 2 mm rule (limp layers
+# spread for the finger) a privileged insert-and-lift right after the drop would succeed far more often
+# than the paper's DI (4 %). A loop pressed flat (area below RING_MIN_AREA) fails too.
 INSERT_MIN_CLEARANCE = FINGER_RADIUS + 0.002
 POOL = 24  # equality constraints per gripper
-HOME = {"right": np.array([0.45, -0.45, 0.65]), "left": np.array([-0.45, -0.45, 0.65])}
 TABLE_HALF = (0.75, 0.65)  # wider than the view: a handle hanging over the edge must be rare
 DROP_AXIS_Z = (-0.35, 0.5)  # range of the bag axis' world-z component at a drop (see reset)
-ARMS = ("right", "left")
 
 
 @dataclass
@@ -538,13 +512,13 @@ class BagWorld:
             q0[arm] = d.mocap_quat[self.mocap[arm]].copy()
             q1[arm] = np.asarray(turn[arm], float) if turn is not None else q0[arm]
             e0, k = self.eq0[arm], len(self.held[arm])
-            o0[arm] = m.eq_data[e0 : e0 + k, 0:3] @ _quat_matrix(q0[arm]).T  # world offsets from the gripper
+            o0[arm] = m.eq_data[e0 : e0 + k, 0:3] @ quat_matrix(q0[arm]).T  # world offsets from the gripper
         up = np.array([0.0, 0.0, FINGER_RADIUS + FILM_RADIUS])
 
         def during(s: float) -> None:
             for arm, (tip_to_ring, rel) in hang.items():
-                q = _slerp(q0[arm], q1[arm], s)
-                Rg = _quat_matrix(q)
+                q = slerp(q0[arm], q1[arm], s)
+                Rg = quat_matrix(q)
                 rest = Rg @ np.array([0.0, 0.0, tip_to_ring]) + up + rel
                 off = o0[arm] + s * (rest - o0[arm]) if turn is None else rest
                 d.mocap_quat[self.mocap[arm]] = q
@@ -713,7 +687,7 @@ class BagWorld:
             if hit is not None:
                 info["reason"] = f"{arm} insertion path is blocked by the film at {np.round(hit, 3).tolist()}"
                 return info
-            d.mocap_quat[self.mocap[arm]] = _quat_from_minus_z(n)
+            d.mocap_quat[self.mocap[arm]] = quat_from_minus_z(n)
             d.mocap_pos[self.mocap[arm]] = end
             top = np.concatenate(
                 [self.mesh.apex[handle], kp_vertices(self.mesh, handle, ("front_top", "back_top"))]
@@ -725,7 +699,7 @@ class BagWorld:
             held = self.vertices[self.held[arm]]
             rel = held - self.vertices[self.mesh.apex[handle]].mean(axis=0)
             hang[arm] = (float(np.linalg.norm(end - crossing)), rel)
-            level[arm] = _quat_from_minus_z(KNOT_OUTWARDS[arm])
+            level[arm] = quat_from_minus_z(KNOT_OUTWARDS[arm])
         if len(set(hooked.values())) < len(hooked):
             info["reason"] = "both grippers aimed at the same ring"
             return info
@@ -940,78 +914,6 @@ def standing_pose(vertices: np.ndarray, mesh: BagMesh) -> tuple[bool, str]:
 
 
 def kp_vertices(mesh: BagMesh, ring: str, points: tuple[str, ...]) -> np.ndarray:
-    from iim_lerobot.skeleton import KEYPOINT_INDEX
+    from iim_lerobot.task.skeleton import KEYPOINT_INDEX
 
     return mesh.keypoint_vertex[[KEYPOINT_INDEX[f"{ring}_ring_{p}"] for p in points]]
-
-
-def _quat_matrix(q: np.ndarray) -> np.ndarray:
-    """Rotation matrix of the quaternion (w, x, y, z)."""
-    return Rotation.from_quat(q, scalar_first=True).as_matrix()
-
-
-def _slerp(q0: np.ndarray, q1: np.ndarray, s: float) -> np.ndarray:
-    """Spherical interpolation between quaternions (w, x, y, z) at fraction s."""
-    if np.allclose(q0, q1):
-        return q0
-    key = Rotation.from_quat(np.stack([q0, q1]), scalar_first=True)
-    return Slerp([0.0, 1.0], key)([s]).as_quat(scalar_first=True)[0]
-
-
-def _knot_view(arm: str) -> tuple[np.ndarray, np.ndarray]:
-    """``arm``'s wrist camera in the knot pose: its eye's offset from the TCP and its world_from_camera
-    rotation (MuJoCo's camera axes: x right, y up, looking along -z)."""
-    inward = -KNOT_OUTWARDS[arm]
-
-    def knot_frame(rel: tuple[float, float, float]) -> np.ndarray:
-        return rel[0] * inward + np.array([0.0, rel[1], rel[2]])
-
-    eye, target = knot_frame(WRIST_EYE[arm]), knot_frame(WRIST_LOOK_AT[arm])
-    back = (eye - target) / np.linalg.norm(eye - target)  # a MuJoCo camera looks along its -z
-    right = np.cross([0.0, 0.0, 1.0], back)
-    right /= np.linalg.norm(right)
-    return eye, np.stack([right, np.cross(back, right), back], axis=1)
-
-
-def wrist_camera_mount(arm: str) -> tuple[np.ndarray, np.ndarray]:
-    """Position and quaternion (w, x, y, z) of ``arm``'s wrist camera in its gripper's frame: the view that
-    ``WRIST_EYE`` and ``WRIST_LOOK_AT`` give in the knot pose."""
-    eye, world_from_cam = _knot_view(arm)
-    world_from_gripper = _quat_matrix(_quat_from_minus_z(KNOT_OUTWARDS[arm]))
-    rot = Rotation.from_matrix(world_from_gripper.T @ world_from_cam)
-    return world_from_gripper.T @ eye, rot.as_quat(scalar_first=True)
-
-
-def knot_tcp(arm: str, knot_action: int, lift_height: float = INSERT_LIFT_HEIGHT) -> np.ndarray:
-    """Where ``arm``'s TCP is when knot action ``knot_action`` (1 or 2) looks through its wrist camera: the
-    insert-and-lift's end above ``KNOT_POINT``, and for the left arm at action 2 that point after knot
-    action 1's back-off."""
-    if arm not in KNOT_OUTWARDS or knot_action not in (1, 2):
-        raise ValueError(f"knot_tcp: arm must be 'right' or 'left' and knot_action 1 or 2, got {arm!r}, "
-                         f"{knot_action!r}")  # fmt: skip
-    kx, ky = KNOT_POINT
-    tcp = np.array([kx + KNOT_OUTWARDS[arm][0] * INSERT_SPACING / 2, ky, lift_height])
-    return tcp + KNOT_BACK_OFF if (arm == "left" and knot_action == 2) else tcp
-
-
-def knot_wrist_calibrations(
-    size: tuple[int, int] = rig.WRIST_SIZE, lift_height: float = INSERT_LIFT_HEIGHT
-) -> dict[str, CameraCalibration]:
-    """The two wrist cameras where the knot primitives read them, without building a world: ``wrist_right``
-    at knot action 1 and ``wrist_left`` at knot action 2 (the grippers stand in the same knot pose for every
-    bag, and each camera is fixed in its gripper's frame). What ``BagWorld.calibration`` exports then."""
-    h, w = size
-    out = {}
-    for arm, k in (("right", 1), ("left", 2)):
-        eye, world_from_cam = _knot_view(arm)
-        name = f"wrist_{arm}"
-        out[name] = from_mujoco_camera(name, w, h, rig.WRIST_FOVY_DEG, knot_tcp(arm, k, lift_height) + eye,
-                                       world_from_cam.ravel())  # fmt: skip
-    return out
-
-
-def _quat_from_minus_z(n: np.ndarray) -> np.ndarray:
-    """Quaternion (w, x, y, z) that maps the body's -z axis onto the unit vector n."""
-    n = np.asarray(n, float) / np.linalg.norm(n)
-    rot, _ = Rotation.align_vectors([n], [[0.0, 0.0, -1.0]])
-    return rot.as_quat(scalar_first=True)

@@ -33,7 +33,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 import numpy as np  # noqa: E402
-from iim_lerobot.skeleton import KEYPOINT_NAMES, NUM_KEYPOINTS  # noqa: E402
+from iim_lerobot.task.skeleton import KEYPOINT_NAMES, NUM_KEYPOINTS  # noqa: E402
 
 KEY = "observation.keypoints"
 SIDE_PREFIX = "observation.images.side_"

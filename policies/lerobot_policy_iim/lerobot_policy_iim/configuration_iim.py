@@ -6,11 +6,10 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any
 
-from iim_lerobot.actions import ACTION_DIM
-from iim_lerobot.envs.plastic_bag import MAX_GRASPS
 from iim_lerobot.planning.insertion import INSERT_NORMALS
-from iim_lerobot.sim.cameras import NUM_SIDE_VIEWS
-from iim_lerobot.sim.expert import GRASP_BELOW, KNOT_GRASP_OFFSETS
+from iim_lerobot.task.actions import ACTION_DIM
+from iim_lerobot.task.cameras import NUM_SIDE_VIEWS
+from iim_lerobot.task.primitives import GRASP_BELOW, KNOT_GRASP_OFFSETS, MAX_GRASPS
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.configs.types import NormalizationMode
 from lerobot.optim.optimizers import AdamConfig, OptimizerConfig

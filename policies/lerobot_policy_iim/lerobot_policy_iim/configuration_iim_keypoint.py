@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from iim_lerobot.skeleton import NUM_KEYPOINTS
+from iim_lerobot.task.skeleton import NUM_KEYPOINTS
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.configs.types import FeatureType, NormalizationMode
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from iim_lerobot.actions import ACTION_DIM
+from iim_lerobot.task.actions import ACTION_DIM
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.configs.types import NormalizationMode
 from lerobot.optim.optimizers import AdamConfig, OptimizerConfig
@@ -20,8 +20,8 @@ class IIMOracleConfig(PreTrainedConfig):
     """The oracle reads the simulator's ground truth and returns the expert's macro action.
 
     It is the upper reference of the benchmark and the teacher that records demonstrations; it needs
-    ``observation.environment_state`` (``iim_lerobot.envs.state``) and outputs ``action`` of length
-    ``iim_lerobot.actions.ACTION_DIM``. Nothing is trained: ``forward`` raises, the optimizer and
+    ``observation.environment_state`` (``iim_lerobot.task.state``) and outputs ``action`` of length
+    ``iim_lerobot.task.actions.ACTION_DIM``. Nothing is trained: ``forward`` raises, the optimizer and
     scheduler presets exist only because ``PreTrainedConfig`` declares them abstract.
 
     Args:

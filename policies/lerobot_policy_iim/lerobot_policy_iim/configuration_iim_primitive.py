@@ -5,8 +5,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from iim_lerobot.actions import ACTION_DIM
-from iim_lerobot.sim.cameras import WRIST_SIZE
+from iim_lerobot.task.actions import ACTION_DIM
+from iim_lerobot.task.cameras import WRIST_SIZE
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.configs.types import NormalizationMode
 from lerobot.utils.constants import ACTION

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from iim_lerobot.sim.cameras import NUM_SIDE_VIEWS, SIDE_SIZE, TOP_SIZE, side_view_names
+from iim_lerobot.task.cameras import NUM_SIDE_VIEWS, SIDE_SIZE, TOP_SIZE, side_view_names
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.configs.types import NormalizationMode
 from lerobot.utils.constants import OBS_IMAGES

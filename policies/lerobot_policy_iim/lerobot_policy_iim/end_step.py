@@ -37,7 +37,7 @@ from tqdm import tqdm  # noqa: E402
 def skeleton_error_mm(points: np.ndarray, truth: np.ndarray) -> float:
     """Mean distance (mm) of a (19, 3) skeleton to the true one under the best of the four mirror labellings;
     keypoints the triangulation left non-finite are skipped (inf when none is finite)."""
-    from iim_lerobot.skeleton import SYMMETRY_NAMES, SYMMETRY_PERMUTATIONS
+    from iim_lerobot.task.skeleton import SYMMETRY_NAMES, SYMMETRY_PERMUTATIONS
 
     best = np.inf
     for name in SYMMETRY_NAMES:
@@ -63,7 +63,7 @@ def sim_robot(variant: str) -> Any:
 def robot_end_step(robot: Any, snapshot: Any, vec: np.ndarray) -> tuple[str, bool]:
     """(how the arms took the end step: ``as sent``, the fallback's label or ``refused: <reason>``; did the
     bag lift) for ``vec`` sent from ``snapshot`` and the ready pose through ``robot.send_action``."""
-    from iim_lerobot.actions import ACTION_NAMES
+    from iim_lerobot.task.actions import ACTION_NAMES
 
     robot.restore_world(snapshot)
     out = robot.send_action({k: float(vec[i]) for i, k in enumerate(ACTION_NAMES)})
@@ -82,10 +82,10 @@ def measure(
     (``modeling_iim.plan_end_step``) on the simulated rig's calibrations. With ``robot`` (``sim_robot``) each
     plan also goes through the arms (``robot_<normal>``, ``robot_lifted_<normal>``)."""
     import torch
-    from iim_lerobot.actions import decode
     from iim_lerobot.cli.benchmark import expert_end_states
     from iim_lerobot.planning.insertion import SKELETON_NORMALS, end_action_from_skeleton
-    from iim_lerobot.sim.cameras import side_calibrations, side_view_names
+    from iim_lerobot.task.actions import decode
+    from iim_lerobot.task.cameras import side_calibrations, side_view_names
 
     from .modeling_iim import plan_end_step
 

@@ -35,9 +35,9 @@ import json
 from dataclasses import dataclass, field
 from typing import Any
 
-from iim_lerobot.actions import ACTION_DIM
 from iim_lerobot.kinematics.robot_state import AGENT_POS_DIM
-from iim_lerobot.sim.cameras import NUM_SIDE_VIEWS, SIDE_SIZE, TOP_SIZE, WRIST_SIZE, side_view_names
+from iim_lerobot.task.actions import ACTION_DIM
+from iim_lerobot.task.cameras import NUM_SIDE_VIEWS, SIDE_SIZE, TOP_SIZE, WRIST_SIZE, side_view_names
 from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.envs.configs import EnvConfig
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_IMAGES, OBS_STATE
@@ -53,7 +53,7 @@ ENV_PACKAGE = "iim_lerobot.envs"
 
 def _state_dims() -> tuple[int, int]:
     """(environment_state, agent_pos) lengths, imported lazily from the env package."""
-    from iim_lerobot.envs import state  # lazy: the env package imports MuJoCo
+    from iim_lerobot.sim import state  # lazy: the bag mesh sets its length
 
     return int(state.STATE_DIM), AGENT_POS_DIM
 
@@ -81,7 +81,7 @@ def parse_bag(bag: str) -> str | dict[str, Any]:
 @EnvConfig.register_subclass("plastic_bag")
 @dataclass
 class PlasticBagEnv(EnvConfig):
-    """The simulated plastic-bag world; one env step executes one macro action (``iim_lerobot.actions``).
+    """The simulated plastic-bag world; one env step executes one macro action (``iim_lerobot.task.actions``).
 
     Args:
         task: ``full`` (whole task), ``adjust`` (adjusting stage only) or ``knot`` (knot from the in-air

@@ -38,7 +38,13 @@ from typing import Any
 import draccus
 import numpy as np
 import torch
-from iim_lerobot.actions import (
+from iim_lerobot.geometry.camera import CameraCalibration, load_calibrations
+from iim_lerobot.kinematics.robot_state import AGENT_POS_DIM, ROBOT_STATE_DIM
+from iim_lerobot.perception.segmentation import segment_bag
+from iim_lerobot.planning import grasp_selection as gs
+from iim_lerobot.planning.insertion import end_action_from_skeleton
+from iim_lerobot.planning.placement import placement_side
+from iim_lerobot.task.actions import (
     MIN_GRASP_SEPARATION,
     WORKSPACE_HIGH,
     WORKSPACE_LOW,
@@ -46,13 +52,7 @@ from iim_lerobot.actions import (
     Primitive,
     encode,
 )
-from iim_lerobot.geometry.camera import CameraCalibration, load_calibrations
-from iim_lerobot.kinematics.robot_state import AGENT_POS_DIM, ROBOT_STATE_DIM
-from iim_lerobot.perception.segmentation import segment_bag
-from iim_lerobot.planning import grasp_selection as gs
-from iim_lerobot.planning.insertion import end_action_from_skeleton
-from iim_lerobot.planning.placement import placement_side
-from iim_lerobot.sim.cameras import side_calibrations, side_view_names
+from iim_lerobot.task.cameras import side_calibrations, side_view_names
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.policies.factory import get_policy_class
 from lerobot.policies.pretrained import PreTrainedPolicy
@@ -410,7 +410,7 @@ class IIMPolicy(PreTrainedPolicy):
         self, top: Tensor, want_p2: bool, rng: np.random.Generator, depth_fn: gs.DepthFn
     ) -> tuple[np.ndarray, dict]:
         """RP: R (and L for p2) uniformly among the bag-mask pixels, a random yaw bin each."""
-        from iim_lerobot.sim.cameras import top_calibration
+        from iim_lerobot.task.cameras import top_calibration
 
         mask = segment_bag(top.cpu().numpy())
         calib = top_calibration(tuple(mask.shape))

@@ -23,8 +23,8 @@ from typing import Any
 import numpy as np
 import torch
 import torch.nn.functional as F
-from iim_lerobot.actions import KIND
-from iim_lerobot.skeleton import NUM_KEYPOINTS, adjacency
+from iim_lerobot.task.actions import KIND
+from iim_lerobot.task.skeleton import NUM_KEYPOINTS, adjacency
 from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.utils.constants import ACTION
 from torch import Tensor, nn

@@ -26,7 +26,7 @@ import math
 import torch
 import torch.nn.functional as F
 import torchvision
-from iim_lerobot.skeleton import NUM_KEYPOINTS
+from iim_lerobot.task.skeleton import NUM_KEYPOINTS
 from lerobot.policies.pretrained import PreTrainedPolicy
 from torch import Tensor, nn
 

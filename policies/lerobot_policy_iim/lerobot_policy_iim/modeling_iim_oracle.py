@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import torch
-from iim_lerobot.actions import ACTION_DIM
+from iim_lerobot.task.actions import ACTION_DIM
 from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.utils.constants import OBS_ENV_STATE
 from torch import Tensor
@@ -37,7 +37,7 @@ class IIMOraclePolicy(PreTrainedPolicy):
     @torch.no_grad()
     def select_action(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
         """(B, D) float32 environment state -> (B, ACTION_DIM) float32 actions on the state's device."""
-        from iim_lerobot.sim.expert import expert_action_from_state  # lazy: imports the simulator
+        from iim_lerobot.expert import expert_action_from_state  # lazy: imports the simulator
 
         if OBS_ENV_STATE not in batch:
             raise KeyError(

@@ -24,7 +24,7 @@ from typing import Any
 
 import torch
 import torch.nn.functional as F
-from iim_lerobot.actions import ACTION_DIM, GOAL, KIND, WORKSPACE_HIGH, WORKSPACE_LOW, Primitive
+from iim_lerobot.task.actions import ACTION_DIM, GOAL, KIND, WORKSPACE_HIGH, WORKSPACE_LOW, Primitive
 from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.utils.constants import ACTION
 from torch import Tensor, nn

@@ -43,7 +43,11 @@ from typing import Any
 import numpy as np
 import torch
 import torch.nn.functional as F
-from iim_lerobot.actions import (
+from iim_lerobot.geometry.camera import CameraCalibration
+from iim_lerobot.perception.segmentation import segment_bag
+from iim_lerobot.planning import grasp_selection as gs
+from iim_lerobot.planning.placement import placement_side
+from iim_lerobot.task.actions import (
     ACTION_DIM,
     KIND,
     MIN_GRASP_SEPARATION,
@@ -55,11 +59,7 @@ from iim_lerobot.actions import (
     R,
     encode,
 )
-from iim_lerobot.geometry.camera import CameraCalibration
-from iim_lerobot.perception.segmentation import segment_bag
-from iim_lerobot.planning import grasp_selection as gs
-from iim_lerobot.planning.placement import placement_side
-from iim_lerobot.sim.cameras import top_calibration
+from iim_lerobot.task.cameras import top_calibration
 from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.utils.constants import ACTION
 from torch import Tensor, nn

@@ -188,7 +188,7 @@ def stage_keypoint(out: Path, size: Size, seed: int) -> Path:
 
 # ----------------------------------------------------------------------------------------- stage 2
 def demo_features(env: Any) -> dict[str, dict]:
-    from iim_lerobot.actions import ACTION_DIM, ACTION_NAMES
+    from iim_lerobot.task.actions import ACTION_DIM, ACTION_NAMES
 
     space = env.observation_space
     feats: dict[str, dict] = {
@@ -221,7 +221,7 @@ def record_demos(
     """``n`` successful expert demonstrations of ``task`` (``full``: the whole task; ``knot``: the knot from
     the in-air start) on ``bag`` into a LeRobot dataset."""
     import gymnasium as gym
-    from iim_lerobot.sim.expert import expert_action_from_state
+    from iim_lerobot.expert import expert_action_from_state
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     env = gym.make({"full": "iim/PlasticBag-v0", "knot": "iim/PlasticBagKnot-v0"}[task], bag=bag)

@@ -16,7 +16,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 from iim_lerobot.kinematics.frames import KNOT_MIN_TCP_DISTANCE, MIN_TCP_DISTANCE
-from iim_lerobot.sim.cameras import NUM_SIDE_VIEWS, SIDE_SIZE, SIDE_TARGET, TOP_SIZE, WRIST_SIZE
+from iim_lerobot.task.cameras import NUM_SIDE_VIEWS, SIDE_SIZE, SIDE_TARGET, TOP_SIZE, WRIST_SIZE
 from lerobot.cameras import CameraConfig
 from lerobot.robots.config import RobotConfig
 
@@ -28,7 +28,7 @@ ON_REFUSAL = ("raise", "skip", "end_episode")
 
 # The 15 side-view positions of the left wrist camera (table frame, m), each looking at ``SIDE_TARGET`` with
 # the image upright. They are the reachable positions nearest to the rig's 15 views
-# (``iim_lerobot.sim.cameras.side_view_positions``): the rig's own where the left arm reaches them (0, 1,
+# (``iim_lerobot.task.cameras.side_view_positions``): the rig's own where the left arm reaches them (0, 1,
 # 11-14), otherwise the nearest reachable point on viewing spheres of radius 0.47-0.67 m around the target
 # (azimuth within 120 deg, elevation within 40 deg and 10-80 deg), at least 5 cm from the views chosen before.
 # The far side of the bag (rig views 3-10) is out of the left arm's reach, so those views crowd above and left
@@ -178,7 +178,7 @@ class DualKinovaConfig(RobotConfig):
     @property
     def place_points(self) -> dict[int, np.ndarray]:
         """Release points of the place sides -1 / +1 (x, y, table frame): the sim world's, one source."""
-        from iim_lerobot.sim.world import PLACE_POINTS
+        from iim_lerobot.task.primitives import PLACE_POINTS
 
         return {k: v.copy() for k, v in PLACE_POINTS.items()}
 
@@ -203,7 +203,7 @@ class DualKinovaConfig(RobotConfig):
 
     def camera_sizes(self) -> dict[str, tuple[int, int]]:
         """Observation image key -> (height, width)."""
-        from iim_lerobot.sim.cameras import side_view_names
+        from iim_lerobot.task.cameras import side_view_names
 
         out = {"top": (self.top_height, self.top_width)}
         out.update({n: (self.side_height, self.side_width) for n in side_view_names(self.side_views)})

@@ -1,6 +1,6 @@
 """``DualKinova``: the LeRobot ``Robot`` of the two Kinova Gen3 arms (``--robot.type=dual_kinova``).
 
-One ``send_action`` executes one macro action (``iim_lerobot.actions``): the whole primitive is planned
+One ``send_action`` executes one macro action (``iim_lerobot.task.actions``): the whole primitive is planned
 through IK (``planning.py``), every waypoint and every joint-trajectory sample is checked against the safety
 limits (joint limits, speed, workspace box, minimum TCP distance), and only then does anything move. A refused
 action moves nothing and raises ``UnreachableWaypointError`` (IK) or ``SafetyError`` (a limit, named in the
@@ -23,13 +23,13 @@ from functools import cached_property
 from typing import Any
 
 import numpy as np
-from iim_lerobot.actions import ACTION_DIM, ACTION_NAMES
 from iim_lerobot.geometry.camera import CameraCalibration
 from iim_lerobot.kinematics.frames import JOINT_NAMES
 from iim_lerobot.kinematics.ik import UnreachableError
 from iim_lerobot.kinematics.robot_state import STATE_NAMES
 from iim_lerobot.kinematics.safety import SafetyError
-from iim_lerobot.sim.cameras import side_view_names
+from iim_lerobot.task.actions import ACTION_DIM, ACTION_NAMES
+from iim_lerobot.task.cameras import side_view_names
 from lerobot.processor import RobotAction, RobotObservation
 from lerobot.robots.robot import Robot
 from lerobot.utils.errors import DeviceAlreadyConnectedError, DeviceNotConnectedError

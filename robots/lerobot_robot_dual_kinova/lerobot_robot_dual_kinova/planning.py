@@ -1,7 +1,7 @@
 """Backend-independent sequencing of the macro actions into arm and gripper commands (shared by sim and
 Kortex).
 
-One macro action (``iim_lerobot.actions``) becomes a :class:`Plan`: a list of :class:`ArmMove` (one or both
+One macro action (``task.actions``) becomes a :class:`Plan`: a list of :class:`ArmMove` (one or both
 arms, joint-space samples at a uniform ``dt``), :class:`GripperMove` and :class:`Capture` commands. Every
 joint target comes from the IK of ``iim_lerobot.kinematics`` and the geometry mirrors the simulated
 primitives of ``iim_lerobot.sim.world`` (lift height, release heights, place points, insertion distances are
@@ -48,11 +48,9 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
-from iim_lerobot import actions as A
 from iim_lerobot.kinematics import frames as F
 from iim_lerobot.kinematics.gripper import body_lowest_z
 from iim_lerobot.kinematics.ik import DualArmKinematics, UnreachableError
-from iim_lerobot.kinematics.robot_state import ROBOT_ARMS
 from iim_lerobot.kinematics.safety import (
     DEFAULT_LIMITS,
     SafetyError,
@@ -61,7 +59,9 @@ from iim_lerobot.kinematics.safety import (
     check_joint_trajectory,
     check_tcp_paths,
 )
-from iim_lerobot.sim.world import (
+from iim_lerobot.task import actions as A
+from iim_lerobot.task.primitives import (
+    ARMS,
     INSERT_APPROACH,
     INSERT_DEPTH,
     INSERT_LIFT_HEIGHT,
@@ -79,7 +79,6 @@ from iim_lerobot.sim.world import (
 )
 from scipy.spatial.transform import Rotation, Slerp
 
-ARMS = ROBOT_ARMS  # the order of every per-arm vector of the robot (right first)
 GRIPPER_OPEN, GRIPPER_CLOSED = 0.0, 1.0  # Kortex's gripper position convention: 0 open, 1 closed
 # Where each arm waits: tool down 40 cm above the table, just outside the top image (|x| > 0.377 m) so that it
 # neither hides the bag from C_right nor stands in the left arm's side-view sweep.
@@ -819,7 +818,7 @@ def view_joints(
 
 def main() -> int:
     """Print the reachable view positions nearest to the rig's 15 (paste them into ``VIEW_POSITIONS``)."""
-    from iim_lerobot.sim.cameras import SIDE_TARGET, side_view_positions
+    from iim_lerobot.task.cameras import SIDE_TARGET, side_view_positions
 
     rig = side_view_positions(15)
     pos, _ = search_view_positions(DualArmKinematics(), rig, SIDE_TARGET)

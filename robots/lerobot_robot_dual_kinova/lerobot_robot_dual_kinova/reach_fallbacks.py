@@ -18,8 +18,8 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
-from iim_lerobot import actions as A
 from iim_lerobot.planning.insertion import turned
+from iim_lerobot.task import actions as A
 
 # (yaw, pitch) offsets in degrees of the insertion cone searched before entering a ring from its other side,
 # nearest first; 30 deg keeps the finger within the ring's opening for the loops the expert accepts.

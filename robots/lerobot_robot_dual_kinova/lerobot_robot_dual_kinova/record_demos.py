@@ -40,7 +40,7 @@ from typing import Any
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import numpy as np  # noqa: E402
-from iim_lerobot.actions import ACTION_DIM, ACTION_NAMES  # noqa: E402
+from iim_lerobot.task.actions import ACTION_DIM, ACTION_NAMES  # noqa: E402
 
 TASK = "Knot the plastic bag: adjust it to a standing pose, insert both grippers into its handles, lift, tie"
 SIDECAR = "meta/iim_record_demos.json"
@@ -86,9 +86,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 # --------------------------------------------------------------------------------------------- features
 def environment_state_names() -> list[str]:
-    """Names of the ``observation.environment_state`` entries (layout of ``iim_lerobot.envs.state``)."""
-    from iim_lerobot.envs.state import NUM_VERTICES, STATE_DIM
-    from iim_lerobot.skeleton import KEYPOINT_NAMES
+    """Names of the ``observation.environment_state`` entries (layout of ``iim_lerobot.task.state``)."""
+    from iim_lerobot.sim.state import NUM_VERTICES, STATE_DIM
+    from iim_lerobot.task.skeleton import KEYPOINT_NAMES
 
     xyz = ("x", "y", "z")
     names = ["stage", "grasps"]

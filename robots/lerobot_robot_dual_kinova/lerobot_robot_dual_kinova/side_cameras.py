@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 from iim_lerobot.geometry.camera import CameraCalibration, intrinsics_from_fovy, save_calibrations
-from iim_lerobot.sim.cameras import SIDE_FOVY_DEG, side_view_names
+from iim_lerobot.task.cameras import SIDE_FOVY_DEG, side_view_names
 
 from .config_dual_kinova import VIEW_TARGET, DualKinovaConfig
 

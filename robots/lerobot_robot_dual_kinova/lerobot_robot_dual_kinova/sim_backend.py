@@ -25,7 +25,7 @@ from typing import TYPE_CHECKING, Any, Protocol
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import numpy as np  # noqa: E402
-from iim_lerobot.actions import ACTION_NAMES  # noqa: E402
+from iim_lerobot.task.actions import ACTION_NAMES  # noqa: E402
 
 if TYPE_CHECKING:
     from iim_lerobot.envs.plastic_bag import PlasticBagEnv
@@ -197,7 +197,7 @@ class SimBackend:
         self.last_info = {**self.last_info, "is_success": False, "refused": reason}
 
     def environment_state(self) -> np.ndarray:
-        """The env's privileged ``environment_state`` (``iim_lerobot.envs.state``) of the current state."""
+        """The env's privileged ``environment_state`` (``iim_lerobot.task.state``) of the current state."""
         if self._obs is None:
             raise RuntimeError("sim backend has no episode yet: connect the robot first")
         return np.asarray(self._obs["environment_state"], dtype=np.float32).copy()

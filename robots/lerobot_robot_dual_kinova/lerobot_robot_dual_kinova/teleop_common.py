@@ -1,5 +1,5 @@
 """What the two teleoperators share: they emit one macro-action vector per step (the layout of
-``iim_lerobot.actions``), need no calibration, take no feedback and find the connected robot at each
+``iim_lerobot.task.actions``), need no calibration, take no feedback and find the connected robot at each
 ``get_action`` (LeRobot's teleoperator API passes no observation)."""
 
 from __future__ import annotations
@@ -7,7 +7,7 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
-from iim_lerobot import actions as A
+from iim_lerobot.task import actions as A
 from lerobot.teleoperators.teleoperator import Teleoperator
 from lerobot.utils.errors import DeviceAlreadyConnectedError, DeviceNotConnectedError
 

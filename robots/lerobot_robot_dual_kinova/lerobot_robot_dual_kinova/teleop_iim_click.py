@@ -39,7 +39,7 @@ from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
-from iim_lerobot import actions as A
+from iim_lerobot.task import actions as A
 from lerobot.teleoperators.config import TeleoperatorConfig
 
 from .teleop_common import MacroActionTeleop

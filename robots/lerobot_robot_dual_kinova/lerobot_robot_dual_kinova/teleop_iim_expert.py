@@ -2,7 +2,7 @@
 
 ``get_action()`` reads the ground truth of the connected sim ``dual_kinova`` robot (found through the registry
 of ``sim_backend``, since LeRobot's teleoperator API passes no observation) and returns the expert's macro
-action (``iim_lerobot.sim.expert.expert_action_from_state``) as a dict keyed by ``ACTION_NAMES``.
+action (``iim_lerobot.expert.expert_action_from_state``) as a dict keyed by ``ACTION_NAMES``.
 
 Reachability fallbacks (``fallbacks=True``, the default): the scripted expert knows nothing of the arms, and
 some of its actions cannot be executed by them. When the robot would refuse the expert's action (IK or safety,
@@ -21,7 +21,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from iim_lerobot import actions as A
+from iim_lerobot.task import actions as A
 from lerobot.teleoperators.config import TeleoperatorConfig
 
 from .reach_fallbacks import first_accepted, reach_alternatives
@@ -31,11 +31,12 @@ from .teleop_common import MacroActionTeleop
 def adjusting_action(state: np.ndarray) -> np.ndarray:
     """The expert's adjusting move (p1 / p2 on the handles, placement rule) even when the bag stands: what to
     do when its insert-and-lift cannot be executed (the paper's standing pose must allow a valid
-    insert-and-lift). Composed of the expert's own helpers; ``iim_lerobot.sim.expert`` could expose it
+    insert-and-lift). Composed of the expert's own helpers; ``iim_lerobot.expert`` could expose it
     directly."""
-    from iim_lerobot.envs.state import decode_state
+    from iim_lerobot.expert import P2_MIN_SEPARATION, handle_grasp, top_mask
     from iim_lerobot.planning.placement import placement_side
-    from iim_lerobot.sim.expert import GRASP_BELOW, P2_MIN_SEPARATION, handle_grasp, top_mask
+    from iim_lerobot.task.primitives import GRASP_BELOW
+    from iim_lerobot.task.state import decode_state
 
     v = decode_state(state).vertices
     free = {h: g for h in ("left", "right") if (g := handle_grasp(v, h)) is not None}
@@ -62,8 +63,8 @@ def fallback_actions(vec: np.ndarray, state: np.ndarray | None = None) -> list[t
     v = np.asarray(vec, dtype=np.float32)
     out = reach_alternatives(v)
     if int(round(float(v[A.KIND]))) == A.Primitive.END and state is not None:
-        from iim_lerobot.envs.state import decode_state
-        from iim_lerobot.sim.expert import carry_back
+        from iim_lerobot.expert import carry_back
+        from iim_lerobot.task.state import decode_state
 
         back = carry_back(decode_state(state).vertices)
         if back is not None:
@@ -79,7 +80,7 @@ def fallback_actions(vec: np.ndarray, state: np.ndarray | None = None) -> list[t
 def expert_action_for(robot: Any, fallbacks: bool = True) -> tuple[np.ndarray, str]:
     """(action vector, which choice) for the robot's current ground truth; ``robot`` is a connected sim
     ``DualKinova`` (anything with ``environment_state()`` and ``refusal(vec)``)."""
-    from iim_lerobot.sim.expert import expert_action_from_state
+    from iim_lerobot.expert import expert_action_from_state
 
     state = robot.environment_state()
     vec = expert_action_from_state(state).astype(np.float32)

@@ -11,7 +11,7 @@ slice      size    content
 15:17      2       the handle ring each finger is in (right, left): 0 the mesh's ``left`` handle, 1 its
                    ``right`` one, -1 none (before insert-and-lift)
 17:74      57      the 19 skeleton keypoints in 3-D, row-major (19, 3)
-74:        3 V     every film vertex (V = NUM_VERTICES), row-major (V, 3)
+74:        3 V     every film vertex (V: the bag mesh's vertex count, ``sim.state.NUM_VERTICES``), (V, 3)
 =========  ======  ===========================================================
 
 Why 15:17: after knot action 1 both sealed tops can hang about as far from each gripper, so which loop a
@@ -25,13 +25,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from iim_lerobot.sim.bag import build_bag_mesh
-from iim_lerobot.sim.variants import BagParams
-from iim_lerobot.skeleton import NUM_KEYPOINTS
+from iim_lerobot.task.primitives import ARMS
+from iim_lerobot.task.skeleton import NUM_KEYPOINTS
 
-# The mesh topology (vertex count and index sets) is the same for every bag size.
-NUM_VERTICES = build_bag_mesh(BagParams()).points.shape[0]
-STATE_DIM = 17 + 3 * NUM_KEYPOINTS + 3 * NUM_VERTICES
+HEADER_DIM = 17 + 3 * NUM_KEYPOINTS  # everything before the vertices
 
 STAGE_ADJUST, STAGE_KNOT1, STAGE_KNOT2, STAGE_DONE = 0, 1, 2, 3
 HOOKED_CODES = {None: -1, "left": 0, "right": 1}  # ring name -> code in slice 15:17
@@ -47,21 +44,6 @@ class EnvState:
     keypoints: np.ndarray
     vertices: np.ndarray
     hooked: dict[str, str | None] = field(default_factory=lambda: {"right": None, "left": None})
-
-
-def world_state(world, stage: int = STAGE_ADJUST, grasps: int = 0) -> EnvState:
-    """The ground truth of a ``BagWorld`` as the env reports it (the env and the PBPose generator, which
-    runs the expert outside any env, share it)."""
-    return EnvState(
-        stage=stage,
-        grasps=grasps,
-        gripper_right=world.gripper_pos("right"),
-        gripper_left=world.gripper_pos("left"),
-        filler_pose=world.filler_pose(),
-        keypoints=world.keypoints_3d(),
-        vertices=world.vertices,
-        hooked={arm: world.hooked.get(arm) for arm in ("right", "left")},
-    )
 
 
 def encode_state(s: EnvState) -> np.ndarray:
@@ -89,17 +71,31 @@ def _ring_of_code(arm: str, code: float) -> str | None:
     return _RING_OF_CODE[int(code)]
 
 
-def decode_state(vec: np.ndarray) -> EnvState:
+def state_dim(num_vertices: int) -> int:
+    """Length of ``environment_state`` for a bag mesh of ``num_vertices`` vertices."""
+    return HEADER_DIM + 3 * num_vertices
+
+
+def decode_state(vec: np.ndarray, num_vertices: int | None = None) -> EnvState:
+    """The fields of an ``environment_state`` vector. With ``num_vertices`` its length must be exactly that
+    mesh's; without, any whole number of vertices after the header is read."""
     v = np.asarray(vec, dtype=np.float64).reshape(-1)
-    if v.shape != (STATE_DIM,):
-        raise ValueError(f"environment_state must have length {STATE_DIM}, got shape {np.shape(vec)}")
+    if num_vertices is not None and v.shape != (state_dim(num_vertices),):
+        raise ValueError(
+            f"environment_state must have length {state_dim(num_vertices)}, got shape {np.shape(vec)}"
+        )
+    if v.size <= HEADER_DIM or (v.size - HEADER_DIM) % 3:
+        raise ValueError(
+            f"environment_state must have {HEADER_DIM} header values and 3 per film vertex, got shape "
+            f"{np.shape(vec)}"
+        )
     return EnvState(
         stage=int(round(v[0])),
         grasps=int(round(v[1])),
         gripper_right=v[2:5],
         gripper_left=v[5:8],
         filler_pose=v[8:15],
-        keypoints=v[17:74].reshape(NUM_KEYPOINTS, 3),
-        vertices=v[74:].reshape(NUM_VERTICES, 3),
-        hooked={arm: _ring_of_code(arm, c) for arm, c in zip(("right", "left"), v[15:17], strict=True)},
+        keypoints=v[17:HEADER_DIM].reshape(NUM_KEYPOINTS, 3),
+        vertices=v[HEADER_DIM:].reshape(-1, 3),
+        hooked={arm: _ring_of_code(arm, c) for arm, c in zip(ARMS, v[15:17], strict=True)},
     )

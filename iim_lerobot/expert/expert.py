@@ -14,7 +14,23 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from iim_lerobot.actions import (
+from iim_lerobot.geometry.planes import ring_aim_point
+from iim_lerobot.kinematics.frames import KNOT_MIN_TCP_DISTANCE
+from iim_lerobot.kinematics.gripper import FINGER_RADIUS, TABLE_CLEARANCE, gripper_lowest_z
+from iim_lerobot.planning.insertion import insertion_direction, turned
+from iim_lerobot.planning.placement import placement_side
+from iim_lerobot.sim.bag import build_bag_mesh, layer_surface, layer_triangles
+from iim_lerobot.sim.state import decode_world_state
+from iim_lerobot.sim.variants import BagParams
+from iim_lerobot.sim.world import (
+    INSERT_MIN_CLEARANCE,
+    RING_MIN_AREA,
+    ring_geometry,
+    segment_film_hit,
+    standing_pose,
+)
+from iim_lerobot.task import cameras as rig
+from iim_lerobot.task.actions import (
     GOAL,
     WORKSPACE_HIGH,
     WORKSPACE_LOW,
@@ -25,32 +41,20 @@ from iim_lerobot.actions import (
     R,
     encode,
 )
-from iim_lerobot.envs.state import STAGE_ADJUST, STAGE_KNOT1, STAGE_KNOT2, decode_state
-from iim_lerobot.geometry.planes import ring_aim_point
-from iim_lerobot.kinematics.frames import KNOT_MIN_TCP_DISTANCE
-from iim_lerobot.kinematics.gripper import FINGER_RADIUS, TABLE_CLEARANCE, gripper_lowest_z
-from iim_lerobot.planning.insertion import insertion_direction, turned
-from iim_lerobot.planning.placement import placement_side
-from iim_lerobot.sim import cameras as rig
-from iim_lerobot.sim.bag import build_bag_mesh, layer_surface, layer_triangles
-from iim_lerobot.sim.variants import BagParams
-from iim_lerobot.sim.world import (
+from iim_lerobot.task.primitives import (
+    GRASP_BELOW,
     INSERT_APPROACH,
     INSERT_DEPTH,
-    INSERT_MIN_CLEARANCE,
     KNOT_APPROACH,
     KNOT_BACK_OFF,
     KNOT_DRAW,
+    KNOT_GRASP_OFFSETS,
     PLACE_POINTS,
-    RING_MIN_AREA,
-    ring_geometry,
-    segment_film_hit,
-    standing_pose,
 )
-from iim_lerobot.skeleton import KEYPOINT_INDEX, RINGS
+from iim_lerobot.task.skeleton import KEYPOINT_INDEX, RINGS
+from iim_lerobot.task.state import STAGE_ADJUST, STAGE_KNOT1, STAGE_KNOT2
 
 _MESH = build_bag_mesh(BagParams())  # topology only: identical for every bag size
-GRASP_BELOW = 0.01  # the fingertips close this far below the film they aim at
 P2_MIN_SEPARATION = 0.12
 LOW_RING_MIN_Z = 0.04  # a loop that flopped lower than standing_pose's 0.10 m is still entered from the side
 WORKSPACE_MARGIN = 0.002
@@ -247,12 +251,6 @@ def knot1_clearance(goals: np.ndarray, gripper_left: np.ndarray) -> np.ndarray:
     return np.minimum(np.minimum(approach, draw), back_off)
 
 
-# The knot's standard grasp points: where the wanted layer hangs on average relative to the gripper that
-# holds its handle (knot action 1: the left handle's rear layer, from the left TCP in the knot pose; action 2:
-# the right handle's front layer, from the right TCP after action 1). Measured 2026-12-13 as the mean goal of
-# the expert's earlier rule (the layers' mid keypoints) over 210 in-air starts at the 0.5 m knot height;
-# HKT's fixed program goes to exactly these points.
-KNOT_GRASP_OFFSETS = (0.044, -0.002, -0.023, -0.025, 0.001, -0.022)
 
 
 def knot1_goal(vertices: np.ndarray, left_ring: str, gripper_left: np.ndarray) -> np.ndarray:
@@ -311,7 +309,7 @@ def carry_back(vertices: np.ndarray) -> MacroAction | None:
 
 
 def expert_action(state_vec: np.ndarray, rng: np.random.Generator | None = None) -> MacroAction:
-    s = decode_state(state_vec)
+    s = decode_world_state(state_vec)
     v = s.vertices
     if s.stage in (STAGE_KNOT1, STAGE_KNOT2):
         # The paper's left / right handle is the one each gripper holds, whatever the mesh calls it: the state
@@ -360,7 +358,7 @@ def expert_action(state_vec: np.ndarray, rng: np.random.Generator | None = None)
 
 
 def expert_action_from_state(state: np.ndarray) -> np.ndarray:
-    """Flat action vector (see ``iim_lerobot.actions``) for one ``environment_state`` row."""
+    """Flat action vector (see ``iim_lerobot.task.actions``) for one ``environment_state`` row."""
     v = encode(expert_action(state))
     for sl in (R, L, GOAL):  # a bag at the edge of the view is grasped at the edge of the workspace
         v[sl] = np.clip(v[sl], WORKSPACE_LOW, WORKSPACE_HIGH)
@@ -372,8 +370,9 @@ def expert_adjust(world, max_grasps: int) -> tuple[int, MacroAction | None]:
     PBPose generator): pick-and-place until the expert declares the end, at most ``max_grasps`` of them.
     Returns the pick-and-places executed and the end action, which is None when the expert had not
     declared the end after ``max_grasps`` or the world became unhealthy."""
-    from iim_lerobot.actions import decode
-    from iim_lerobot.envs.state import encode_state, world_state
+    from iim_lerobot.sim.state import world_state
+    from iim_lerobot.task.actions import decode
+    from iim_lerobot.task.state import encode_state
 
     for k in range(max_grasps + 1):
         if not world.health.ok:
