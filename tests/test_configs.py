@@ -10,7 +10,7 @@ import pytest
 from lerobot.configs.eval import EvalPipelineConfig
 from lerobot.configs.train import TrainPipelineConfig
 from lerobot.utils.import_utils import register_third_party_plugins
-from lerobot_policy_iim.configuration_iim import BASELINE_PARTS
+from lerobot_policy_iim.iim.configuration_iim import BASELINE_PARTS
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 register_third_party_plugins()

@@ -13,9 +13,7 @@ from iim_lerobot.task.state import decode_state
 
 SMALL = {"side_views": 3, "top_size": (48, 64), "side_size": (48, 64), "wrist_size": (48, 64)}
 
-# Seed of the full-task expert episode (white bag, side_views=3). With the current world the expert's
-# adjust-task ASR on white seeds 0..9 was 9/10 (seed 6 failed); seed 4 needs one p2 and is quick. A
-# random-pick policy does not reach standing on it (it did on seed 3: the relaxed ring rule lets luck in).
+# Seed of the full-task expert episodes (white bag, side_views=3): one that needs a p2 and is quick here.
 EXPERT_SEED = 4
 
 
@@ -79,7 +77,8 @@ def test_the_knot_task_starts_where_the_whole_task_knots():
     from iim_lerobot.kinematics.frames import KNOT_MIN_TCP_DISTANCE
     from iim_lerobot.kinematics.gripper import FINGER_RADIUS
     from iim_lerobot.sim.bag import layer_triangles
-    from iim_lerobot.sim.world import FILM_RADIUS, KNOT_TOLERANCE
+    from iim_lerobot.sim.primitives import KNOT_TOLERANCE
+    from iim_lerobot.sim.scene import FILM_RADIUS
     from iim_lerobot.task.cameras import knot_wrist_calibrations
     from iim_lerobot.task.primitives import INSERT_DEPTH, KNOT_GRASP_OFFSETS
     from iim_lerobot.task.state import STAGE_KNOT1, STAGE_KNOT2
@@ -182,16 +181,42 @@ def test_the_knot_task_starts_where_the_whole_task_knots():
 
 
 def test_expert_actions_are_accepted_by_the_env():
-    """Every action the expert emits must be valid for the env (seed 2 once hit a rejected p2 at step 3)."""
+    """Every action the expert emits fits the env's stage (the env reports a refusal as
+    ``info["invalid_action"]``), and its episodes progress: each grasp is counted, the stage never goes
+    back, every episode ends within the step limit, and the knot stages are reached and their actions
+    accepted too. Seed 2 takes several grasps, a p2 after p1s among them: the p2 the grasp-separation rule
+    can refuse."""
+    from iim_lerobot.envs.plastic_bag import MAX_STEPS
+    from iim_lerobot.task.state import STAGE_ADJUST, STAGE_KNOT1
+
+    max_steps = MAX_STEPS["full"]
     env = gym.make("iim/PlasticBag-v0", bag="white", **SMALL)
+    reached_knot = {}
     try:
-        obs, _ = env.reset(seed=2)
-        for _ in range(3):
-            obs, _, terminated, truncated, _ = env.step(expert_action_from_state(obs["environment_state"]))
-            if terminated or truncated:
-                break
+        for seed in (0, 2):
+            obs, info = env.reset(seed=seed)
+            assert info["stage"] == STAGE_ADJUST and info["grasps"] == 0
+            stages, terminated, kinds = [STAGE_ADJUST], False, []
+            for step in range(max_steps):
+                action = expert_action_from_state(obs["environment_state"])
+                kind = A.decode(action).kind
+                kinds.append(kind.name)
+                grasps = info["grasps"]
+                obs, _, terminated, truncated, info = env.step(action)
+                refusal = info.get("invalid_action")
+                assert refusal is None, f"seed {seed} step {step}: the env refused {kind.name}: {refusal}"
+                assert info["primitive"] == kind.name
+                assert info["grasps"] == grasps + (kind in (A.Primitive.P1, A.Primitive.P2)), kinds
+                if terminated or truncated:
+                    break
+                assert info["stage"] >= stages[-1], f"seed {seed}: stage went back after {kinds}"
+                stages.append(info["stage"])
+            assert terminated, f"seed {seed}: not ended after {max_steps} steps ({kinds})"
+            reached_knot[seed] = max(stages) >= STAGE_KNOT1 or info["is_success"]
     finally:
         env.close()
+    # the expert leaves the adjusting stage on most drops: neither of two doing so points at a broken expert
+    assert any(reached_knot.values()), f"no episode reached the knot stages: {reached_knot}"
 
 
 def test_random_picks_do_not_reach_standing():

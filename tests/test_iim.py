@@ -1,4 +1,4 @@
-"""``iim``: the whole loop from observations (stage logic, baselines as switches, bundle save / load,
+"""``iim``: the whole loop from observations (stage logic, the baselines as strategies, bundle save / load,
 feature errors) with small untrained parts; the trained loop runs in ``test_table1.py``."""
 
 from __future__ import annotations
@@ -6,13 +6,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from lerobot_policy_iim.configuration_iim import IIMConfig
-from lerobot_policy_iim.configuration_iim_gcn import IIMGcnConfig
-from lerobot_policy_iim.configuration_iim_keypoint import IIMKeypointConfig
-from lerobot_policy_iim.configuration_iim_primitive import IIMPrimitiveConfig
-from lerobot_policy_iim.configuration_iim_sam import IIMSamConfig
-from lerobot_policy_iim.configuration_iim_vbe import IIMVbeConfig
-from lerobot_policy_iim.modeling_iim import IIMPolicy, encode_part_config, plan_end_step, save_bundle
+from lerobot_policy_iim.gcn.configuration_iim_gcn import IIMGcnConfig
+from lerobot_policy_iim.iim.configuration_iim import IIMConfig
+from lerobot_policy_iim.iim.modeling_iim import IIMPolicy, encode_part_config, plan_end_step, save_bundle
+from lerobot_policy_iim.keypoint.configuration_iim_keypoint import IIMKeypointConfig
+from lerobot_policy_iim.primitive.configuration_iim_primitive import IIMPrimitiveConfig
+from lerobot_policy_iim.sam.configuration_iim_sam import IIMSamConfig
+from lerobot_policy_iim.vbe.configuration_iim_vbe import IIMVbeConfig
 
 from iim_lerobot.perception.segmentation import segment_bag
 from iim_lerobot.planning import grasp_selection as gs
@@ -134,7 +134,7 @@ def test_di_ends_at_once_and_the_grasp_budget_forces_the_end() -> None:
 
 
 def test_an_end_step_that_lifted_nothing_is_followed_by_an_adjusting_pick() -> None:
-    from lerobot_policy_iim.modeling_iim import EpisodeMemory
+    from lerobot_policy_iim.iim.modeling_iim import EpisodeMemory
 
     end = encode(MacroAction(Primitive.END, R=np.array([0.1, 0.0, 0.1]), L=np.array([-0.1, 0.0, 0.1]),
                              n_R=np.array([0.0, 1.0, 0.0]), n_L=np.array([0.0, 1.0, 0.0])))  # fmt: skip
@@ -156,7 +156,7 @@ def test_an_end_step_that_lifted_nothing_is_followed_by_an_adjusting_pick() -> N
 
 
 def test_a_pick_the_robot_refused_is_not_chosen_again_from_the_same_view() -> None:
-    from lerobot_policy_iim.modeling_iim import EpisodeMemory
+    from lerobot_policy_iim.iim.modeling_iim import EpisodeMemory
 
     pol, mem = make_policy("iim"), EpisodeMemory()
     top = np.full((*TOP_SIZE, 3), 90, np.uint8)
@@ -184,6 +184,50 @@ def test_bundle_round_trip_reproduces_the_decisions(tmp_path) -> None:
     assert sd.keys() == sd2.keys() and all(torch.equal(sd[k], sd2[k]) for k in sd)
     obs = observation(held=False, seed=3)
     np.testing.assert_array_equal(pol.select_action(obs).numpy(), back.select_action(obs).numpy())
+
+
+def test_each_row_of_table_1_is_its_strategies_and_their_parts() -> None:
+    from lerobot_policy_iim.iim import strategies as st
+    from lerobot_policy_iim.iim.configuration_iim import BASELINE_PARTS, ROWS, Row
+    from lerobot_policy_iim.iim.modeling_iim import EpisodeMemory
+
+    want = {  # (progress, pick, knot goal) of each row of the paper's Table 1
+        "iim": (st.GcnProgress, st.SamPick, st.LearnedKnotGoal),
+        "di": (st.NoProgress, st.NoPick, st.LearnedKnotGoal),
+        "rp": (st.GcnProgress, st.RandomPick, st.LearnedKnotGoal),
+        "vbe_s": (st.SideVbeProgress, st.SamPick, st.LearnedKnotGoal),
+        "vbe_t": (st.TopVbeProgress, st.SamPick, st.LearnedKnotGoal),
+        "hkt": (st.GcnProgress, st.SamPick, st.FixedKnotGoal),
+    }
+    assert {name: row.strategies for name, row in ROWS.items()} == want
+    assert BASELINE_PARTS == {
+        "iim": ("keypoint", "gcn", "sam", "primitive"),
+        "di": ("keypoint", "primitive"),
+        "rp": ("keypoint", "gcn", "primitive"),
+        "vbe_s": ("keypoint", "vbe", "sam", "primitive"),
+        "vbe_t": ("keypoint", "vbe", "sam", "primitive"),
+        "hkt": ("keypoint", "gcn", "sam"),
+    }
+    assert (st.SideVbeProgress.view, st.TopVbeProgress.view) == ("side", "top")
+    for name in ROWS:
+        pol = make_policy(name)
+        assert tuple(pol.parts) == BASELINE_PARTS[name] == pol.config.needed_parts
+        got = (pol.progress_strategy, pol.pick_strategy, pol.knot_strategy)
+        assert tuple(type(s) for s in got) == want[name]
+    # DI alone never adjusts: no pick after an end step that lifted nothing, no top view read
+    assert [name for name, row in ROWS.items() if not row.strategies[0].adjusts] == ["di"]
+    assert [name for name, row in ROWS.items() if not row.strategies[1].reads_top_view] == ["di"]
+    obs = {k: v[0] for k, v in observation(held=False).items() if k != "observation.images.top"}
+    _, info = make_policy("di").decide(obs, EpisodeMemory())
+    assert info["kind"] == "END"
+    with pytest.raises(KeyError, match="observation.images.top"):
+        make_policy("iim").decide(obs, EpisodeMemory())
+    with pytest.raises(ValueError, match="never picks"):
+        make_policy("di").decide({k: v[0] for k, v in observation(held=False).items()}, EpisodeMemory(), 0)
+    with pytest.raises(ValueError, match="never asks for picks"):
+        Row(progress="none", pick="sam", knot="learned")
+    with pytest.raises(ValueError, match="pick='phi'"):
+        Row(progress="gcn", pick="phi", knot="learned")
 
 
 def test_errors_name_what_is_wrong() -> None:
@@ -300,7 +344,7 @@ def test_p2_grasps_closer_than_two_jaws_fall_back_to_p1(gap_px: int, kind: Primi
 
 
 def test_end_step_skeleton_error_ignores_mirror_labellings() -> None:
-    from lerobot_policy_iim.end_step import skeleton_error_mm
+    from iim_experiments.end_step import skeleton_error_mm
 
     from iim_lerobot.task.skeleton import SYMMETRY_PERMUTATIONS
 

@@ -11,9 +11,9 @@ import torch
 from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.policies.factory import make_pre_post_processors
 from lerobot.utils.constants import ACTION
-from lerobot_policy_iim.configuration_iim_gcn import KEYPOINTS_KEY, IIMGcnConfig
-from lerobot_policy_iim.modeling_iim_gcn import IIMGcnPolicy, normalized_adjacency
-from lerobot_policy_iim.processor_iim_gcn import make_iim_gcn_pre_post_processors
+from lerobot_policy_iim.gcn.configuration_iim_gcn import KEYPOINTS_KEY, IIMGcnConfig
+from lerobot_policy_iim.gcn.modeling_iim_gcn import IIMGcnPolicy, normalized_adjacency
+from lerobot_policy_iim.gcn.processor_iim_gcn import make_iim_gcn_pre_post_processors
 
 from iim_lerobot.task.actions import ACTION_DIM
 from iim_lerobot.task.cameras import SIDE_SIZE

@@ -16,11 +16,11 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 import numpy as np
 import pytest
 import torch
+from iim_experiments.eval_keypoints import keypoint_metrics, mean_pose, predict, train_detector
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.configs.types import FeatureType, PolicyFeature
-from lerobot_policy_iim.configuration_iim_keypoint import IIMKeypointConfig
-from lerobot_policy_iim.eval_keypoints import keypoint_metrics, mean_pose, predict, train_detector
-from lerobot_policy_iim.modeling_iim_keypoint import IIMKeypointPolicy, RealNVP, rle_nll
+from lerobot_policy_iim.keypoint.configuration_iim_keypoint import IIMKeypointConfig
+from lerobot_policy_iim.keypoint.modeling_iim_keypoint import IIMKeypointPolicy, RealNVP, rle_nll
 
 from iim_lerobot.perception.pbpose import PBPoseConfig, load_arrays, read_sidecar, write_dataset
 
@@ -180,7 +180,7 @@ def test_inference_shapes_one_image_and_15_views() -> None:
 def test_integral_head_puts_a_peaked_map_at_its_cell_centre(stride: int) -> None:
     """The soft-argmax's grid: a score map peaked in cell (row i, col j) gives the centre of the input
     pixels that cell covers at the head's stride, (stride * j + stride / 2) / width - 0.5."""
-    from lerobot_policy_iim.modeling_iim_keypoint import KeypointNet
+    from lerobot_policy_iim.keypoint.modeling_iim_keypoint import KeypointNet
 
     net = KeypointNet(_config(head_stride=stride)).eval()
     h, w = SIZE[0] // stride, SIZE[1] // stride
@@ -268,7 +268,7 @@ def test_lerobot_train_makes_a_checkpoint_that_loads_and_predicts(small_root: Pa
 
 
 def test_eval_command_reports_both_heads(small_root: Path, tmp_path: Path) -> None:
-    from lerobot_policy_iim import eval_keypoints
+    from iim_experiments import eval_keypoints
 
     report_path = tmp_path / "report.json"
     rc = eval_keypoints.main(

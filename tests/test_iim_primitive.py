@@ -12,13 +12,13 @@ import torch
 from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.policies.factory import make_pre_post_processors
 from lerobot.utils.constants import ACTION
-from lerobot_policy_iim.configuration_iim_primitive import (
+from lerobot_policy_iim.primitive.configuration_iim_primitive import (
     WRIST_LEFT_KEY,
     WRIST_RIGHT_KEY,
     IIMPrimitiveConfig,
 )
-from lerobot_policy_iim.modeling_iim_primitive import IIMPrimitivePolicy, mean_knot_goals
-from lerobot_policy_iim.processor_iim_primitive import make_iim_primitive_pre_post_processors
+from lerobot_policy_iim.primitive.modeling_iim_primitive import IIMPrimitivePolicy, mean_knot_goals
+from lerobot_policy_iim.primitive.processor_iim_primitive import make_iim_primitive_pre_post_processors
 
 from iim_lerobot.task.actions import ACTION_DIM, GOAL, Primitive
 

@@ -16,8 +16,8 @@ import pytest
 import torch
 from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.utils.constants import ACTION
-from lerobot_policy_iim.configuration_iim_sam import TOP_IMAGE_KEY, IIMSamConfig
-from lerobot_policy_iim.modeling_iim_sam import IIMSamPolicy, grasp_targets
+from lerobot_policy_iim.sam.configuration_iim_sam import TOP_IMAGE_KEY, IIMSamConfig
+from lerobot_policy_iim.sam.modeling_iim_sam import IIMSamPolicy, grasp_targets
 
 from iim_lerobot.planning import grasp_selection as gs
 from iim_lerobot.task.actions import ACTION_DIM, ACTION_NAMES, PlaceSide, Primitive, decode

@@ -11,9 +11,9 @@ import torch
 from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.policies.factory import get_policy_class, make_pre_post_processors
 from lerobot.utils.constants import ACTION
-from lerobot_policy_iim.configuration_iim_vbe import TOP_KEY, IIMVbeConfig, side_keys
-from lerobot_policy_iim.modeling_iim_vbe import IIMVbePolicy, shrink_views
-from lerobot_policy_iim.processor_iim_vbe import make_iim_vbe_pre_post_processors
+from lerobot_policy_iim.vbe.configuration_iim_vbe import TOP_KEY, IIMVbeConfig, side_keys
+from lerobot_policy_iim.vbe.modeling_iim_vbe import IIMVbePolicy, shrink_views
+from lerobot_policy_iim.vbe.processor_iim_vbe import make_iim_vbe_pre_post_processors
 
 from iim_lerobot.task.actions import ACTION_DIM
 from iim_lerobot.task.cameras import NUM_SIDE_VIEWS, SIDE_SIZE, TOP_SIZE

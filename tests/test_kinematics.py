@@ -228,7 +228,7 @@ def test_safety_refuses_tcp_outside_the_box_and_too_close():
 
 
 def test_reachability_map_and_png(tmp_path: Path, capsys):
-    from iim_lerobot.kinematics import reachability
+    from iim_experiments import reachability
 
     assert reachability.main(["--out", str(tmp_path / "r.png"), "--step", "0.25"]) == 0
     out = capsys.readouterr().out

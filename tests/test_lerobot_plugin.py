@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import os
 import shutil
@@ -25,19 +24,6 @@ from iim_lerobot.task.actions import ACTION_DIM
 torch.set_num_threads(1)
 REPO = Path(__file__).resolve().parents[1]
 VENV_BIN = Path(sys.executable).parent
-
-
-def _env_package_available() -> bool:
-    """True once ``iim_lerobot/envs/__init__.py`` exists (an empty folder is only a namespace package)."""
-    try:
-        spec = importlib.util.find_spec("iim_lerobot.envs")
-    except ImportError:
-        return False
-    return spec is not None and spec.origin is not None
-
-
-ENV_AVAILABLE = _env_package_available()
-needs_env = pytest.mark.skipif(not ENV_AVAILABLE, reason="iim_lerobot.envs is not importable yet")
 
 
 def _subprocess_env() -> dict[str, str]:
@@ -66,15 +52,15 @@ def test_plugin_is_discovered_through_lerobot_registries() -> None:
     assert out.returncode == 0, out.stderr[-3000:]
     assert out.stdout.split() == [
         "lerobot_policy_iim.env_config",
-        "lerobot_policy_iim.configuration_iim_oracle",
+        "lerobot_policy_iim.oracle.configuration_iim_oracle",
         "IIMOraclePolicy",
     ]
 
 
 def test_registry_resolves_in_process() -> None:
     import lerobot_policy_iim  # noqa: F401
-    from lerobot_policy_iim.configuration_iim_oracle import IIMOracleConfig
     from lerobot_policy_iim.env_config import PlasticBagEnv
+    from lerobot_policy_iim.oracle.configuration_iim_oracle import IIMOracleConfig
 
     assert EnvConfig.get_choice_class("plastic_bag") is PlasticBagEnv
     assert PreTrainedConfig.get_choice_class("iim_oracle") is IIMOracleConfig
@@ -98,7 +84,6 @@ def test_bag_json_is_parsed_and_bad_json_is_refused() -> None:
         parse_bag('{"variant": "red",')
 
 
-@needs_env
 def test_env_config_features_and_gym_kwargs() -> None:
     from lerobot.envs.utils import env_to_policy_features
     from lerobot_policy_iim.env_config import PlasticBagEnv
@@ -123,7 +108,7 @@ def test_env_config_features_and_gym_kwargs() -> None:
 
 
 def _oracle_config(state_dim: int = 6):
-    from lerobot_policy_iim.configuration_iim_oracle import IIMOracleConfig
+    from lerobot_policy_iim.oracle.configuration_iim_oracle import IIMOracleConfig
 
     return IIMOracleConfig(
         device="cpu",
@@ -133,8 +118,8 @@ def _oracle_config(state_dim: int = 6):
 
 
 def test_oracle_is_not_trainable_and_needs_the_state() -> None:
-    from lerobot_policy_iim.configuration_iim_oracle import IIMOracleConfig
-    from lerobot_policy_iim.modeling_iim_oracle import IIMOraclePolicy
+    from lerobot_policy_iim.oracle.configuration_iim_oracle import IIMOracleConfig
+    from lerobot_policy_iim.oracle.modeling_iim_oracle import IIMOraclePolicy
 
     policy = IIMOraclePolicy(_oracle_config())
     assert list(policy.parameters()) == []
@@ -148,7 +133,7 @@ def test_oracle_is_not_trainable_and_needs_the_state() -> None:
 
 def test_oracle_save_and_reload_with_processors(tmp_path: Path) -> None:
     from lerobot.policies.factory import make_pre_post_processors
-    from lerobot_policy_iim.modeling_iim_oracle import IIMOraclePolicy
+    from lerobot_policy_iim.oracle.modeling_iim_oracle import IIMOraclePolicy
 
     cfg = _oracle_config()
     policy = IIMOraclePolicy(cfg)
@@ -175,11 +160,10 @@ def test_oracle_save_and_reload_with_processors(tmp_path: Path) -> None:
     assert torch.equal(action, torch.ones(1, ACTION_DIM))
 
 
-@needs_env
 def test_oracle_select_action_matches_expert() -> None:
     import gymnasium as gym
     import numpy as np
-    from lerobot_policy_iim.modeling_iim_oracle import IIMOraclePolicy
+    from lerobot_policy_iim.oracle.modeling_iim_oracle import IIMOraclePolicy
 
     import iim_lerobot.envs  # noqa: F401
     from iim_lerobot.expert import expert_action_from_state
@@ -199,7 +183,6 @@ def test_oracle_select_action_matches_expert() -> None:
     np.testing.assert_allclose(action[0].numpy(), expert_action_from_state(state), rtol=1e-6, atol=1e-6)
 
 
-@needs_env
 def test_lerobot_eval_runs_the_oracle(tmp_path: Path) -> None:
     exe = VENV_BIN / "lerobot-eval"
     cmd = [str(exe) if exe.exists() else shutil.which("lerobot-eval") or "lerobot-eval"]

@@ -52,7 +52,7 @@ def test_lerobot_record_with_the_sim_robot_and_the_expert_teleop(tmp_path: Path)
     cmd = [
         str(VENV_BIN / "lerobot-record"),
         "--robot.type=dual_kinova",
-        "--robot.backend=sim",
+        "--robot.backend.type=sim",
         "--robot.side_views=3",
         *[
             f"--robot.{k}_{d}={v}"
@@ -139,9 +139,10 @@ def test_lerobot_record_runs_an_iim_bundle_on_the_sim_robot(tmp_path: Path) -> N
     from lerobot.policies.factory import make_pre_post_processors
     from lerobot.utils.constants import OBS_STATE
     from lerobot.utils.control_utils import predict_action
-    from lerobot_policy_iim.modeling_iim import IIMPolicy, save_bundle
+    from lerobot_policy_iim.iim.modeling_iim import IIMPolicy, save_bundle
     from lerobot_robot_dual_kinova import DualKinova, DualKinovaConfig, side_cameras
-    from lerobot_robot_dual_kinova.planning import READY_TCP
+    from lerobot_robot_dual_kinova.config_dual_kinova import SimBackendConfig
+    from lerobot_robot_dual_kinova.planner import READY_TCP
     from test_iim import make_policy
 
     from iim_lerobot.task.actions import Primitive
@@ -154,8 +155,8 @@ def test_lerobot_record_runs_an_iim_bundle_on_the_sim_robot(tmp_path: Path) -> N
     cmd = [
         str(VENV_BIN / "lerobot-record"),
         "--robot.type=dual_kinova",
-        "--robot.backend=sim",
-        "--robot.seed=5",
+        "--robot.backend.type=sim",
+        "--robot.backend.seed=5",
         "--robot.reach_fallbacks=true",
         "--robot.on_refusal=end_episode",
         f"--policy.path={bundle}",
@@ -173,7 +174,7 @@ def test_lerobot_record_runs_an_iim_bundle_on_the_sim_robot(tmp_path: Path) -> N
     assert ds.features["observation.state"]["shape"] == (14,)
     recorded = np.asarray(ds.hf_dataset[0]["action"], dtype=np.float32)
 
-    robot = DualKinova(DualKinovaConfig(id="test_iim_on_robot", seed=5))
+    robot = DualKinova(DualKinovaConfig(id="test_iim_on_robot", backend=SimBackendConfig(seed=5)))
     robot.connect()
     try:
         obs = robot.get_observation()

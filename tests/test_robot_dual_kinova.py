@@ -14,8 +14,12 @@ import time
 os.environ.setdefault("MUJOCO_GL", "egl")  # before anything imports mujoco
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
+from dataclasses import dataclass
+
+import draccus
 import numpy as np
 import pytest
+from draccus.utils import DecodingError
 from lerobot.cameras.realsense.configuration_realsense import RealSenseCameraConfig
 from lerobot.robots.config import RobotConfig
 from lerobot.robots.utils import make_robot_from_config
@@ -29,7 +33,12 @@ from lerobot_robot_dual_kinova import (
     IimExpertTeleop,
     IimExpertTeleopConfig,
 )
-from lerobot_robot_dual_kinova.config_dual_kinova import VIEW_POSITIONS, VIEW_TARGET
+from lerobot_robot_dual_kinova.config_dual_kinova import (
+    VIEW_POSITIONS,
+    VIEW_TARGET,
+    KortexBackendConfig,
+    SimBackendConfig,
+)
 from lerobot_robot_dual_kinova.dual_kinova import STATE_NAMES
 from lerobot_robot_dual_kinova.kortex_backend import (
     KORTEX_INSTALL,
@@ -37,7 +46,8 @@ from lerobot_robot_dual_kinova.kortex_backend import (
     base_pose_to_tcp,
     tcp_to_base_pose,
 )
-from lerobot_robot_dual_kinova.planning import PrimitivePlanner, UnreachableWaypointError, view_joints
+from lerobot_robot_dual_kinova.planner import PrimitivePlanner
+from lerobot_robot_dual_kinova.plans import UnreachableWaypointError
 from lerobot_robot_dual_kinova.reach_fallbacks import INSERT_CONE_DEG
 from lerobot_robot_dual_kinova.teleop_iim_click import (
     ClickState,
@@ -48,6 +58,7 @@ from lerobot_robot_dual_kinova.teleop_iim_click import (
     window_backend,
 )
 from lerobot_robot_dual_kinova.teleop_iim_expert import expert_action_for, fallback_actions
+from lerobot_robot_dual_kinova.view_search import view_joints
 
 from iim_lerobot.kinematics.ik import DualArmKinematics
 from iim_lerobot.kinematics.safety import SafetyError
@@ -60,6 +71,11 @@ SMALL = dict(
 )
 
 
+def _realsense() -> dict[str, RealSenseCameraConfig]:
+    """The two wrist D435i configs the kortex backend requires (by serial: no device lookup)."""
+    return {k: RealSenseCameraConfig(s, fps=30, width=640, height=480) for k, s in SERIALS.items()}
+
+
 def _action(kind: A.Primitive, **fields) -> np.ndarray:
     return A.encode(A.MacroAction(kind, **fields))
 
@@ -70,7 +86,7 @@ def _as_dict(vec: np.ndarray) -> dict[str, float]:
 
 @pytest.fixture(scope="module")
 def sim_robot():
-    robot = DualKinova(DualKinovaConfig(id="test_sim", seed=3, **SMALL))
+    robot = DualKinova(DualKinovaConfig(id="test_sim", backend=SimBackendConfig(seed=3), **SMALL))
     robot.connect()
     yield robot
     if robot.is_connected:
@@ -178,7 +194,7 @@ def test_the_knot_and_the_way_home_from_it_use_the_knot_gripper_distance() -> No
 
 
 def test_a_refused_way_home_in_sim_puts_the_arms_at_ready(monkeypatch: pytest.MonkeyPatch) -> None:
-    robot = DualKinova(DualKinovaConfig(id="test_home", seed=5, **SMALL))
+    robot = DualKinova(DualKinovaConfig(id="test_home", backend=SimBackendConfig(seed=5), **SMALL))
     robot.connect()
     try:
         bent = {arm: q + 0.2 for arm, q in robot.q.items()}
@@ -191,11 +207,13 @@ def test_a_refused_way_home_in_sim_puts_the_arms_at_ready(monkeypatch: pytest.Mo
         robot.reset_episode(6)  # logged; the kinematic sim arms go to ready, a new bag is dropped
         for arm in ("right", "left"):
             assert np.allclose(robot.q[arm], robot.planner.ready_q[arm])
-        robot.config.backend = "kortex"  # a real arm raises instead: a person jogs it
+        sim = robot.config.backend
+        # a real arm raises instead: a person jogs it
+        robot.config.backend = KortexBackendConfig(cameras=_realsense())
         robot.q = bent
         with pytest.raises(SafetyError, match="workspace box"):
             robot.reset_episode(7)
-        robot.config.backend = "sim"
+        robot.config.backend = sim
     finally:
         robot.disconnect()
 
@@ -296,7 +314,7 @@ def test_reach_fallbacks_execute_the_first_accepted_alternative_of_a_refused_ins
     from iim_lerobot.kinematics.robot_state import agent_pos_from_robot_state
     from iim_lerobot.task.state import STAGE_ADJUST, STAGE_KNOT1
 
-    robot = DualKinova(DualKinovaConfig(id="test_reach", seed=0, **SMALL))
+    robot = DualKinova(DualKinovaConfig(id="test_reach", **SMALL))
     robot.connect()
     try:
         # A bag set down standing: the expert's insert-and-lift brings the two TCPs too close as it lifts.
@@ -340,7 +358,7 @@ def test_reach_fallbacks_execute_the_first_accepted_alternative_of_a_refused_ins
         assert pos[6:].tolist() == [1.0, 1.0]
         # iim-benchmark end-step --robot replays a stored state: the arms back at ready, the bag back down,
         # the env adjusting again (a knot-stage env would refuse the end step), the same outcome twice
-        from lerobot_policy_iim.end_step import robot_end_step
+        from iim_experiments.end_step import robot_end_step
 
         for _ in range(2):
             assert robot_end_step(robot, snap, vec) == (accepted[0], True)
@@ -409,8 +427,7 @@ class FakeCamera:
 
 
 def test_kortex_sequencing_against_a_recording_fake_client() -> None:
-    cams = {k: RealSenseCameraConfig(s, fps=30, width=640, height=480) for k, s in SERIALS.items()}
-    cfg = DualKinovaConfig(id="test_kortex", backend="kortex", cameras=cams, **SMALL)
+    cfg = DualKinovaConfig(id="test_kortex", backend=KortexBackendConfig(cameras=_realsense()), **SMALL)
     robot = DualKinova(cfg)
     kin, log = DualArmKinematics(), []
     start = {
@@ -477,18 +494,47 @@ def test_kortex_sequencing_against_a_recording_fake_client() -> None:
 
 
 def test_on_refusal_choices_per_backend() -> None:
-    cams = {k: RealSenseCameraConfig(s, fps=30, width=640, height=480) for k, s in SERIALS.items()}
-    assert DualKinovaConfig(backend="kortex", cameras=cams, on_refusal="skip").on_refusal == "skip"
+    kortex = KortexBackendConfig(cameras=_realsense())
+    assert DualKinovaConfig(backend=kortex, on_refusal="skip").on_refusal == "skip"
     with pytest.raises(ValueError, match="on_refusal=end_episode is for the sim backend"):
-        DualKinovaConfig(backend="kortex", cameras=cams, on_refusal="end_episode")
+        DualKinovaConfig(backend=kortex, on_refusal="end_episode")
     with pytest.raises(ValueError, match=r"robot.on_refusal='ignore' must be one of \('raise', 'skip'"):
         DualKinovaConfig(on_refusal="ignore")
 
 
+def test_the_backend_is_a_draccus_choice_with_its_own_fields_and_sim_by_default() -> None:
+    @dataclass
+    class Cli:
+        robot: RobotConfig
+
+    def parse(*args: str) -> DualKinovaConfig:
+        return draccus.parse(Cli, args=["--robot.type=dual_kinova", *args]).robot
+
+    assert isinstance(parse().backend, SimBackendConfig) and parse().backend.type == "sim"
+    sim = parse("--robot.backend.type=sim", "--robot.backend.bag=red", "--robot.backend.seed=4")
+    assert (sim.backend.bag, sim.backend.seed, sim.backend.auto_reset, sim.is_sim) == ("red", 4, True, True)
+    cam = "type: intelrealsense, width: 640, height: 480, fps: 30, serial_number_or_name"
+    cams = "--robot.backend.cameras={" + ", ".join(f"{k}: {{{cam}: '{s}'}}" for k, s in SERIALS.items()) + "}"
+    real = parse("--robot.backend.type=kortex", cams, "--robot.backend.left_ip=10.0.0.2")
+    assert real.backend.type == "kortex" and not real.is_sim
+    assert (real.kortex.left_ip, real.kortex.right_ip) == ("10.0.0.2", "192.168.1.10")
+    assert sorted(real.kortex.cameras) == ["wrist_left", "wrist_right"]
+    with pytest.raises(ValueError, match="has no sim settings"):
+        assert real.sim
+    with pytest.raises(DecodingError, match="bag"):  # a sim field is no kortex field
+        parse("--robot.backend.type=kortex", cams, "--robot.backend.bag=red")
+    with pytest.raises(ValueError, match=r"robot.backend.bag='blue' must be one of"):
+        SimBackendConfig(bag="blue")
+    with pytest.raises(ValueError, match=r"robot.backend.cameras needs \['wrist_left'\]"):
+        KortexBackendConfig(cameras={"wrist_right": _realsense()["wrist_right"]})
+    with pytest.raises(TypeError, match="must be a backend config"):
+        DualKinovaConfig(backend="sim")
+
+
 @pytest.mark.skipif(importlib.util.find_spec("kortex_api") is not None, reason="kortex_api is installed")
 def test_missing_kortex_api_says_how_to_install() -> None:
-    cams = {k: RealSenseCameraConfig(s, fps=30, width=640, height=480) for k, s in SERIALS.items()}
-    backend = KortexBackend(DualKinovaConfig(backend="kortex", cameras=cams), camera_factory=lambda c: {})
+    cfg = DualKinovaConfig(backend=KortexBackendConfig(cameras=_realsense()))
+    backend = KortexBackend(cfg, camera_factory=lambda c: {})
     with pytest.raises(ImportError) as err:
         backend.connect()
     msg = str(err.value)

@@ -3,7 +3,7 @@ temporary folder, and input errors.
 
 The scene is the white bag with an *opaque* film. The stock white film is translucent (alpha 0.8) and
 MuJoCo blends the film's layers when it renders, so SIFT also matches the print of the layers under the
-top one and the cylinder rule reads a grasp that is too low (``python -m iim_lerobot.perception.measure``
+top one and the cylinder rule reads a grasp that is too low (``iim-benchmark perception``
 reports both films); the opaque film tests the pipeline itself.
 """
 
@@ -14,17 +14,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from iim_experiments.measure_perception import sample_grasp_points, surface_height
 
 from iim_lerobot.perception import sfm
-from iim_lerobot.perception.measure import sample_grasp_points, surface_height
-from iim_lerobot.perception.sfm import (
-    SFM_FAST,
-    GraspDepth,
-    grasp_depth,
-    neighbour_pairs,
-    segment_side_views,
-    sparse_cloud,
-)
+from iim_lerobot.perception.segmentation import segment_side_views
+from iim_lerobot.perception.sfm import SFM_FAST, GraspDepth, grasp_depth, neighbour_pairs, sparse_cloud
 
 SEED = 0
 TOLERANCE = 0.02  # m; measure.py on the opaque film: median 0.8 mm, p90 5.2 mm (5 drops x 30 grasps)

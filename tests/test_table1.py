@@ -15,7 +15,7 @@ import cv2
 import numpy as np
 import pytest
 import torch
-from lerobot_policy_iim import table1
+from iim_experiments import table1
 
 torch.set_num_threads(1)
 ROWS = ("DI", "IIM", "oracle")
@@ -65,28 +65,54 @@ def test_every_stage_ran_and_the_parts_were_trained(quick_run: Path) -> None:
     assert stages["train"]["primitive"]["frames"] == int((np.round(whole[:, 0]) >= 3).sum()) + 2 * 3
 
 
+def _md_cells(md: str, metric: str, label: str) -> dict[str, str]:
+    """The simulated cells of one line of ``table1.md``, by row."""
+    line = next(x for x in md.splitlines() if x.startswith(f"| {metric} (sim) | {label} |"))
+    return dict(zip(ROWS, [c.strip() for c in line.strip("|").split("|")[2:]], strict=True))
+
+
 def test_table_counts_are_the_episode_logs(quick_run: Path) -> None:
+    """The table is what the episode logs say: its counts, rates and grasps recomputed from
+    ``eval/<row>.jsonl``, every episode in its bag group, and one logged episode per job the size asks for.
+    No single episode's outcome is asserted: a chaotic rollout differs across processors."""
     table = json.loads((quick_run / "table1.json").read_text())["sim"]
+    md = (quick_run / "table1.md").read_text()
+    labels = {"trained": "red, black, white", "grey": "grey (unlearned)"}
     for row in ROWS:
         eps = _episodes(quick_run, row)
+        assert {e["row"] for e in eps} == {row} and {e["bag"] for e in eps} <= set(BAGS)
         full = [e for e in eps if e["task"] == "full"]
+        knot = [e for e in eps if e["task"] == "knot"]
         assert len(full) == len(BAGS)  # one episode per evaluated bag at the quick size
+        assert len(knot) == (len(BAGS) if row in table1.KNOT_ROWS else 0)
+        assert len({(e["task"], e["bag"], e["seed"]) for e in eps}) == len(eps)  # none logged twice
+        assert all(e["seed"] == table1.EVAL_SEED for e in eps)
         for group, bags in (("trained", table1.TRAINED_BAGS), ("grey", (table1.HELD_OUT_BAG,))):
             sel = [e for e in full if e["bag"] in bags]
+            sel_knot = [e for e in knot if e["bag"] in bags]
             assert len(sel) == sum(b in bags for b in BAGS)  # no episode counted in the wrong group
-            assert table[row][group]["ASR"] == [sum(e["adjusted"] for e in sel), len(sel)]
-            assert table[row][group]["FSR"] == [sum(e["success"] for e in sel), len(sel)]
-            assert table[row][group]["FSR"][0] <= table[row][group]["ASR"][0]  # a knot needs the lift
+            cell = table[row][group]
+            assert cell["ASR"] == [sum(e["adjusted"] for e in sel), len(sel)]
+            assert cell["FSR"] == [sum(e["success"] for e in sel), len(sel)]
+            assert cell["KSR"] == [sum(e["success"] for e in sel_knot), len(sel_knot)]
+            assert cell["FSR"][0] <= cell["ASR"][0]  # a knot needs the lift
+            if sel:
+                assert cell["grasps"] == pytest.approx(np.mean([e["grasps"] for e in sel]))
+            else:
+                assert cell["grasps"] is None
+            for metric in ("ASR", "KSR", "FSR"):  # the Markdown rates are the logged counts
+                k, n = cell[metric]
+                rate = "-" if n == 0 else f"{100 * k / n:.1f}% ({k}/{n})"
+                assert _md_cells(md, metric, labels[group])[row] == rate
         for e in full:
-            assert e["grasps"] <= 10
+            assert 0 <= e["grasps"] <= 10
+            assert isinstance(e["success"], bool) and isinstance(e["adjusted"], bool)
+            assert len(e["steps"]) >= 1 and len(e["decision_ms"]) <= len(e["steps"])
     for e in _episodes(quick_run, "DI"):
         if e["task"] == "full":
             assert e["steps"][0] == "END" and e["grasps"] == 0  # DI inserts from the first observation
     knot = [e for e in _episodes(quick_run, "IIM") if e["task"] == "knot"]
     assert len(knot) == len(BAGS) and all(e["steps"][0] == "KNOT1" for e in knot)
-    assert "KSR" in (quick_run / "table1.md").read_text()
-    oracle = table["oracle"]
-    assert oracle["trained"]["FSR"][0] >= 1  # the expert is the upper bound
 
 
 def test_report_figures_are_written(quick_run: Path) -> None:
@@ -130,8 +156,8 @@ def test_a_rerun_with_another_row_trains_only_the_part_it_adds(quick_run: Path, 
 
 
 def test_lerobot_eval_runs_a_bundle_of_the_trained_parts(quick_run: Path, tmp_path: Path) -> None:
-    from lerobot_policy_iim.configuration_iim import IIMConfig
-    from lerobot_policy_iim.modeling_iim import IIMPolicy, save_bundle
+    from lerobot_policy_iim.iim.configuration_iim import IIMConfig
+    from lerobot_policy_iim.iim.modeling_iim import IIMPolicy, save_bundle
 
     parts = quick_run / "parts"
     cfg = IIMConfig(**{f"{p}_path": str(parts / p) for p in ("keypoint", "gcn", "sam", "primitive")})
@@ -161,10 +187,10 @@ def test_an_interrupted_recording_is_redone_not_taken_as_finished(tmp_path: Path
     ds.finalize()  # what record_demos' ``finally`` leaves when a run is stopped after its first episode
     assert table1.recorded_episodes(root) == 1
     assert table1.recorded_episodes(tmp_path / "nothing") == 0
-    assert not table1._needs_recording(root, 1) and root.exists()  # complete: kept
-    assert table1._needs_recording(root, 3)  # 1 of 3: removed, to be recorded from its first seed
+    assert not table1.needs_recording(root, 1) and root.exists()  # complete: kept
+    assert table1.needs_recording(root, 3)  # 1 of 3: removed, to be recorded from its first seed
     assert not root.exists() and "1 of 3 episodes" in capsys.readouterr().out
-    assert table1._needs_recording(root, 3)  # nothing there yet
+    assert table1.needs_recording(root, 3)  # nothing there yet
 
 
 def test_a_stage_is_done_only_when_it_covered_what_the_rerun_needs(tmp_path: Path) -> None:

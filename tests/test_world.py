@@ -178,7 +178,8 @@ def test_insert_and_lift_needs_an_opening_that_admits_the_finger(white_world):
     from iim_lerobot.expert import end_action
     from iim_lerobot.geometry.planes import fit_ring_plane, point_in_polygon
     from iim_lerobot.kinematics.gripper import FINGER_RADIUS
-    from iim_lerobot.sim.world import INSERT_MIN_CLEARANCE, RINGS, aimed_ring
+    from iim_lerobot.sim.rings import INSERT_MIN_CLEARANCE, aimed_ring
+    from iim_lerobot.task.skeleton import RINGS
 
     assert INSERT_MIN_CLEARANCE >= FINGER_RADIUS
     w = white_world
@@ -269,8 +270,8 @@ def test_rounded_box_filler_geometry():
     ``filler_bottom_z`` computes in closed form) matches theirs in any pose."""
     from scipy.spatial.transform import Rotation
 
+    from iim_lerobot.sim.scene import rounded_box_points
     from iim_lerobot.sim.variants import Filler
-    from iim_lerobot.sim.world import rounded_box_points
 
     f = Filler("box", (0.07, 0.025, 0.06), 0.3, edge_radius=0.015)
     pts = rounded_box_points(f)
@@ -289,8 +290,9 @@ def test_rounded_box_filler_geometry():
 def test_a_box_filler_stays_inside_the_film_through_a_pick_and_place():
     """Red's box poked 24 mm out through the bottom seam after the expert's first grasp of drop seed 2000 when
     its edges were sharp; rounded, it stays within the film's collision radius plus a little."""
-    from iim_lerobot.sim import expert as E
-    from iim_lerobot.sim.world import FILM_RADIUS, BagWorld
+    from iim_lerobot import expert as E
+    from iim_lerobot.sim.scene import FILM_RADIUS
+    from iim_lerobot.sim.world import BagWorld
 
     w = BagWorld(VARIANTS["red"], side_views=1, top_size=(24, 32), side_size=(24, 32), wrist_size=(24, 32))
     try:

@@ -20,15 +20,15 @@ from iim_lerobot.kinematics.gripper import FINGER_RADIUS, TABLE_CLEARANCE, gripp
 from iim_lerobot.planning.insertion import insertion_direction, turned
 from iim_lerobot.planning.placement import placement_side
 from iim_lerobot.sim.bag import build_bag_mesh, layer_surface, layer_triangles
-from iim_lerobot.sim.state import decode_world_state
-from iim_lerobot.sim.variants import BagParams
-from iim_lerobot.sim.world import (
+from iim_lerobot.sim.rings import (
     INSERT_MIN_CLEARANCE,
     RING_MIN_AREA,
     ring_geometry,
     segment_film_hit,
     standing_pose,
 )
+from iim_lerobot.sim.state import decode_world_state
+from iim_lerobot.sim.variants import BagParams
 from iim_lerobot.task import cameras as rig
 from iim_lerobot.task.actions import (
     GOAL,
@@ -200,7 +200,7 @@ def grasp_height(vertices: np.ndarray, handle: str, p: np.ndarray, yaw: float) -
     """Close ``GRASP_BELOW`` under the handle point, but keep the jaws' lower edge above any other film in
     their footprint: a handle lying on the body is taken alone, not with the body (the paper's too-deep
     failure, which lifts the bag by its side and tips the filler out)."""
-    from iim_lerobot.sim.world import JAW_BELOW, JAW_HALF
+    from iim_lerobot.sim.primitives import JAW_BELOW, JAW_HALF
 
     own = np.zeros(len(vertices), dtype=bool)
     own[_MESH.handle_vertices[handle]] = True
@@ -257,10 +257,10 @@ def knot1_goal(vertices: np.ndarray, left_ring: str, gripper_left: np.ndarray) -
     """Knot action 1's goal: the point of the left handle's rear layer (its film, ``layer_surface``) nearest
     to the standard grasp point ``gripper_left + KNOT_GRASP_OFFSETS[:3]`` among those whose approach, close
     and draw keep the robot's knot limit (``KNOT_GOAL_CLEARANCE``).
-    Why not the layer's back-mid keypoint (the rule until 2026-12-13): any point of the layer does for the
-    knot, and that keypoint moved 4.6 cm (rms) along the layer from one hang to the next, a target a wrist
-    image cannot predict. Grasping the layer where it usually hangs moves the goal only as far as the layer
-    itself hangs elsewhere (2.9 cm rms instead of 4.6), which is what a wrist view can show."""
+    Why not the layer's back-mid keypoint: any point of the layer does for the knot, and that keypoint moves
+    4.6 cm (rms) along the layer from one hang to the next, a target a wrist image cannot predict. Grasping
+    the layer where it usually hangs moves the goal only as far as the layer itself hangs elsewhere (2.9 cm
+    rms), which is what a wrist view can show."""
     surface = layer_surface(vertices, layer_triangles(_MESH, _MESH.handle_back[left_ring]))
     standard = np.asarray(gripper_left, float) + KNOT_GRASP_OFFSETS[:3]
     return _nearest_allowed(surface, knot1_clearance(surface, gripper_left) >= KNOT_GOAL_CLEARANCE, standard)

@@ -29,7 +29,7 @@ from iim_lerobot.task.primitives import ARMS
 # horizontally. From the edge the far corners of the image (y = +0.283) are out of reach (93 % of the image
 # reachable by either arm); from y = -0.40 only the far-centre cell (0, 0.283) is missed, from y = -0.38 every
 # cell of a 2 cm grid is reached by at least one arm, and the near corners each arm cannot fold down to are
-# covered by the other arm (``python -m iim_lerobot.kinematics.reachability``).
+# covered by the other arm (``iim-benchmark reachability``).
 BASE_SEPARATION = 0.512  # m, between the two base origins along x
 BASE_Y = -0.38  # m, the base origins' y: 9.7 cm in front of the image's near edge (-0.283)
 BASE_Z = 0.0  # m, mounted on the table top

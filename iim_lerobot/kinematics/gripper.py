@@ -11,9 +11,9 @@ measured back from the TCP:
 
 The finger may touch the table (a top-down grasp of film lying on it must); what keeps the TCP itself off the
 table is the workspace floor (``frames.TCP_WORKSPACE_LOW``). The body must not: a finger pushed level into a
-loop lying on the table has the body behind it, whose lower face is 3.25 cm below the TCP. Until
-2026-12-13 only the finger was checked, and the paper's end step, fed the exact keypoints, lifted 17 of 100
-dropped white bags in simulation, level through loops propped open 1.4-5.2 cm above the table.
+loop lying on the table has the body behind it, whose lower face is 3.25 cm below the TCP. A check of the
+finger alone is not enough: with it, the paper's end step, fed the exact keypoints, lifted 17 of 100 dropped
+white bags in simulation, level through loops propped open 1.4-5.2 cm above the table.
 """
 
 from __future__ import annotations

@@ -388,7 +388,7 @@ class SceneGenerator:
         expert pick-and-place steps executed."""
         from iim_lerobot.expert import expert_adjust
         from iim_lerobot.geometry.planes import ring_aim_point
-        from iim_lerobot.sim.world import ring_geometry
+        from iim_lerobot.sim.rings import ring_geometry
 
         for _ in range(8):
             physics_seed = int(rng.integers(2**31 - 1))

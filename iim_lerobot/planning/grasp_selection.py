@@ -4,7 +4,7 @@ Rotations
 ---------
 φ sees ``NUM_ROTATIONS`` = 16 rotated copies of the top-down image, at ``a_k = k * 22.5°`` (k = 0..15).
 Angles are yaws in the table frame of :mod:`iim_lerobot.task.actions` (counter-clockwise seen from above,
-from +x). C_right maps table +x to image right and table +y to image up (``sim.cameras.TOP_XYAXES``), so a
+from +x). C_right maps table +x to image right and table +y to image up (``task.cameras.TOP_XYAXES``), so a
 table yaw is the same counter-clockwise angle on the screen; in image coordinates (u right, v down) a
 direction of yaw a is ``(cos a, -sin a)``.
 

@@ -15,9 +15,9 @@ class Filler:
     A box's edges and corners are rounded with ``edge_radius`` (m): it is the box shrunk by that radius,
     swept by a sphere of it. Why: a sharp-edged box pokes out through the film. The film's bottom row of
     triangles is 4 cm tall and cannot wrap a 5-6 cm deep box edge, so the edge slid past the bottom seam.
-    Measured 2026-12-13 at the expert's end states: 15-70 mm out on every red start, 28-43 mm with white's
+    At the expert's end states a sharp box stands 15-70 mm out on every red start, 28-43 mm with white's
     box, 24-31 mm with black's. With 1.5 cm edges it stays within the film's few millimetres. Bottles
-    never did. The paper's fillers (cloths, paperboards, bottles, tape rolls, batteries) have no sharp
+    do not poke out. The paper's fillers (cloths, paperboards, bottles, tape rolls, batteries) have no sharp
     5 cm edges either."""
 
     kind: str = "box"

@@ -148,7 +148,7 @@ def main(argv: list[str] | None = None) -> int:
     import torch
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    from lerobot_policy_iim.modeling_iim_keypoint import IIMKeypointPolicy
+    from lerobot_policy_iim.keypoint.modeling_iim_keypoint import IIMKeypointPolicy
 
     torch.set_num_threads(args.threads)
     datasets.disable_progress_bars()

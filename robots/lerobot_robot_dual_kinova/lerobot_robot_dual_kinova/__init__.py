@@ -6,7 +6,8 @@ Importing this package registers (LeRobot 0.4.4 imports every installed distribu
 prefixes imports the package, and the registration happens in the imported modules, so teleoperators need no
 distribution of their own):
 
-- ``RobotConfig`` ``dual_kinova`` (:class:`DualKinovaConfig`) -> device :class:`DualKinova`;
+- ``RobotConfig`` ``dual_kinova`` (:class:`DualKinovaConfig`, backend ``sim`` :class:`SimBackendConfig` or
+  ``kortex`` :class:`KortexBackendConfig`) -> device :class:`DualKinova`;
 - ``TeleoperatorConfig`` ``iim_expert`` (:class:`IimExpertTeleopConfig`) -> :class:`IimExpertTeleop`;
 - ``TeleoperatorConfig`` ``iim_click`` (:class:`IimClickTeleopConfig`) -> :class:`IimClickTeleop`.
 
@@ -20,17 +21,25 @@ from __future__ import annotations
 
 from typing import Any
 
-from .config_dual_kinova import DualKinovaConfig
+from .config_dual_kinova import (
+    DualKinovaBackendConfig,
+    DualKinovaConfig,
+    KortexBackendConfig,
+    SimBackendConfig,
+)
 from .teleop_iim_click import IimClickTeleop, IimClickTeleopConfig
 from .teleop_iim_expert import IimExpertTeleop, IimExpertTeleopConfig
 
 __all__ = [
     "DualKinova",
+    "DualKinovaBackendConfig",
     "DualKinovaConfig",
     "IimClickTeleop",
     "IimClickTeleopConfig",
     "IimExpertTeleop",
     "IimExpertTeleopConfig",
+    "KortexBackendConfig",
+    "SimBackendConfig",
 ]
 
 

@@ -6,16 +6,27 @@ installed ``lerobot_robot_*`` distribution at the start of each ``lerobot-*`` co
 found by LeRobot's naming rule: ``DualKinovaConfig`` in ``config_dual_kinova`` -> ``DualKinova`` in
 ``dual_kinova``.
 
+The backend is a draccus choice, like LeRobot's own ``--robot.type`` / ``--policy.type``:
+``--robot.backend.type=sim`` (the default, so ``--robot.type=dual_kinova`` alone is the simulated cell)
+holds the sim's own fields (:class:`SimBackendConfig`: ``--robot.backend.bag=red``, ...), and
+``--robot.backend.type=kortex`` the real arms' (:class:`KortexBackendConfig`:
+``--robot.backend.right_ip=...``, ``--robot.backend.cameras=...``). What both backends use (image sizes,
+planning, safety limits, refusals) stays on :class:`DualKinovaConfig`. Each field lives in one place, so a
+flag that means nothing for the chosen backend is a parse error, not a silently ignored value.
+
 Import-light on purpose: nothing here imports MuJoCo, placo or the Kortex API, so discovery stays fast.
 """
 
 from __future__ import annotations
 
+import abc
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
+import draccus
 import numpy as np
 from iim_lerobot.kinematics.frames import KNOT_MIN_TCP_DISTANCE, MIN_TCP_DISTANCE
+from iim_lerobot.sim.variants import VARIANTS
 from iim_lerobot.task.cameras import NUM_SIDE_VIEWS, SIDE_SIZE, SIDE_TARGET, TOP_SIZE, WRIST_SIZE
 from lerobot.cameras import CameraConfig
 from lerobot.robots.config import RobotConfig
@@ -23,7 +34,6 @@ from lerobot.robots.config import RobotConfig
 if TYPE_CHECKING:
     from iim_lerobot.kinematics.safety import SafetyLimits
 
-BACKENDS = ("sim", "kortex")
 ON_REFUSAL = ("raise", "skip", "end_episode")
 
 # The 15 side-view positions of the left wrist camera (table frame, m), each looking at ``SIDE_TARGET`` with
@@ -32,8 +42,8 @@ ON_REFUSAL = ("raise", "skip", "end_episode")
 # 11-14), otherwise the nearest reachable point on viewing spheres of radius 0.47-0.67 m around the target
 # (azimuth within 120 deg, elevation within 40 deg and 10-80 deg), at least 5 cm from the views chosen before.
 # The far side of the bag (rig views 3-10) is out of the left arm's reach, so those views crowd above and left
-# of the bag. Regenerate with ``python -m lerobot_robot_dual_kinova.planning`` after a base pose or the TCP
-# changes.
+# of the bag. Regenerate with ``iim_experiments.view_search`` (``view_search.search_view_positions``) after a
+# base pose or the TCP changes.
 VIEW_POSITIONS: tuple[tuple[float, float, float], ...] = (
     (0.0, -0.5619, 0.362),
     (0.1932, -0.4339, 0.4985),
@@ -64,20 +74,94 @@ def view_subset(n: int) -> list[int]:
     return [int(i) for i in np.round(np.linspace(0, len(VIEW_POSITIONS) - 1, n))]
 
 
+@dataclass
+class DualKinovaBackendConfig(draccus.ChoiceRegistry, abc.ABC):
+    """The backend of ``dual_kinova``, chosen with ``--robot.backend.type`` (``sim`` when not given).
+
+    Each registered subclass holds only the fields its backend reads, so the flat mix of sim-only and
+    Kortex-only settings cannot arise; ``type`` names the choice as ``RobotConfig.type`` does.
+    """
+
+    @property
+    def type(self) -> str:
+        return self.get_choice_name(self.__class__)
+
+    @classmethod
+    def default_choice_name(cls) -> str | None:
+        return "sim"
+
+
+@DualKinovaBackendConfig.register_subclass("sim")
+@dataclass
+class SimBackendConfig(DualKinovaBackendConfig):
+    """``--robot.backend.type=sim``: the MuJoCo bag world of ``iim_lerobot`` in place of the arms.
+
+    Args:
+        bag: the bag variant (``white``, ``red``, ``black``, ``grey``: ``iim_lerobot.sim.variants``).
+        seed: seed of the first episode; episode k is seeded ``seed + k``.
+        auto_reset: when the simulated episode is over, the next ``get_observation`` starts a new one (needed
+            by ``lerobot-record``, whose episodes end on time, not on the task).
+    """
+
+    bag: str = "white"
+    seed: int = 0
+    auto_reset: bool = True
+
+    def __post_init__(self) -> None:
+        if self.bag not in VARIANTS:
+            raise ValueError(f"robot.backend.bag={self.bag!r} must be one of {sorted(VARIANTS)}")
+
+
+@DualKinovaBackendConfig.register_subclass("kortex")
+@dataclass
+class KortexBackendConfig(DualKinovaBackendConfig):
+    """``--robot.backend.type=kortex``: the two real Gen3 arms through Kinova's ``kortex_api``.
+
+    Args:
+        cameras: LeRobot camera configs keyed ``wrist_right`` and ``wrist_left`` (the two D435i), e.g.
+            ``{wrist_right: {type: intelrealsense, serial_number_or_name: "...", width: 640, height: 480,
+            fps: 30, use_depth: true}, wrist_left: {...}}``. The right one takes the top view, the left one
+            the side views; depth of the right one gives the click teleoperator its grasp depth.
+        right_ip, left_ip, port, username, password: the arms' addresses and the Kortex session (the factory
+            defaults; change them on a shared network).
+        action_timeout_s: how long one arm or gripper command may take before the arm is stopped.
+        top_view_height: height (m) of the right wrist camera above the table centre for the top view (0.60 m
+            is the highest straight-down flange pose IK reaches; the sim's top camera is fixed).
+    """
+
+    cameras: dict[str, CameraConfig] = field(default_factory=dict)
+    right_ip: str = "192.168.1.10"
+    left_ip: str = "192.168.1.11"
+    port: int = 10000
+    username: str = "admin"
+    password: str = "admin"
+    action_timeout_s: float = 60.0
+    top_view_height: float = 0.60
+
+    def __post_init__(self) -> None:
+        missing = {"wrist_right", "wrist_left"} - set(self.cameras)
+        if missing:
+            raise ValueError(f"robot.backend.cameras needs {sorted(missing)} for the kortex backend")
+        # RobotConfig checks this for robots whose cameras sit on the robot config itself.
+        for name, cam in self.cameras.items():
+            for attr in ("width", "height", "fps"):
+                if getattr(cam, attr) is None:
+                    raise ValueError(f"robot.backend.cameras.{name}.{attr} is required")
+        if not self.action_timeout_s > 0:
+            raise ValueError(f"robot.backend.action_timeout_s={self.action_timeout_s} must be positive")
+
+
 @RobotConfig.register_subclass("dual_kinova")
 @dataclass
 class DualKinovaConfig(RobotConfig):
     """Two Kinova Gen3 6-DoF arms with Robotiq 2F-85 grippers; one ``send_action`` = one macro action.
 
-    Backends: ``sim`` (the MuJoCo bag world of ``iim_lerobot``, no hardware) and ``kortex`` (the real arms
-    through Kinova's ``kortex_api``). Both consume the same plans of ``planning.py``.
+    Backends (``backend``, see the module docstring): ``sim`` (:class:`SimBackendConfig`, the MuJoCo bag world
+    of ``iim_lerobot``, no hardware) and ``kortex`` (:class:`KortexBackendConfig`, the real arms through
+    Kinova's ``kortex_api``). Both consume the same plans of ``planner.py``.
 
     Args:
-        backend: ``sim`` or ``kortex``.
-        bag: sim only: the bag variant (``white``, ``red``, ``black``, ``grey``).
-        seed: sim only: seed of the first episode; episode k is seeded ``seed + k``.
-        auto_reset: sim only: when the simulated episode is over, the next ``get_observation`` starts a new
-            one (needed by ``lerobot-record``, whose episodes end on time, not on the task).
+        backend: the backend and its own settings; ``SimBackendConfig()`` by default.
         on_refusal: what ``send_action`` does with an action that IK or the safety checks refuse (nothing
             moves in any case): ``raise`` (default), ``skip``: the refusal is returned and the episode goes
             on, so the policy decides again from an unchanged world (``iim`` then adjusts before it tries
@@ -94,14 +178,10 @@ class DualKinovaConfig(RobotConfig):
         side_views: number of side views (0-15); fewer than 15 take a spread subset of ``VIEW_POSITIONS``.
         top_height, top_width, side_height, side_width, wrist_height, wrist_width: image sizes (pixels) of the
             observation; real camera frames are resized to them.
-        cameras: kortex only: LeRobot camera configs keyed ``wrist_right`` and ``wrist_left`` (the two D435i),
-            e.g. ``{wrist_right: {type: intelrealsense, serial_number_or_name: "...", width: 640, height: 480,
-            fps: 30, use_depth: true}, wrist_left: {...}}``. The right one takes the top view, the left one
-            the side views; depth of the right one gives the click teleoperator its grasp depth.
         view_positions: optional override of the side-view positions (list of [x, y, z], m, one per view).
         max_tilt_deg, max_carry_tilt_deg: largest tool tilt of grasp waypoints (pre-grasp, grasp) and of
-            carry waypoints (lift, place, lower, retreat), see ``planning.py``.
-        approach, joint_speed, tcp_speed: planning (see ``planning.py``); ``joint_speed`` above
+            carry waypoints (lift, place, lower, retreat), see ``planner.py``.
+        approach, joint_speed, tcp_speed: planning (see ``planner.py``); ``joint_speed`` above
             ``max_joint_speed`` is refused by the safety check.
         tcp_floor: lowest TCP z (m). The kinematics' default box starts at 0.01 m, but the sim's grasp
             point is the fingertips and the expert closes 4 mm above the table on flat film; 2 mm keeps
@@ -110,17 +190,9 @@ class DualKinovaConfig(RobotConfig):
         max_joint_speed: software joint speed cap (rad/s); min_tcp_distance: between the two TCPs (m);
             knot_min_tcp_distance: the same during the knot primitives, where one gripper closes on the
             handle the other holds (``iim_lerobot.kinematics.frames.KNOT_MIN_TCP_DISTANCE``).
-        right_ip, left_ip, port, username, password: kortex only: the arms' addresses and the Kortex session
-            (the factory defaults; change them on a shared network).
-        action_timeout_s: kortex only: how long one arm or gripper command may take before the arm is stopped.
-        top_view_height: kortex only: height (m) of the right wrist camera above the table centre for the top
-            view (0.60 m is the highest straight-down flange pose IK reaches; the sim's top camera is fixed).
     """
 
-    backend: str = "sim"
-    bag: str = "white"
-    seed: int = 0
-    auto_reset: bool = True
+    backend: DualKinovaBackendConfig = field(default_factory=SimBackendConfig)
     on_refusal: str = "raise"
     reach_fallbacks: bool = False
     side_views: int = NUM_SIDE_VIEWS
@@ -130,7 +202,6 @@ class DualKinovaConfig(RobotConfig):
     side_width: int = SIDE_SIZE[1]
     wrist_height: int = WRIST_SIZE[0]
     wrist_width: int = WRIST_SIZE[1]
-    cameras: dict[str, CameraConfig] = field(default_factory=dict)
     view_positions: list[list[float]] | None = None
     max_tilt_deg: float = 25.0
     max_carry_tilt_deg: float = 60.0
@@ -143,22 +214,18 @@ class DualKinovaConfig(RobotConfig):
     max_joint_speed: float = 0.5
     min_tcp_distance: float = MIN_TCP_DISTANCE
     knot_min_tcp_distance: float = KNOT_MIN_TCP_DISTANCE
-    right_ip: str = "192.168.1.10"
-    left_ip: str = "192.168.1.11"
-    port: int = 10000
-    username: str = "admin"
-    password: str = "admin"
-    action_timeout_s: float = 60.0
-    top_view_height: float = 0.60
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        if self.backend not in BACKENDS:
-            raise ValueError(f"robot.backend={self.backend!r} must be one of {BACKENDS}")
+        if not isinstance(self.backend, DualKinovaBackendConfig):
+            raise TypeError(
+                f"robot.backend={self.backend!r} must be a backend config: SimBackendConfig(...) or "
+                "KortexBackendConfig(...) (on the command line --robot.backend.type=sim|kortex)"
+            )
         view_subset(self.side_views)  # range check
         if self.on_refusal not in ON_REFUSAL:
             raise ValueError(f"robot.on_refusal={self.on_refusal!r} must be one of {ON_REFUSAL}")
-        if self.on_refusal == "end_episode" and self.backend != "sim":
+        if self.on_refusal == "end_episode" and not self.is_sim:
             raise ValueError(
                 "robot.on_refusal=end_episode is for the sim backend; on the real robot use 'raise' or 'skip'"
             )
@@ -169,10 +236,25 @@ class DualKinovaConfig(RobotConfig):
             )
         if len(self.workspace_low) != 2 or len(self.workspace_high) != 3:
             raise ValueError("robot.workspace_low is [x, y] (z is tcp_floor) and workspace_high is [x, y, z]")
-        if self.backend == "kortex":
-            missing = {"wrist_right", "wrist_left"} - set(self.cameras)
-            if missing:
-                raise ValueError(f"robot.cameras needs {sorted(missing)} for the kortex backend")
+
+    @property
+    def is_sim(self) -> bool:
+        """The simulated backend: ground truth, kinematic arms and episodes that end on the task."""
+        return isinstance(self.backend, SimBackendConfig)
+
+    @property
+    def sim(self) -> SimBackendConfig:
+        """The sim backend's settings; raises when the backend is another."""
+        if not isinstance(self.backend, SimBackendConfig):
+            raise ValueError(f"robot.backend.type={self.backend.type} has no sim settings")
+        return self.backend
+
+    @property
+    def kortex(self) -> KortexBackendConfig:
+        """The Kortex backend's settings; raises when the backend is another."""
+        if not isinstance(self.backend, KortexBackendConfig):
+            raise ValueError(f"robot.backend.type={self.backend.type} has no kortex settings")
+        return self.backend
 
     # --------------------------------------------------------------------------------- derived values
     @property

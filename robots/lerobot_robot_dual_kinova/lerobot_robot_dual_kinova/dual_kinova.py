@@ -1,7 +1,7 @@
 """``DualKinova``: the LeRobot ``Robot`` of the two Kinova Gen3 arms (``--robot.type=dual_kinova``).
 
 One ``send_action`` executes one macro action (``iim_lerobot.task.actions``): the whole primitive is planned
-through IK (``planning.py``), every waypoint and every joint-trajectory sample is checked against the safety
+through IK (``planner.py``), every waypoint and every joint-trajectory sample is checked against the safety
 limits (joint limits, speed, workspace box, minimum TCP distance), and only then does anything move. A refused
 action moves nothing and raises ``UnreachableWaypointError`` (IK) or ``SafetyError`` (a limit, named in the
 message); with ``on_refusal=skip`` it returns the refusal and the episode goes on, with
@@ -30,15 +30,19 @@ from iim_lerobot.kinematics.robot_state import STATE_NAMES
 from iim_lerobot.kinematics.safety import SafetyError
 from iim_lerobot.task.actions import ACTION_DIM, ACTION_NAMES
 from iim_lerobot.task.cameras import side_view_names
+from iim_lerobot.task.primitives import ARMS
 from lerobot.processor import RobotAction, RobotObservation
 from lerobot.robots.robot import Robot
 from lerobot.utils.errors import DeviceAlreadyConnectedError, DeviceNotConnectedError
 
 from .config_dual_kinova import VIEW_TARGET, DualKinovaConfig
-from .planning import ARMS, GRIPPER_OPEN, Plan, PrimitivePlanner, camera_pose_from_flange, view_joints
+from .planner import PrimitivePlanner
+from .plans import GRIPPER_OPEN, Plan
+from .poses import camera_pose_from_flange
 from .reach_fallbacks import first_accepted
 from .side_cameras import side_fovy_deg, view_calibrations
 from .sim_backend import register, unregister
+from .view_search import view_joints
 
 logger = logging.getLogger(__name__)
 
@@ -55,7 +59,7 @@ class DualKinova(Robot):
     def __init__(self, config: DualKinovaConfig):
         super().__init__(config)
         self.config = config
-        if config.backend == "sim":
+        if config.is_sim:
             from .sim_backend import SimBackend
 
             self.backend: Any = SimBackend(config)
@@ -122,7 +126,7 @@ class DualKinova(Robot):
         self.view_q = view_joints(self.planner.kin, c.side_view_positions(), np.array(VIEW_TARGET))
         self.backend.connect()
         try:
-            if c.backend == "sim":
+            if c.is_sim:
                 # Side cameras go where the left wrist camera really is at each view (FK), not the rig's.
                 self.backend.set_view_poses(
                     {
@@ -160,20 +164,20 @@ class DualKinova(Robot):
     # ---------------------------------------------------------------------------------------- episodes
     def reset_episode(self, seed: int | None = None, pose: str = "drop") -> None:
         """Bring both arms home (open, ready: a checked plan) and, in sim, drop a new bag (seed ``seed`` or
-        ``config.seed + episode``; ``pose="upright"`` sets it down standing). On the real robot a person
-        resets the bag."""
+        ``config.backend.seed + episode``; ``pose="upright"`` sets it down standing). On the real robot a
+        person resets the bag."""
         planner = self._require()
         try:
             self._run(planner.check(planner.plan_home(self.q, self.gripper)))
         except (SafetyError, UnreachableError) as e:
-            if self.config.backend != "sim":
+            if not self.config.is_sim:
                 raise  # a real arm that cannot go home safely waits for a person to jog it
             # The simulated arms are kinematic and the next episode drops a new bag: a way home the
             # checks refuse (a joint move from a knot pose can swing the wrist above the box) is logged,
             # and the arms are put at their ready pose directly.
             logger.warning("the way home is refused (%s); the sim puts both arms at their ready pose", e)
             self._put_at_ready()
-        if self.config.backend == "sim":
+        if self.config.is_sim:
             self.backend.reset(seed, pose)
 
     def restore_world(self, snapshot: Any) -> None:
@@ -181,7 +185,7 @@ class DualKinova(Robot):
         ``BagWorld.snapshot()`` of this robot's bag variant), adjusting: for benchmarks that send a planned
         action from a stored state through this robot's checks."""
         self._require()
-        if self.config.backend != "sim":
+        if not self.config.is_sim:
             raise RuntimeError("restore_world is for the sim backend: a real bag is not restored")
         self._put_at_ready()
         self.backend.restore(snapshot)
@@ -200,7 +204,7 @@ class DualKinova(Robot):
     def environment_state(self) -> np.ndarray:
         """Sim only: the privileged ``environment_state`` of the bag world (the expert reads it)."""
         self._require()
-        if self.config.backend != "sim":
+        if not self.config.is_sim:
             raise NotImplementedError(
                 "environment_state is ground truth of the simulator; the real robot has none"
             )
@@ -228,7 +232,7 @@ class DualKinova(Robot):
 
     def get_observation(self) -> RobotObservation:
         self._require()
-        if self.config.backend == "sim" and self.backend.done and self.config.auto_reset:
+        if self.config.is_sim and self.backend.done and self.config.sim.auto_reset:
             self.reset_episode()
         sweep = self._sweep()
         images = self.backend.observe(sweep, list(self.config.camera_sizes()))
@@ -293,7 +297,7 @@ class DualKinova(Robot):
                 logger.warning("dual_kinova refused the action: %s", reason)
                 if self.config.on_refusal == "raise":
                     raise
-                if self.config.on_refusal == "end_episode" and self.config.backend == "sim":
+                if self.config.on_refusal == "end_episode" and self.config.is_sim:
                     self.backend.end_episode(reason)
                 return {**{k: float(vec[i]) for i, k in enumerate(ACTION_NAMES)}, "refused": reason}
             logger.warning("dual_kinova refused the action (%s); executing a fallback: %s", reason, found[0])
@@ -314,7 +318,7 @@ class DualKinova(Robot):
         """Execute a checked plan on the backend and take over the joint state it leaves."""
         if not plan.checked:
             raise RuntimeError("internal error: an unchecked plan reached execution")
-        if self.config.backend == "sim":
+        if self.config.is_sim:
             # Parking the arms between episodes (no action vector) moves no simulated film.
             result = {} if vec is None else self.backend.execute(plan, vec)
         else:
@@ -325,7 +329,7 @@ class DualKinova(Robot):
         return result
 
     def _take_state(self, plan: Plan) -> None:
-        if self.config.backend == "sim":
+        if self.config.is_sim:
             self.q = {a: np.asarray(v, float).copy() for a, v in plan.q_final.items()}
             self.gripper = dict(plan.gripper_final)
         else:
@@ -337,7 +341,7 @@ class DualKinova(Robot):
         a policy that triangulates the side views must use on this robot (``--policy.calibration_file``)."""
         planner = self._require()
         size = (self.config.side_height, self.config.side_width)
-        fovy = side_fovy_deg(self.config.backend)
+        fovy = side_fovy_deg(self.config.backend.type)
         return view_calibrations(planner, self.view_q, size, fovy, self.side_cameras)
 
     # ---------------------------------------------------------------------------------- click support

@@ -1,6 +1,6 @@
 """The ``kortex`` backend of ``dual_kinova``: the two real Gen3 arms through Kinova's ``kortex_api``.
 
-Thin on purpose: it executes the plans of ``planning.py`` (already IK-solved and safety-checked) command by
+Thin on purpose: it executes the plans of ``planner.py`` (already IK-solved and safety-checked) command by
 command and adds nothing to them.
 
 - ``ArmMove`` ``joint``: ``ReachJointAngles`` to the move's last sample (speed-constrained at the planned
@@ -10,8 +10,8 @@ command and adds nothing to them.
 - ``Capture``: one frame of the arm's wrist camera (LeRobot's RealSense camera), resized to the observation
   size.
 - Every action waits on Kortex's action notifications (``ACTION_END`` / ``ACTION_ABORT``) with
-  ``config.action_timeout_s``; a timeout or an abort stops both arms and raises. ``disconnect`` stops both
-  arms.
+  ``config.backend.action_timeout_s``; a timeout or an abort stops both arms and raises. ``disconnect`` stops
+  both arms.
 
 What must hold on the robot (checked where possible): the Kortex tool transform is our TCP (z =
 ``frames.TCP_OFFSET`` along the flange; set it in Kinova's Web App), and the arms' base poses are those of
@@ -35,16 +35,17 @@ from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 from iim_lerobot.kinematics import frames as F
+from iim_lerobot.task.primitives import ARMS
 from scipy.spatial.transform import Rotation
 
-from .planning import ARMS, ArmMove, Capture, GripperMove, Plan
+from .plans import ArmMove, Capture, GripperMove, Plan
 from .side_cameras import D435I_COLOR_VFOV_DEG
 
 if TYPE_CHECKING:
     from iim_lerobot.geometry.camera import CameraCalibration
 
     from .config_dual_kinova import DualKinovaConfig
-    from .planning import PrimitivePlanner
+    from .planner import PrimitivePlanner
 
 KORTEX_INSTALL = (
     "Kinova's kortex_api is not on PyPI. Download its Python wheel (kortex_api-<version>-py3-none-any.whl, "
@@ -115,6 +116,7 @@ class KortexArm:
 
     def __init__(self, arm: str, ip: str, config: DualKinovaConfig):
         self.arm, self.ip, self.config = arm, ip, config
+        self.kortex = config.kortex  # the session settings (port, username, password)
         self.k = import_kortex()
         self._transport = self._router = self._session = self.base = self.cyclic = None
         self._event = threading.Event()
@@ -122,7 +124,7 @@ class KortexArm:
         self._handle = None
 
     def connect(self) -> None:
-        k, c = self.k, self.config
+        k, c = self.k, self.kortex
         self._transport = k["TCPTransport"].TCPTransport()
         self._router = k["RouterClient"].RouterClient(self._transport, lambda e: None)
         self._transport.connect(self.ip, c.port)
@@ -268,12 +270,13 @@ class KortexBackend:
         camera_factory: Callable[[dict], dict] | None = None,
     ):
         self.config = config
+        self.kortex = config.kortex  # the Kortex backend's own settings (addresses, cameras, timeouts)
         self.client_factory = client_factory
         if camera_factory is None:
             from lerobot.cameras.utils import make_cameras_from_configs
 
             camera_factory = make_cameras_from_configs
-        self.cameras: dict[str, Any] = camera_factory(dict(config.cameras))
+        self.cameras: dict[str, Any] = camera_factory(dict(self.kortex.cameras))
         self.clients: dict[str, ArmClient] = {}
         self._captures: dict[str, np.ndarray] = {}
         self._top_depth: np.ndarray | None = None
@@ -294,7 +297,7 @@ class KortexBackend:
             def factory(arm: str, ip: str) -> ArmClient:
                 return KortexArm(arm, ip, self.config)
 
-        ips = {"right": self.config.right_ip, "left": self.config.left_ip}
+        ips = {"right": self.kortex.right_ip, "left": self.kortex.left_ip}
         try:
             for arm in ARMS:
                 client = factory(arm, ips[arm])
@@ -336,9 +339,9 @@ class KortexBackend:
 
     def top_view_joints(self, planner: PrimitivePlanner) -> np.ndarray:
         """Joints of the right arm for the top view: the wrist camera (flange) looking straight down at the
-        table centre from ``config.top_view_height``."""
+        table centre from ``config.backend.top_view_height``."""
         self._kin = planner.kin
-        T = planner.kin.look_at((0.0, 0.0, self.config.top_view_height), (0.0, 0.0, 0.0))
+        T = planner.kin.look_at((0.0, 0.0, self.kortex.top_view_height), (0.0, 0.0, 0.0))
         self._top_q = planner.kin.solve("right", T, q_init=planner.ready_q["right"], frame="flange")
         return self._top_q
 
@@ -373,7 +376,7 @@ class KortexBackend:
     def _wait(self, arms: list[str]) -> None:
         try:
             for arm in arms:
-                self.clients[arm].wait_action(self.config.action_timeout_s)
+                self.clients[arm].wait_action(self.kortex.action_timeout_s)
         except BaseException:
             for client in self.clients.values():
                 client.stop()
@@ -399,7 +402,7 @@ class KortexBackend:
                 self._wait(arms)
             elif isinstance(cmd, GripperMove):
                 try:
-                    self.clients[cmd.arm].set_gripper(cmd.position, self.config.action_timeout_s)
+                    self.clients[cmd.arm].set_gripper(cmd.position, self.kortex.action_timeout_s)
                 except BaseException:
                     for client in self.clients.values():
                         client.stop()
@@ -407,7 +410,7 @@ class KortexBackend:
             elif isinstance(cmd, Capture):
                 self._captures[cmd.camera] = self._read(f"wrist_{cmd.arm}", cmd.camera)
                 if cmd.camera == "top" and getattr(
-                    self.config.cameras.get("wrist_right"), "use_depth", False
+                    self.kortex.cameras.get("wrist_right"), "use_depth", False
                 ):
                     self._top_depth = (
                         np.asarray(self.cameras["wrist_right"].read_depth(), dtype=float) / 1000.0

@@ -208,15 +208,13 @@ def main(argv: list[str] | None = None) -> int:
     from lerobot.utils.constants import HF_LEROBOT_HOME
 
     from lerobot_robot_dual_kinova import DualKinova, DualKinovaConfig
+    from lerobot_robot_dual_kinova.config_dual_kinova import SimBackendConfig
 
     repo_id = args.repo_id or f"local/iim_demos_{args.bag}"
     root = Path(args.root) if args.root else HF_LEROBOT_HOME / repo_id
     cfg = DualKinovaConfig(
         id="iim_record_demos",
-        backend="sim",
-        bag=args.bag,
-        seed=args.seed,
-        auto_reset=False,
+        backend=SimBackendConfig(bag=args.bag, seed=args.seed, auto_reset=False),
         side_views=args.side_views,
         top_height=args.top_size[0],
         top_width=args.top_size[1],

@@ -2,10 +2,10 @@
 calibrations the decision policy triangulates with (``--policy.calibration_file``).
 
 The robot's view poses are not the simulated rig's (only 6 of its 15 are reachable by the left arm, see
-``config_dual_kinova.VIEW_POSITIONS``), so the ``iim`` loop must not use ``sim.cameras.side_calibrations``
+``config_dual_kinova.VIEW_POSITIONS``), so the ``iim`` loop must not use ``task.cameras.side_calibrations``
 on the robot: its triangulated skeleton and its SfM grasp depth both read the cameras' poses. Each
 calibration here is the forward kinematics of the view joints (the flange frame is the OpenCV camera frame,
-as ``planning.camera_pose_from_flange`` and the kortex top view take it) with the simulated wrist camera's
+as ``poses.camera_pose_from_flange`` and the kortex top view take it) with the simulated wrist camera's
 field of view (sim) or the D435i's nominal one (kortex: calibrate the real camera's intrinsics and its offset
 from the flange before trusting a triangulation).
 
@@ -57,35 +57,38 @@ def view_calibrations(
     }
 
 
-def robot_side_calibrations(config: DualKinovaConfig) -> dict[str, CameraCalibration]:
+def robot_side_calibrations(
+    config: DualKinovaConfig, backend: str | None = None
+) -> dict[str, CameraCalibration]:
     """The side cameras of a robot with this config, without connecting it (the view joints are solved from
-    ``config.side_view_positions()`` exactly as ``DualKinova.connect`` solves them)."""
+    ``config.side_view_positions()`` exactly as ``DualKinova.connect`` solves them). ``backend`` (``sim`` or
+    ``kortex``, default the config's) picks the camera's field of view, so the real robot's file can be
+    written without the Kortex settings a ``KortexBackendConfig`` requires."""
     from iim_lerobot.kinematics.ik import DualArmKinematics
 
-    from .planning import view_joints
+    from .view_search import view_joints
 
     kin = DualArmKinematics()
     view_q = view_joints(kin, config.side_view_positions(), np.array(VIEW_TARGET))
     size = (config.side_height, config.side_width)
-    return view_calibrations(kin, view_q, size, side_fovy_deg(config.backend))
+    return view_calibrations(kin, view_q, size, side_fovy_deg(backend or config.backend.type))
 
 
 def main(argv: list[str] | None = None) -> int:
     d = DualKinovaConfig()
     ap = argparse.ArgumentParser(prog="python -m lerobot_robot_dual_kinova.side_cameras", description=__doc__)
     ap.add_argument("--out", required=True, help="calibration JSON to write (iim-camera-v1)")
-    ap.add_argument("--backend", default=d.backend, choices=["sim", "kortex"])
+    ap.add_argument("--backend", default=d.backend.type, choices=["sim", "kortex"], help="whose wrist camera")
     ap.add_argument("--side-views", type=int, default=d.side_views)
     ap.add_argument("--side-height", type=int, default=d.side_height)
     ap.add_argument("--side-width", type=int, default=d.side_width)
     args = ap.parse_args(argv)
     cfg = DualKinovaConfig(
-        backend=args.backend,
         side_views=args.side_views,
         side_height=args.side_height,
         side_width=args.side_width,
     )
-    cams = robot_side_calibrations(cfg)
+    cams = robot_side_calibrations(cfg, args.backend)
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     save_calibrations(args.out, cams)
     print(f"wrote {len(cams)} side cameras of dual_kinova ({args.backend}) to {args.out}")

@@ -33,7 +33,7 @@ if TYPE_CHECKING:
     from iim_lerobot.sim.world import BagWorld
 
     from .config_dual_kinova import DualKinovaConfig
-    from .planning import Plan
+    from .plans import Plan
 
 
 # ------------------------------------------------------------------------------------------------ registry
@@ -109,9 +109,10 @@ class SimBackend:
 
     def __init__(self, config: DualKinovaConfig):
         self.config = config
+        self.sim = config.sim  # the sim's own settings (bag, seed, auto_reset)
         self.env: PlasticBagEnv | None = None
         self.cameras: dict[str, Any] = {}  # no LeRobot cameras: lerobot-record only counts them
-        self.episode = -1  # index of the current episode (its seed is config.seed + episode)
+        self.episode = -1  # index of the current episode (its seed is sim.seed + episode)
         self.seed: int | None = None
         self.done = True
         self.last_info: dict = {}
@@ -137,7 +138,7 @@ class SimBackend:
         c = self.config
         self.env = PlasticBagEnv(
             task="full",
-            bag=c.bag,
+            bag=self.sim.bag,
             render_mode="rgb_array",
             side_views=c.side_views,
             top_size=(c.top_height, c.top_width),
@@ -166,11 +167,11 @@ class SimBackend:
 
     # ------------------------------------------------------------------------------------- episodes
     def reset(self, seed: int | None = None, pose: str = "drop") -> None:
-        """Start the next episode (seed ``config.seed + episode`` unless given): a new random drop, or with
+        """Start the next episode (seed ``sim.seed + episode`` unless given): a new random drop, or with
         ``pose="upright"`` the bag set down standing (the env's reset option)."""
         assert self.env is not None
         self.episode += 1
-        self.seed = int(self.config.seed + self.episode if seed is None else seed)
+        self.seed = int(self.sim.seed + self.episode if seed is None else seed)
         posed_before = set(self._posed)
         obs, info = self.env.reset(seed=self.seed, options={"pose": pose})
         self._after(obs, info, id(self.world.model) in posed_before)

@@ -1,0 +1,52 @@
+"""``iim-benchmark``: every measurement of the project behind one command.
+
+    iim-benchmark [world options]       the bag world's figures (wall time per primitive, render ms, DI
+    iim-benchmark world ...             rate, expert ASR): ``world_figures``
+    iim-benchmark table1 [--quick] ...  the paper's Table 1 and Fig. 7 in simulation (``table1``)
+    iim-benchmark decision-time ...     one IIM decision's time by part, beside the exhaustive SfM
+                                        (``decision_time``)
+    iim-benchmark end-step ...          the learned end step from a detector at the expert's end states,
+                                        beside the exact keypoints' (``end_step``)
+    iim-benchmark perception ...        keypoint triangulation, ring planes and SfM grasp depth on the sim
+                                        bag (``measure_perception``)
+    iim-benchmark reachability ...      the arms' reach over the top-down image, as numbers and a PNG map
+                                        (``reachability``)
+    iim-benchmark view-search           the reachable side-view positions nearest to the rig's 15
+                                        (``view_search``)
+
+The command lives in ``iim_experiments``, the one distribution that imports both plugins; the core library
+and the plugins never import it.
+"""
+
+from __future__ import annotations
+
+import importlib
+import sys
+
+# subcommand -> module of iim_experiments with a ``main(argv) -> int``
+SUBCOMMANDS = {
+    "world": "world_figures",
+    "table1": "table1",
+    "decision-time": "decision_time",
+    "end-step": "end_step",
+    "perception": "measure_perception",
+    "reachability": "reachability",
+    "view-search": "view_search",
+}
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the subcommand ``argv[0]`` names on the rest; without one, the world's figures on all of it."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] in ("-h", "--help"):
+        print(__doc__)
+    if argv and argv[0] in SUBCOMMANDS:
+        name, argv = SUBCOMMANDS[argv[0]], argv[1:]
+    else:
+        name = SUBCOMMANDS["world"]
+    module = importlib.import_module(f"iim_experiments.{name}")
+    return module.main(argv) or 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,173 @@
+"""``iim-benchmark end-step``: the learned end step where it matters, at the states the expert ends in.
+
+The paper's end step (f on the side views -> one labelling across views -> triangulated skeleton -> TLS ring
+planes -> insert and lift, ``modeling_iim.plan_end_step``) is the stage at which every learned row of Table 1
+fails in simulation. This measures it apart from the rest of the loop: for each seed the expert adjusts a
+drop until it declares the end (adjust task), the world is snapshotted, and from that one state
+
+* the detector's end step is planned (``plan_end_step``, what ``IIMPolicy`` runs under ``lerobot-eval``)
+  and executed, once per insertion normal asked for;
+* the same end step from the exact 3-D keypoints is executed as the reference (what a perfect detector
+  would lift; with the first skeleton-only normal asked for, TLS when only ``sightline`` is);
+
+and the skeleton's error is printed as the mean distance to the true keypoints under the best of the bag's
+four mirror labellings (a front/back or left/right swap is not an error the end step cares about).
+
+The world's insert-and-lift does not model the arms. With ``--robot`` each plan is also sent, from the
+same state and the ready pose, through the sim ``dual_kinova`` robot with ``reach_fallbacks`` on
+(``robot_end_step``): whether the arms executed it as sent, through which fallback, or refused it, and
+whether the bag then lifted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+
+import numpy as np  # noqa: E402
+from tqdm import tqdm  # noqa: E402
+
+
+def skeleton_error_mm(points: np.ndarray, truth: np.ndarray) -> float:
+    """Mean distance (mm) of a (19, 3) skeleton to the true one under the best of the four mirror labellings;
+    keypoints the triangulation left non-finite are skipped (inf when none is finite)."""
+    from iim_lerobot.task.skeleton import SYMMETRY_NAMES, SYMMETRY_PERMUTATIONS
+
+    best = np.inf
+    for name in SYMMETRY_NAMES:
+        d = np.linalg.norm(points - truth[list(SYMMETRY_PERMUTATIONS[name])], axis=1)
+        d = d[np.isfinite(d)]
+        if d.size:
+            best = min(best, float(d.mean()) * 1000.0)
+    return best
+
+
+def sim_robot(variant: str) -> Any:
+    """A connected sim ``dual_kinova`` that tries its reach fallbacks and ends the episode on a refusal
+    (small images: only its checks and its world are used)."""
+    from lerobot_robot_dual_kinova import DualKinova, DualKinovaConfig, SimBackendConfig
+
+    small = {f"{k}_{d}": v for k in ("top", "side", "wrist") for d, v in (("height", 48), ("width", 64))}
+    robot = DualKinova(DualKinovaConfig(id=f"end_step_{variant}", backend=SimBackendConfig(bag=variant),
+                                        reach_fallbacks=True, on_refusal="end_episode", side_views=3,
+                                        **small))  # fmt: skip
+    robot.connect()
+    return robot
+
+
+def robot_end_step(robot: Any, snapshot: Any, vec: np.ndarray) -> tuple[str, bool]:
+    """(how the arms took the end step: ``as sent``, the fallback's label or ``refused: <reason>``; did the
+    bag lift) for ``vec`` sent from ``snapshot`` and the ready pose through ``robot.send_action``."""
+    from iim_lerobot.task.actions import ACTION_NAMES
+
+    robot.restore_world(snapshot)
+    out = robot.send_action({k: float(vec[i]) for i, k in enumerate(ACTION_NAMES)})
+    if "refused" in out:
+        return f"refused: {out['refused']}", False
+    lifted = bool((out["result"].get("insert_and_lift") or {}).get("success"))
+    return out.get("fallback", "as sent"), lifted
+
+
+def measure(
+    detector: Any, variant: str, seeds: range, normals: tuple[str, ...] = ("tls",), robot: Any = None
+) -> list[dict[str, Any]]:
+    """One record per end state: whether the end step from the detector's skeleton lifted the bag (per
+    insertion normal), whether it lifted from the exact keypoints, the skeleton's error and each plan's
+    reason. ``detector`` is an ``IIMKeypointPolicy`` (f); the end step is the ``iim`` policy's own
+    (``modeling_iim.plan_end_step``) on the simulated rig's calibrations. With ``robot`` (``sim_robot``) each
+    plan also goes through the arms (``robot_<normal>``, ``robot_lifted_<normal>``)."""
+    import torch
+    from lerobot_policy_iim.iim.modeling_iim import plan_end_step
+
+    from iim_experiments.world_figures import expert_end_states
+    from iim_lerobot.planning.insertion import SKELETON_NORMALS, end_action_from_skeleton
+    from iim_lerobot.task.actions import decode
+    from iim_lerobot.task.cameras import side_calibrations, side_view_names
+
+    records = []
+    for seed, env, obs in tqdm(expert_end_states(variant, seeds), total=len(seeds), desc=f"end {variant}"):
+        w = env.world
+        snap, truth = w.snapshot(), w.keypoints_3d()
+        names = side_view_names(w.side_views)
+        images = np.stack([obs["pixels"][n] for n in names])  # (h, H, W, 3) uint8
+        views = torch.from_numpy(images).permute(0, 3, 1, 2).float() / 255.0
+        with torch.no_grad():
+            xy, conf = detector.predict_keypoints(views)
+        keypoints = torch.cat([xy, conf[..., None]], dim=-1).numpy()
+        cams = side_calibrations(tuple(images.shape[1:3]), len(names))
+        cals = [cams[n] for n in names]
+        rec: dict[str, Any] = {"bag": variant, "seed": seed}
+        for h in normals:
+            vec, info = plan_end_step(keypoints, cals, h, images=images)
+            rec.setdefault("skeleton_error_mm", round(skeleton_error_mm(info["points"], truth), 1))
+            w.restore(snap)
+            rec[f"lifted_{h}"] = bool(vec is not None and w.insert_and_lift(decode(vec).rings())["success"])
+            rec[f"reason_{h}"] = info["end_reason"]
+            if robot is not None:
+                how, lifted = ("no plan", False) if vec is None else robot_end_step(robot, snap, vec)
+                rec[f"robot_{h}"], rec[f"robot_lifted_{h}"] = how, lifted
+        exact = next((h for h in normals if h in SKELETON_NORMALS), "tls")
+        act, _ = end_action_from_skeleton(truth, normal=exact)
+        w.restore(snap)
+        rec["lifted_exact"] = bool(act is not None and w.insert_and_lift(act.rings())["success"])
+        records.append(rec)
+    return records
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from iim_lerobot.planning.insertion import INSERT_NORMALS
+
+    ap = argparse.ArgumentParser(prog="iim-benchmark end-step", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
+    ap.add_argument("--keypoint-path", type=Path, required=True, help="a trained iim_keypoint checkpoint (f)")
+    ap.add_argument("--variants", nargs="+", default=["white", "black"])
+    ap.add_argument("--states", type=int, default=12, help="seeds 0..N-1 per bag (the expert's end states)")
+    ap.add_argument("--normals", nargs="+", default=["tls"], choices=INSERT_NORMALS)
+    ap.add_argument("--output", type=Path, default=None, help="write the per-state records here (JSON)")
+    robot_help = "also send each plan through the sim dual_kinova robot (reach fallbacks on)"
+    ap.add_argument("--robot", action="store_true", help=robot_help)
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    import torch
+    from lerobot_policy_iim.keypoint.modeling_iim_keypoint import IIMKeypointPolicy
+
+    args = build_parser().parse_args(argv)
+    torch.set_num_threads(int(os.environ.get("IIM_THREADS", "1")))
+    detector = IIMKeypointPolicy.from_pretrained(args.keypoint_path)
+    normals = tuple(args.normals)
+    records = []
+    for v in args.variants:
+        robot = sim_robot(v) if args.robot else None
+        try:
+            recs = measure(detector, v, range(args.states), normals, robot)
+        finally:
+            if robot is not None:
+                robot.disconnect()
+        records += recs
+        n, err = len(recs), [r["skeleton_error_mm"] for r in recs]
+        lifts = ", ".join(f"{h} {sum(r[f'lifted_{h}'] for r in recs)}/{n}" for h in normals)
+        print(
+            f"{v:6s}: {n} end states; lifted from f's skeleton: {lifts}; from the exact keypoints "
+            f"{sum(r['lifted_exact'] for r in recs)}/{n}; skeleton error median "
+            f"{np.median(err) if err else float('nan'):.0f} mm (best mirror labelling)"
+        )
+        if robot is not None:
+            for h in normals:
+                how = [r[f"robot_{h}"] for r in recs]
+                sent, refused = how.count("as sent"), sum(x.startswith(("refused", "no plan")) for x in how)
+                lifted = sum(r[f"robot_lifted_{h}"] for r in recs)
+                print(
+                    f"        {h} through the robot: executed as sent {sent}, through a fallback "
+                    f"{n - sent - refused}, refused {refused}; lifted {lifted}/{n}"
+                )
+    if args.output is not None:
+        args.output.write_text(json.dumps(records, indent=1))
+    return 0

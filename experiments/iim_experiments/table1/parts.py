@@ -1,0 +1,143 @@
+"""Table 1's stages 1 and 4: the keypoint detector f on PBPose, then G, φ, the knot primitives and the VBE
+classifiers on the annotated demonstrations, each through the shared loop of ``iim_experiments.training``."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from iim_experiments.table1.stages import ROW_BASELINE, ROWS, TRAINED_BAGS, Size
+from iim_experiments.training import columns_batch, fit, save_policy
+
+
+def stage_keypoint(out: Path, size: Size, seed: int) -> Path:
+    """Generate the trained bags' PBPose set under ``pbpose/`` (once) and train the RLE detector f on its
+    training split into ``parts/keypoint``."""
+    from iim_experiments.eval_keypoints import make_config, train_detector
+    from iim_lerobot.perception.pbpose import PBPoseConfig, load_arrays, read_sidecar, write_dataset
+
+    root = out / "pbpose"
+    if not (root / "meta" / "pbpose.json").exists():
+        # the trained bags only: f never sees grey (the paper's unlearned bag), so its scenes would be
+        # rendered for nothing (a quarter of the stage)
+        cfg = PBPoseConfig(
+            variants=TRAINED_BAGS,
+            scenes_per_variant=size.pbpose_scenes,
+            views_per_scene=size.pbpose_views,
+            p_adjusted=size.pbpose_adjusted_pct / 100,
+            seed=seed,
+        )
+        write_dataset(cfg, "local/pbpose", root)
+    splits = read_sidecar(root)["splits"]
+    train = load_arrays(root, episodes=splits["train_no_grey"] or None)
+    args = argparse.Namespace(backbone="resnet10", input_size=(96, 128), lr=2e-3, no_augment=False)
+    config = make_config(args, "rle", tuple(train.images.shape[1:3]))
+    policy, _ = train_detector(config, train, size.keypoint_steps, size.batch_size, seed, log=False)
+    path = out / "parts" / "keypoint"
+    save_policy(policy, path)
+    return path
+
+
+def load_columns(
+    roots: list[Path], keys: list[str], shrink: tuple[int, int] | None = None
+) -> dict[str, np.ndarray]:
+    """The named columns of every frame of the datasets, decoded once (images uint8 (N, 3, H, W)). With
+    ``shrink`` every image is resized once to that (height, width) by VBE's own resize
+    (``modeling_iim_vbe.shrink_views``), so a model that shrinks its input anyway does not resize the 15 side
+    views at every training step (nor hold them at full size: 230 kB each at 240x320)."""
+    import torch
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from lerobot_policy_iim.vbe.modeling_iim_vbe import shrink_views
+
+    def image(im: Any) -> np.ndarray:
+        a = np.asarray(im.convert("RGB")).transpose(2, 0, 1)
+        if shrink is None:
+            return a
+        x = shrink_views(torch.from_numpy(a).float().unsqueeze(0) / 255.0, shrink)[0]
+        return (x * 255.0).round().clamp(0, 255).to(torch.uint8).numpy()
+
+    cols: dict[str, list] = {k: [] for k in keys}
+    for root in roots:
+        hf = LeRobotDataset(f"local/{root.name}", root=root).hf_dataset.with_format(None)
+        for k in keys:
+            values = hf[k]
+            if k.startswith("observation.images."):
+                cols[k].append(np.stack([image(im) for im in values]))
+            else:
+                cols[k].append(np.asarray(values, dtype=np.float32))
+    return {k: np.concatenate(v) for k, v in cols.items()}
+
+
+def train_part(policy: Any, cols: dict[str, np.ndarray], steps: int, batch_size: int, seed: int) -> dict:
+    """lerobot-train's update (presets, clipping, ``forward``) on batches drawn from the decoded columns."""
+    n = len(next(iter(cols.values())))
+    return fit(policy, lambda idx: columns_batch(cols, idx), n, steps, min(batch_size, n), seed)
+
+
+def parts_for(rows: tuple[str, ...]) -> set[str]:
+    """The trained parts (folder names under ``parts/``) the rows run."""
+    from lerobot_policy_iim.iim.configuration_iim import BASELINE_PARTS
+
+    need: set[str] = set()
+    for row in rows:
+        if row in ROW_BASELINE:
+            base = ROW_BASELINE[row]
+            need |= {base if p == "vbe" else p for p in BASELINE_PARTS[base]}
+    return need
+
+
+def stage_train(out: Path, size: Size, seed: int, rows: tuple[str, ...] = ROWS) -> dict:
+    """Train every part the rows run and ``parts/`` lacks on the annotated demonstrations of the trained
+    bags (each part on the frames of the action kinds it decides); returns each part's training report."""
+    import torch
+    from lerobot_policy_iim.gcn.configuration_iim_gcn import IIMGcnConfig
+    from lerobot_policy_iim.gcn.modeling_iim_gcn import IIMGcnPolicy
+    from lerobot_policy_iim.primitive.configuration_iim_primitive import IIMPrimitiveConfig
+    from lerobot_policy_iim.primitive.modeling_iim_primitive import IIMPrimitivePolicy, mean_knot_goals
+    from lerobot_policy_iim.sam.configuration_iim_sam import IIMSamConfig
+    from lerobot_policy_iim.sam.modeling_iim_sam import IIMSamPolicy
+    from lerobot_policy_iim.vbe.configuration_iim_vbe import IIMVbeConfig
+    from lerobot_policy_iim.vbe.modeling_iim_vbe import IIMVbePolicy
+
+    roots = [out / "demos_kp" / bag for bag in TRAINED_BAGS]
+    base = load_columns(roots, ["action"])
+    kind = np.round(base["action"][:, 0]).astype(int)
+    report: dict[str, Any] = {"frames_by_kind": {str(k): int((kind == k).sum()) for k in range(5)}}
+    side = [f"observation.images.side_{i:02d}" for i in range(15)]
+    top, wrists = (
+        "observation.images.top",
+        ["observation.images.wrist_right", "observation.images.wrist_left"],
+    )
+    steps = size.part_steps
+    jobs = [
+        ("gcn", IIMGcnPolicy, IIMGcnConfig(), ["observation.keypoints", "action"], kind <= 2, steps),
+        ("sam", IIMSamPolicy, IIMSamConfig(), [top, "action"], kind <= 1, size.sam_steps),
+        ("primitive", IIMPrimitivePolicy, IIMPrimitiveConfig(), [*wrists, "action"], kind >= 3, steps),
+        ("vbe_t", IIMVbePolicy, IIMVbeConfig(view="top"), [top, "action"], kind <= 2, steps),
+        ("vbe_s", IIMVbePolicy, IIMVbeConfig(view="side"), [*side, "action"], kind <= 2, steps),
+    ]
+    need = parts_for(rows)
+    for name, cls, cfg, keys, keep, n_steps in jobs:
+        path = out / "parts" / name
+        if name not in need or (path / "model.safetensors").exists():
+            continue
+        torch.manual_seed(seed)
+        shrink = cfg.resolved_resize if name == "vbe_s" else None  # VBE-S shrinks its 15 views to 60x80
+        cols = {k: v[keep] for k, v in load_columns(roots, keys, shrink).items()}
+        knot_roots = [out / "knot_demos" / bag for bag in TRAINED_BAGS]
+        if name == "primitive" and all((r / "meta" / "info.json").exists() for r in knot_roots):
+            extra = load_columns(knot_roots, keys)
+            cols = {k: np.concatenate([v, extra[k]]) for k, v in cols.items()}
+        if name == "gcn":
+            cols["observation.keypoints"] = cols["observation.keypoints"].reshape(-1, 15, 19, 3)
+        if name == "primitive":
+            cfg.goal_prior = mean_knot_goals(cols["action"])  # the regression starts at the mean goals
+        policy = cls(cfg)
+        batch = max(2, size.batch_size // 4) if name == "sam" else size.batch_size  # 16 copies per image
+        report[name] = train_part(policy, cols, n_steps, batch, seed)
+        save_policy(policy, path)
+        del cols
+    return report

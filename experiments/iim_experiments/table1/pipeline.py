@@ -1,0 +1,155 @@
+"""``iim-benchmark table1``: the paper's experiment (Table 1, Fig. 7) in simulation, resumable stage by stage.
+
+Stages, each skipped when its result is already in ``--output-dir`` and covers what the run asks for
+(``stages.json`` records what ran, what it covered and its wall time; a rerun with more rows trains the
+parts they add, one with more demonstrations records them; delete a part's or a bag's folder to redo it):
+
+1. ``keypoint``: generate a PBPose dataset of the trained bags and train the RLE detector f (or take
+   ``--keypoint-path``).
+2. ``record``: expert demonstrations of the whole task for ``white``, ``red`` and ``black`` (the paper's
+   human demonstrations), through the env with ``iim_oracle``; only successful episodes are kept, as a
+   person would not hand in a failed demonstration. LeRobot datasets under ``demos/<bag>``; with
+   ``--knot-demos N`` also N knot episodes per bag from the in-air start under ``knot_demos/<bag>``, which
+   only ``iim_primitive`` trains on (more knot frames than the whole-task demonstrations of a small run).
+3. ``annotate``: ``iim-annotate-keypoints``'s ``annotate`` writes ``demos_kp/<bag>`` with
+   ``observation.keypoints`` from f, so G trains on what the detector sees.
+4. ``train``: G (``iim_gcn``), φ (``iim_sam``), the knot primitives (``iim_primitive``) and the VBE
+   classifiers (``iim_vbe`` on the side views and on the top view) on the three bags' demonstrations,
+   each with its config's optimizer and scheduler presets and ``forward`` as the loss, as lerobot-train
+   runs it (the columns a part reads are decoded once, so a step costs the model only).
+5. ``evaluate``: every row (DI, RP, VBE-S, VBE-T, HKT, IIM, and ``iim_oracle`` as the upper bound) on
+   ``--episodes`` whole-task episodes per trained bag and ``--grey-episodes`` on ``grey`` (ASR, FSR), and
+   knot-task episodes from the in-air stage for the rows whose knot differs (HKT, IIM, oracle: KSR).
+   Episodes go to ``eval/<row>.jsonl`` as they finish; a rerun continues where it stopped.
+6. ``report``: ``table1.md`` / ``table1.json`` in Table 1's layout beside the paper's real-robot numbers,
+   ``fig7_progress.png`` (G's task progress over the grasp steps of IIM episodes, mean and spread) and
+   ``iim_episode.png`` (a strip of one IIM episode).
+
+``--quick`` sizes everything down to CI time; the default size is the paper's (100 demonstrations per bag,
+60 + 20 evaluated whole-task episodes per row, 60 + 20 knot-task ones for KSR) and takes hours on one core.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+
+from iim_experiments.table1.evaluation import stage_evaluate  # noqa: E402
+from iim_experiments.table1.parts import parts_for, stage_keypoint, stage_train  # noqa: E402
+from iim_experiments.table1.record import record_demos  # noqa: E402
+from iim_experiments.table1.report import write_report  # noqa: E402
+from iim_experiments.table1.stages import (  # noqa: E402
+    HELD_OUT_BAG,
+    ROWS,
+    SIZES,
+    TRAINED_BAGS,
+    Size,
+    Stages,
+    needs_recording,
+    recorded_episodes,
+)
+from iim_experiments.training import save_policy  # noqa: E402
+
+
+# ----------------------------------------------------------------------------------------- main
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="iim-benchmark table1", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
+    ap.add_argument("--output-dir", type=Path, default=Path("outputs/table1"))
+    ap.add_argument("--quick", action="store_true", help="CI size: a few demonstrations, steps and episodes")
+    ap.add_argument("--keypoint-path", type=Path, default=None, help="a trained iim_keypoint: skip stage 1")
+    ap.add_argument("--rows", nargs="+", default=list(ROWS), choices=ROWS)
+    ap.add_argument(
+        "--eval-bags",
+        nargs="+",
+        default=[*TRAINED_BAGS, HELD_OUT_BAG],
+        choices=[*TRAINED_BAGS, HELD_OUT_BAG],
+        help="bags the rows are evaluated on",
+    )
+    ap.add_argument("--seed", type=int, default=0)
+    for f in Size.__dataclass_fields__:
+        ap.add_argument(f"--{f.replace('_', '-')}", type=int, default=None, help=f"override the size's {f}")
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    import torch
+
+    args = build_parser().parse_args(argv)
+    torch.set_num_threads(int(os.environ.get("IIM_THREADS", "1")))
+    size = SIZES["quick" if args.quick else "full"]
+    size = Size(
+        **{k: (getattr(args, k) if getattr(args, k) is not None else v) for k, v in asdict(size).items()}
+    )
+    out = args.output_dir
+    out.mkdir(parents=True, exist_ok=True)
+    stages = Stages(out)
+    rows = tuple(args.rows)
+
+    def run(name: str, fn: Any, covers: dict[str, Any] | None = None) -> None:
+        if stages.done(name, covers):
+            print(f"[{name}] done before ({stages.data[name]['wall_s']} s), skipped")
+            return
+        t0 = time.perf_counter()
+        result = fn()
+        stages.mark(name, time.perf_counter() - t0, covers, **(result if isinstance(result, dict) else {}))
+        print(f"[{name}] {stages.data[name]['wall_s']} s")
+
+    kp_path = out / "parts" / "keypoint"
+    if args.keypoint_path is not None:
+        if not stages.done("keypoint"):
+            from lerobot_policy_iim.keypoint.modeling_iim_keypoint import IIMKeypointPolicy
+
+            save_policy(IIMKeypointPolicy.from_pretrained(args.keypoint_path), kp_path)
+            stages.mark("keypoint", 0.0, source=str(args.keypoint_path))
+    run("keypoint", lambda: {"path": str(stage_keypoint(out, size, args.seed))})
+
+    def record() -> dict:
+        res = {}
+        for i, bag in enumerate(TRAINED_BAGS):
+            root = out / "demos" / bag
+            if needs_recording(root, size.demos):
+                res[bag] = record_demos(root, bag, size.demos, seed=args.seed + 1000 * i)
+            knot_root = out / "knot_demos" / bag
+            if size.knot_demos and needs_recording(knot_root, size.knot_demos):
+                res[f"{bag}_knot"] = record_demos(
+                    knot_root, bag, size.knot_demos, seed=args.seed + 1000 * i + 500, task="knot"
+                )
+        return res
+
+    run("record", record, {"demos": size.demos, "knot_demos": size.knot_demos})
+
+    def annotate() -> dict:
+        from lerobot.datasets.lerobot_dataset import LeRobotDataset
+        from lerobot_policy_iim.annotate_keypoints import annotate as annotate_dataset
+        from lerobot_policy_iim.keypoint.modeling_iim_keypoint import IIMKeypointPolicy
+
+        detector = IIMKeypointPolicy.from_pretrained(kp_path)
+        res = {}
+        for bag in TRAINED_BAGS:
+            dst = out / "demos_kp" / bag
+            if needs_recording(dst, recorded_episodes(out / "demos" / bag)):
+                src = LeRobotDataset(f"local/iim_demos_{bag}", root=out / "demos" / bag)
+                res[bag] = annotate_dataset(detector, src, f"local/iim_demos_{bag}_kp", dst, progress=False)
+        return res
+
+    run("annotate", annotate, {"demos": size.demos})
+    run("train", lambda: stage_train(out, size, args.seed, rows), {"parts": sorted(parts_for(rows))})
+    t0 = time.perf_counter()
+    stage_evaluate(out, size, rows, tuple(args.eval_bags))
+    stages.mark("evaluate", time.perf_counter() - t0)
+    text = write_report(out, rows, stages)
+    print(
+        "\nTable 1 in simulation (rows as in the paper; 'paper, real' are the paper's real-robot numbers)\n"
+    )
+    print(text)
+    print("\nstage wall times (s): " + ", ".join(f"{k} {v['wall_s']}" for k, v in stages.data.items()))
+    print(f"written: {out / 'table1.md'}, {out / 'fig7_progress.png'}, {out / 'iim_episode.png'}")
+    return 0

@@ -1,0 +1,1 @@
+"""``iim``: the paper's whole decision loop from observations, composed of the parts above."""
