@@ -30,7 +30,8 @@ def test_train_configs_parse(path: Path, monkeypatch: pytest.MonkeyPatch) -> Non
     assert cfg.policy.type == ("iim_vbe" if name.startswith("iim_vbe") else name)
     if cfg.policy.type == "iim_vbe":
         assert cfg.policy.view == {"s": "side", "t": "top"}[name[-1]]
-    assert cfg.steps > 0 and cfg.batch_size > 0 and cfg.dataset.root
+    assert cfg.steps > 0 and cfg.batch_size > 0 and cfg.dataset.root.startswith("outputs/quickstart/")
+    assert cfg.policy.push_to_hub is False
 
 
 @pytest.mark.parametrize("path", sorted(CONFIGS.glob("eval_*.json")), ids=lambda p: p.stem)
@@ -44,5 +45,5 @@ def test_eval_configs_parse_and_point_at_the_benchmark_parts(path: Path, monkeyp
     assert cfg.policy.type == "iim" and cfg.policy.baseline == row
     for part in BASELINE_PARTS[row]:  # table1 writes part p to <output-dir>/parts/<p> (vbe: parts/vbe_s|t)
         folder = row if part == "vbe" else part
-        assert cfg.policy.part_path(part) == f"outputs/table1/parts/{folder}", part
+        assert cfg.policy.part_path(part) == f"outputs/quickstart/parts/{folder}", part
     assert len(list(CONFIGS.glob("eval_*.json"))) == len(BASELINE_PARTS) + 1

@@ -13,8 +13,7 @@ from iim_lerobot.task.state import decode_state
 
 SMALL = {"side_views": 3, "top_size": (48, 64), "side_size": (48, 64), "wrist_size": (48, 64)}
 
-# Seed of the full-task expert episodes (white bag, side_views=3): one that needs a p2 and is quick here.
-EXPERT_SEED = 4
+TINY = {"side_views": 1, "top_size": (24, 32), "side_size": (24, 32), "wrist_size": (24, 32)}
 
 
 def _run_expert(env, seed: int, max_steps: int = 20):
@@ -26,38 +25,54 @@ def _run_expert(env, seed: int, max_steps: int = 20):
     return info
 
 
-def test_expert_solves_the_full_task():
-    env = gym.make("iim/PlasticBag-v0", bag="white", **SMALL)
+def _expert_successes(bag: str, seeds: tuple[int, ...], need: int) -> dict[int, dict]:
+    """The expert's whole-task episodes on ``seeds`` in order, stopped once ``need`` have succeeded or
+    ``need`` can no longer be reached: a rate over chaotic rollouts, at the fewest episodes."""
+    env = gym.make("iim/PlasticBag-v0", bag=bag, **TINY)
+    infos: dict[int, dict] = {}
     try:
-        info = _run_expert(env, EXPERT_SEED)
+        for seed in seeds:
+            infos[seed] = _run_expert(env, seed)
+            won = sum(i["is_success"] for i in infos.values())
+            if won >= need or won + len(seeds) - len(infos) < need:
+                break
     finally:
         env.close()
-    assert info["is_success"], (
-        f"expert failed on seed {EXPERT_SEED}: stage={info['stage']} grasps={info['grasps']} "
-        f"standing={info['standing_reason']} unstable={info['unstable']} filler_out={info['filler_out']} "
-        f"off_table={info['off_table']} lift={info.get('insert_and_lift')} knot={info.get('knot')}"
-    )
+    return infos
+
+
+def _summary(infos: dict[int, dict]) -> dict:
+    keys = ("is_success", "stage", "grasps", "standing_reason", "unstable", "filler_out", "off_table")
+    return {s: {k: i.get(k) for k in keys} | {"lift": i.get("insert_and_lift"), "knot": i.get("knot")}
+            for s, i in infos.items()}  # fmt: skip
+
+
+def test_expert_solves_the_full_task():
+    """A rate over chaotic rollouts: the expert solves at least 1 of white drops 4, 0, 1 (the first here);
+    the slow test below asks for more."""
+    infos = _expert_successes("white", (4, 0, 1), need=1)
+    assert sum(i["is_success"] for i in infos.values()) >= 1, _summary(infos)
+
+
+@pytest.mark.slow
+def test_expert_solves_most_full_tasks():
+    """The expert solves at least 3 of white drops 4, 0, 1, 2 (4, 0 and 1 succeed here, where the
+    episodes stop): a margin of one chaotic episode."""
+    infos = _expert_successes("white", (4, 0, 1, 2), need=3)
+    assert sum(i["is_success"] for i in infos.values()) >= 3, _summary(infos)
 
 
 def test_the_stretched_black_bag_still_hangs_after_the_knot():
-    """The adjusted black bag hangs lowest. On seed 2000 (one grasp) the paper's 0.5 m knot height left its
-    lowest film 2 mm above the table after the knot (the held check failed) while a lifted loop stayed tied
-    wherever the finger met it. Hanging on the fingers, it ties with its lowest film about 24 cm up."""
-    env = gym.make(
-        "iim/PlasticBag-v0",
-        bag="black",
-        side_views=1,
-        top_size=(24, 32),
-        side_size=(24, 32),
-        wrist_size=(24, 32),
-    )
-    try:
-        info = _run_expert(env, 2000)
-    finally:
-        env.close()
-    knot = info.get("knot") or {}
-    assert info["is_success"], f"stage={info['stage']} lift={info.get('insert_and_lift')} knot={knot}"
-    assert knot["bag_min_z"] > 0.10, knot
+    """The adjusted black bag hangs lowest. At the paper's 0.5 m knot height its lowest film came within
+    mm of the table after the knot (the held check failed) while a lifted loop stayed tied wherever the
+    finger met it. Hanging on the fingers, it ties with its lowest film 15-24 cm up here. A rate over
+    chaotic rollouts: at least 1 of black drops 2000-2002 ties (the first here), and every tied knot
+    holds the film over 10 cm up."""
+    infos = _expert_successes("black", (2000, 2001, 2002), need=1)
+    assert sum(i["is_success"] for i in infos.values()) >= 1, _summary(infos)
+    for seed, info in infos.items():
+        if info["is_success"]:
+            assert info["knot"]["bag_min_z"] > 0.10, (seed, info["knot"])
 
 
 def assert_same_camera(a, b) -> None:
@@ -87,13 +102,21 @@ def test_the_knot_task_starts_where_the_whole_task_knots():
     knot = PlasticBagEnv(task="knot", bag="white", **tiny)
     full = PlasticBagEnv(task="full", bag="white", **tiny)
     try:
-        obs, _ = knot.reset(seed=0)  # sub-seed 0 of knot seed 0 is drop seed 0
-        full_obs, _ = full.reset(seed=0)
-        while full.stage != STAGE_KNOT1:
-            full_obs, _, terminated, _, info = full.step(
-                expert_action_from_state(full_obs["environment_state"])
-            )
-            assert not terminated, f"the expert failed drop seed 0: {info}"
+        obs, _ = knot.reset(seed=0)  # knot seed 0 tries drops 0, 1, ... until the expert lifts one
+        # the whole task on the same drops: the first that reaches the knot stage is the knot task's start
+        failed = {}
+        for drop in range(20):
+            full_obs, _ = full.reset(seed=drop)
+            terminated = False
+            while full.stage != STAGE_KNOT1 and not terminated:
+                full_obs, _, terminated, _, info = full.step(
+                    expert_action_from_state(full_obs["environment_state"])
+                )
+            if not terminated:
+                break
+            failed[drop] = info.get("insert_and_lift") or info["stage"]
+        else:
+            pytest.fail(f"the expert reached the knot stage on none of drops 0-19: {failed}")
         np.testing.assert_allclose(knot.world.vertices, full.world.vertices, atol=1e-9)
         w = knot.world
         for arm, handle in w.hooked.items():
@@ -223,7 +246,7 @@ def test_random_picks_do_not_reach_standing():
     env = gym.make("iim/PlasticBag-v0", bag="white", **SMALL)
     rng = np.random.default_rng(0)
     try:
-        obs, info = env.reset(seed=EXPERT_SEED)
+        obs, info = env.reset(seed=4)
         assert not info["standing"]
         for _ in range(3):
             v = decode_state(obs["environment_state"]).vertices

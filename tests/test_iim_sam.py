@@ -181,7 +181,7 @@ def test_plan_turns_the_rule_into_the_shared_action_vector() -> None:
 
 
 def test_select_action_needs_a_depth_source_and_returns_valid_actions() -> None:
-    policy = IIMSamPolicy(sam_config())
+    policy = IIMSamPolicy(sam_config(fixed_grasp_height=None))
     x, _, _ = synthetic_demos(2, 5)
     with pytest.raises(ValueError, match="depth_fn"):
         policy.select_action({TOP_IMAGE_KEY: x})

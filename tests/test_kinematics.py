@@ -9,7 +9,7 @@ import pinocchio as pin
 import pytest
 
 from iim_lerobot.kinematics import frames as F
-from iim_lerobot.kinematics.ik import DualArmKinematics, UnreachableError
+from iim_lerobot.kinematics.ik import DualArmKinematics, IKSolverError, UnreachableError
 from iim_lerobot.kinematics.safety import (
     DEFAULT_LIMITS,
     SafetyError,
@@ -155,6 +155,64 @@ def test_unreachable_target_is_refused_with_the_arm_and_the_residual(kin):
         kin.solve("left", kin.top_down(-2.0, 0.0, 0.3, 0.0), position_only=True)
     with pytest.raises(UnreachableError, match="left arm"):
         kin.solve_both({"left": kin.top_down(-2.0, 0, 0.3, 0), "right": kin.top_down(0.1, 0, 0.05, 0)})
+
+
+def jam_qp(kin: DualArmKinematics, arm: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Make placo's QP infeasible for every full-pose TCP solve of ``arm``: its solver gets a hard joint task
+    that holds joint 2 half a radian beyond its upper limit, against the hard joint-limit constraint. The
+    solver is swapped in ``kin``'s cache through ``monkeypatch``, so the model is whole again afterwards."""
+    key = ((arm,), False, "tcp")
+    old = kin._solvers.pop(key, None)
+    solver, tasks = kin._solver((arm,), False, "tcp")  # a fresh solver, built as the IK builds it
+    if old is not None:
+        kin._solvers[key] = old
+    task = solver.add_joints_task()
+    task.set_joints({f"{arm}_joint_2": float(F.JOINT_UPPER[1]) + 0.5})
+    task.configure(f"{arm}_jam", "hard", 1.0)
+    monkeypatch.setitem(kin._solvers, key, (solver, tasks))
+
+
+def test_a_masked_arm_outside_its_limits_leaves_the_qp_feasible(kin):
+    """placo holds a masked arm's joints inside the hard joint limits too: an arm left 1e-6 rad outside them
+    made every QP of the other arm infeasible. The IK clips the masked arm first."""
+    T = kin.fk("right", F.HOME_Q)
+    q = F.HOME_Q.copy()
+    q[1] = F.JOINT_UPPER[1] + 1e-6
+    kin.fk("left", q)
+    np.testing.assert_allclose(kin.fk("right", kin.solve("right", T))[:3, 3], T[:3, 3], atol=1e-3)
+
+
+def test_an_infeasible_qp_is_refused_naming_the_arm_and_placos_reason(kin, monkeypatch):
+    T = kin.top_down(0.1, 0.0, 0.05, 0.0)
+    jam_qp(kin, "right", monkeypatch)
+    with pytest.raises(
+        IKSolverError, match=r"right arm cannot reach target position \[0\.1, 0\.0, 0\.05\]"
+    ) as e:
+        kin.solve("right", T)
+    assert isinstance(e.value, UnreachableError) and isinstance(e.value, ValueError)
+    assert e.value.arm == "right" and "Infeasible QP" in e.value.reason
+    assert "IK solver failed from all 8 starts" in str(e.value) and "Infeasible QP" in str(e.value)
+    np.testing.assert_array_equal(e.value.target, T)
+    assert np.all(np.isfinite(e.value.q_best)) and np.all(np.isfinite(kin.robot.state.q))
+    assert kin.reachable("right", T) is None
+    # the other arm, and the same arm after the jam, still solve
+    assert kin.reachable("left", kin.top_down(-0.1, 0.0, 0.05, 0.0)) is not None
+    monkeypatch.undo()
+    assert kin.reachable("right", T) is not None
+
+
+def test_programming_errors_in_the_ik_are_not_refusals(kin, monkeypatch):
+    T = kin.top_down(0.1, 0.0, 0.05, 0.0)
+
+    def broken(*args, **kwargs):
+        raise TypeError("a bug, not an unreachable pose")
+
+    monkeypatch.setattr(kin, "_set_targets", broken)
+    with pytest.raises(TypeError, match="a bug"):
+        kin.solve("right", T)
+    monkeypatch.undo()
+    with pytest.raises(ValueError, match=r"right q_init must be 6 finite joint angles, got \[nan"):
+        kin.solve("right", T, q_init=np.full(6, np.nan))
 
 
 def test_trajectory_respects_the_speed_bound():

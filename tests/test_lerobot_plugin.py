@@ -200,6 +200,8 @@ def test_lerobot_eval_runs_the_oracle(tmp_path: Path) -> None:
         cmd, env=_subprocess_env(), capture_output=True, text=True, timeout=900, cwd=tmp_path
     )
     assert proc.returncode == 0, (proc.stdout[-3000:], proc.stderr[-6000:])
+    log = proc.stdout + proc.stderr
+    assert "random weights" not in log and "Device 'None'" not in log  # the oracle has no weights
     info = json.loads((out_dir / "eval_info.json").read_text())
     overall = info["overall"]
     assert overall["n_episodes"] == 1

@@ -82,6 +82,95 @@ def test_lerobot_record_with_the_sim_robot_and_the_expert_teleop(tmp_path: Path)
     assert int(round(float(item["action"][0]))) in (0, 1, 2)  # an adjusting primitive first
 
 
+# lerobot-record in this process's interpreter with the sim robot's send_action raising a RuntimeError (not a
+# refusal) at the second action of episode 2, after that episode's first frame is in the buffer. The first
+# action of episode 2 returns at once without moving (a sim action can outlast the episode time, and the
+# second action must come within it). Episodes are counted by LeRobotDataset.save_episode; the driver writes
+# the count and the actions per episode to the file named by its first argument.
+CRASH_DRIVER = """
+import json, sys
+from pathlib import Path
+from lerobot.datasets.lerobot_dataset import LeRobotDataset
+from lerobot.scripts.lerobot_record import main
+from lerobot_robot_dual_kinova.dual_kinova import DualKinova
+
+stats_path = Path(sys.argv[1])
+stats = {"saved": 0, "sends": [0]}
+real_save, real_send = LeRobotDataset.save_episode, DualKinova.send_action
+
+
+def save_episode(self, *args, **kwargs):
+    out = real_save(self, *args, **kwargs)
+    stats["saved"] += 1
+    stats["sends"].append(0)
+    stats_path.write_text(json.dumps(stats))
+    return out
+
+
+def send_action(self, action):
+    stats["sends"][-1] += 1
+    stats_path.write_text(json.dumps(stats))
+    if stats["saved"] == 1:
+        if stats["sends"][-1] == 2:
+            raise RuntimeError("injected crash in episode 2")
+        return dict(action)
+    return real_send(self, action)
+
+
+LeRobotDataset.save_episode, DualKinova.send_action = save_episode, send_action
+sys.argv = ["lerobot-record", *sys.argv[2:]]
+main()
+"""
+
+
+def test_lerobot_record_keeps_the_finished_episode_when_the_next_one_crashes(tmp_path: Path) -> None:
+    """What LeRobot 0.4.4 does when the robot raises mid-recording: ``record`` saves each episode (its
+    parquet rows and, with ``video_encoding_batch_size=1``, its videos) when it ends, and on the way out
+    ``VideoEncodingManager`` drops the interrupted episode's images and ``finalize`` closes the parquet
+    writers, so the finished episode stays on disk, complete and readable, and the exception still ends the
+    process with an error."""
+    root = tmp_path / "iim_demos_crash2"
+    stats = tmp_path / "stats.json"
+    cmd = [
+        sys.executable,
+        "-c",
+        CRASH_DRIVER,
+        str(stats),
+        "--robot.type=dual_kinova",
+        "--robot.backend.type=sim",
+        "--robot.side_views=3",
+        *[
+            f"--robot.{k}_{d}={v}"
+            for k in ("top", "side", "wrist")
+            for d, v in (("height", 48), ("width", 64))
+        ],
+        "--robot.on_refusal=end_episode",
+        "--teleop.type=iim_expert",
+        "--dataset.repo_id=local/iim_demos_crash2",
+        f"--dataset.root={root}",
+        "--dataset.num_episodes=2",
+        "--dataset.episode_time_s=20",
+        *RECORD_FLAGS,
+    ]
+    out = subprocess.run(cmd, env=_env(), capture_output=True, text=True, timeout=400, cwd=tmp_path)
+    seen = json.loads(stats.read_text())
+    assert out.returncode != 0, f"the injected crash did not happen: {seen}"
+    assert "injected crash in episode 2" in out.stderr, out.stderr[-4000:]
+    assert seen["saved"] == 1 and seen["sends"][1] == 2, seen
+    frames = seen["sends"][0]  # one frame per action of episode 1
+
+    ds = LeRobotDataset("local/iim_demos_crash2", root=root, video_backend="pyav")
+    assert ds.num_episodes == 1 and len(ds) == frames and ds.meta.total_frames == frames
+    assert ds.meta.episodes[0]["length"] == frames
+    for i in range(len(ds)):  # every frame decodes, from the parquet rows and the videos
+        item = ds[i]
+        assert int(item["episode_index"]) == 0 and int(item["frame_index"]) == i
+        assert tuple(item["observation.state"].shape) == (14,) and tuple(item["action"].shape) == (19,)
+        for cam in CAMERAS:
+            assert tuple(item[f"observation.images.{cam}"].shape) == (3, 48, 64)
+    assert not (root / "images").exists()  # the interrupted episode's PNGs are gone
+
+
 def test_record_demos_resumes_after_a_crash_and_keeps_finished_episodes(tmp_path: Path, monkeypatch) -> None:
     from lerobot_robot_dual_kinova import record_demos
     from lerobot_robot_dual_kinova.dual_kinova import STATE_NAMES, DualKinova

@@ -60,7 +60,7 @@ from lerobot_robot_dual_kinova.teleop_iim_click import (
 from lerobot_robot_dual_kinova.teleop_iim_expert import expert_action_for, fallback_actions
 from lerobot_robot_dual_kinova.view_search import view_joints
 
-from iim_lerobot.kinematics.ik import DualArmKinematics
+from iim_lerobot.kinematics.ik import DualArmKinematics, IKSolverError
 from iim_lerobot.kinematics.safety import SafetyError
 from iim_lerobot.task import actions as A
 from iim_lerobot.task import cameras as rig
@@ -142,6 +142,64 @@ def test_unreachable_grasp_is_refused_before_any_motion(sim_robot: DualKinova) -
     with pytest.raises(UnreachableWaypointError, match="waypoint '(pre_grasp|grasp)/right' unreachable"):
         sim_robot.send_action(_as_dict(vec))
     _assert_unchanged(before, sim_robot)
+
+
+def _jammed(robot: DualKinova, monkeypatch: pytest.MonkeyPatch) -> None:
+    """placo's QP infeasible for every right-arm TCP solve of the robot's planner
+    (``test_kinematics.jam_qp``), no plan cached; undone by ``monkeypatch``."""
+    from test_kinematics import jam_qp
+
+    assert robot.planner is not None
+    jam_qp(robot.planner.kin, "right", monkeypatch)
+    monkeypatch.setattr(robot, "_plan_cache", None)
+
+
+def test_the_planner_refuses_an_infeasible_qp_naming_the_arm_the_waypoint_and_the_reason(
+    sim_robot: DualKinova, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    planner = sim_robot.planner
+    assert planner is not None
+    vec = _action(A.Primitive.P1, R=np.array([0.1, 0.0, 0.02]), place=A.PlaceSide.STAY)
+    assert sim_robot.refusal(vec) is None  # reachable: what follows is the solver's failure alone
+    _jammed(sim_robot, monkeypatch)
+    with pytest.raises(UnreachableWaypointError) as e:
+        planner.plan(vec, sim_robot.q, sim_robot.gripper)
+    err = e.value
+    assert err.waypoint == "pre_grasp/right" and err.arm == "right"
+    assert "Infeasible QP" in err.reason and isinstance(err.cause, IKSolverError)
+    assert err.tried == "tilt 0..25 deg"
+    assert "waypoint 'pre_grasp/right' unreachable" in str(err) and "Infeasible QP" in str(err)
+    # what the expert teleop asks before choosing: a refusal in words, not placo's RuntimeError
+    why = sim_robot.refusal(vec)
+    assert why is not None and why.startswith("UnreachableWaypointError: waypoint 'pre_grasp/right'")
+    assert "right arm" in why and "Infeasible QP" in why
+
+
+@pytest.mark.parametrize("mode", ["raise", "skip", "end_episode"])
+def test_an_infeasible_qp_is_a_refusal_for_every_on_refusal_and_moves_nothing(
+    sim_robot: DualKinova, monkeypatch: pytest.MonkeyPatch, mode: str
+) -> None:
+    vec = _action(A.Primitive.P1, R=np.array([0.1, 0.0, 0.02]), place=A.PlaceSide.STAY)
+    monkeypatch.setattr(sim_robot.config, "on_refusal", mode)
+    monkeypatch.setattr(sim_robot.backend, "done", False)  # end_episode ends the module's shared episode
+    monkeypatch.setattr(sim_robot.backend, "last_info", dict(sim_robot.backend.last_info))
+    _jammed(sim_robot, monkeypatch)
+    before, gripper, last_plan = _snapshot(sim_robot), dict(sim_robot.gripper), sim_robot.last_plan
+    if mode == "raise":
+        with pytest.raises(UnreachableWaypointError, match=r"waypoint 'pre_grasp/right'.*Infeasible QP") as e:
+            sim_robot.send_action(_as_dict(vec))
+        assert e.value.arm == "right" and "Infeasible QP" in e.value.reason
+    else:
+        out = sim_robot.send_action(_as_dict(vec))
+        assert out["refused"].startswith("UnreachableWaypointError: waypoint 'pre_grasp/right' unreachable")
+        assert "Infeasible QP" in out["refused"] and "plan" not in out
+        assert [out[k] for k in A.ACTION_NAMES] == pytest.approx(vec.tolist())
+        assert sim_robot.episode_over is (mode == "end_episode")
+        if mode == "end_episode":
+            info = sim_robot.backend.last_info
+            assert info["is_success"] is False and info["refused"] == out["refused"]
+    _assert_unchanged(before, sim_robot)
+    assert sim_robot.last_plan is last_plan and sim_robot.gripper == gripper
 
 
 def test_unsafe_targets_are_refused_naming_the_limit(sim_robot: DualKinova) -> None:

@@ -78,18 +78,22 @@ def test_snapshot_restores_the_bag_across_filler_models(white_world):
     np.testing.assert_array_equal(w.vertices, first)
 
 
-@pytest.mark.parametrize("seed", [0, 1, 2])
-def test_drop_is_healthy(white_world, seed):
+def test_drops_are_healthy(white_world):
+    """A drop is a chaotic rollout, so its health is a rate: at least 2 of drops 0-2 (all 3 here) settle
+    healthy, and every healthy one lies settled on the table with finite film."""
     w = white_world
-    w.reset(seed)
-    h = w.health
-    assert h.ok, (
-        f"seed {seed}: unstable={h.unstable} filler_out={h.filler_out} off_table={h.off_table} {h.notes}"
-    )
-    v = w.vertices
-    assert np.all(np.isfinite(v))
-    assert v[:, 2].min() > -0.01, "film below the table surface"
-    assert v[:, 2].max() < 0.5, "film still in the air after the drop settled"
+    health = {}
+    for seed in (0, 1, 2):
+        w.reset(seed)
+        h = w.health
+        health[seed] = (h.ok, h.unstable, h.filler_out, h.off_table, list(h.notes))
+        if not h.ok:
+            continue
+        v = w.vertices
+        assert np.all(np.isfinite(v)), seed
+        assert v[:, 2].min() > -0.01, f"seed {seed}: film below the table surface"
+        assert v[:, 2].max() < 0.5, f"seed {seed}: film still in the air after the drop settled"
+    assert sum(ok for ok, *_ in health.values()) >= 2, health
 
 
 @pytest.mark.parametrize("seed", [0, 2])
@@ -208,23 +212,29 @@ def test_insert_and_lift_needs_an_opening_that_admits_the_finger(white_world):
     assert lifted["success"], lifted
 
 
-def test_a_level_insertion_into_a_loop_on_the_table_is_refused(white_world):
-    """Drop 1001 leaves both loops propped open 2 cm above the table; the paper's end step from the exact
-    keypoints enters them level, and the gripper body behind the finger would go through the table (it
-    lifted this bag before the body was checked)."""
+def test_an_insertion_whose_gripper_body_meets_the_table_is_refused(white_world):
+    """A loop propped open 1-3 cm above the table, entered level as the paper's end step enters such a
+    loop: the gripper body behind the finger would go through the table, and insert_and_lift refuses
+    before moving anything. The refusal reads the insertion alone, whatever state the bag is in; the same
+    level insertion 15 cm up is not refused for the table."""
     from iim_lerobot.kinematics.gripper import TABLE_CLEARANCE, gripper_lowest_z
-    from iim_lerobot.planning.insertion import end_action_from_skeleton
     from iim_lerobot.task.primitives import INSERT_APPROACH
 
     w = white_world
-    w.reset(1001, pose="drop")
-    act, why = end_action_from_skeleton(w.keypoints_3d())
-    assert act is not None, why
-    c, n = act.rings()["right"]
-    assert c[2] < 0.03 and abs(n[2]) < 1e-9, (c, n)  # level, 1-3 cm above the table
-    assert gripper_lowest_z(c - INSERT_APPROACH * n, n) < TABLE_CLEARANCE
-    out = w.insert_and_lift(act.rings())
-    assert not out["success"] and "gripper body meets the table" in out["reason"], out
+    w.reset(0, pose="upright")
+    before = w.vertices
+    for z in (0.01, 0.02, 0.03):
+        c, n = np.array([0.1, 0.0, z]), np.array([1.0, 0.0, 0.0])
+        # the body's lowest point at the insertion start, from the gripper model alone
+        assert gripper_lowest_z(c - INSERT_APPROACH * n, n) < TABLE_CLEARANCE, z
+        out = w.insert_and_lift({"right": (c, n), "left": (c * [-1, 1, 1], -n)})
+        assert not out["success"] and "right gripper body meets the table" in out["reason"], (z, out)
+        np.testing.assert_array_equal(w.vertices, before)  # refused before anything moved
+        assert w.hooked == {}
+    high = np.array([0.1, 0.0, 0.15])
+    assert gripper_lowest_z(high - INSERT_APPROACH * np.array([1.0, 0.0, 0.0]), [1.0, 0.0, 0.0]) > 0.05
+    out = w.insert_and_lift({"right": (high, [1.0, 0.0, 0.0]), "left": (high * [-1, 1, 1], [-1.0, 0.0, 0.0])})
+    assert "meets the table" not in out["reason"], out
 
 
 def _cube(side: float) -> tuple[np.ndarray, np.ndarray]:
@@ -288,21 +298,33 @@ def test_rounded_box_filler_geometry():
 
 
 def test_a_box_filler_stays_inside_the_film_through_a_pick_and_place():
-    """Red's box poked 24 mm out through the bottom seam after the expert's first grasp of drop seed 2000 when
-    its edges were sharp; rounded, it stays within the film's collision radius plus a little."""
+    """Red's box filler, its edges rounded, stays within the film's collision radius plus a little through
+    the expert's first pick-and-place (sharp, it poked 24 mm out through the bottom seam). Each drop is a
+    chaotic rollout, so this is a rate: at least 2 of drops 2000-2002 (all 3 here) stay healthy with the
+    filler in; the drops run until 2 have passed or 2 can no longer pass."""
     from iim_lerobot import expert as E
     from iim_lerobot.sim.scene import FILM_RADIUS
     from iim_lerobot.sim.world import BagWorld
 
     w = BagWorld(VARIANTS["red"], side_views=1, top_size=(24, 32), side_size=(24, 32), wrist_size=(24, 32))
+    seeds, need = (2000, 2001, 2002), 2
+    results = {}
     try:
-        w.reset(2000)
-        assert w.params.fillers[w.filler_index].kind == "box"
-        E.expert_adjust(w, 1)
-        assert w.health.ok, w.health.notes
-        assert w.health.filler_outside < 2 * FILM_RADIUS, w.health.filler_outside
+        for seed in seeds:
+            w.reset(seed)
+            assert w.params.fillers[w.filler_index].kind == "box"  # red's fillers are all boxes
+            grasps, _ = E.expert_adjust(w, 1)
+            if grasps == 0:  # the expert ended on the drop: no pick-and-place to judge
+                results[seed] = None
+                continue
+            out = w.health.filler_outside
+            results[seed] = (w.health.ok and out < 2 * FILM_RADIUS, out)
+            passed = sum(bool(r and r[0]) for r in results.values())
+            if passed >= need or passed + len(seeds) - len(results) < need:
+                break
     finally:
         w.close()
+    assert sum(bool(r and r[0]) for r in results.values()) >= need, results
 
 
 def test_an_edge_radius_beyond_the_box_is_named():

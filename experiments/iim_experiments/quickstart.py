@@ -99,7 +99,21 @@ def main(argv: list[str] | None = None) -> int:
     """The IIM loop at the quick size next to the oracle, or with ``--expert`` the expert alone."""
     args = build_parser().parse_args(argv)
     if args.expert:
+        n = len(args.variants) * (args.episodes + args.knot_episodes)
+        print(
+            f"iim-quickstart --expert: the expert alone on {n} episodes of {', '.join(args.variants)}, "
+            f"an ASR / KSR / FSR table and one episode's strip in {args.output_dir}/ "
+            "(about 1-2 min per episode on 2 cores)",
+            flush=True,
+        )
         return expert_quickstart(args)
+    print(
+        f"iim-quickstart: the whole IIM loop at a small size next to the oracle, in {args.output_dir}/ "
+        "(a PBPose set and f, one demonstration per trained bag, G, φ and the knot primitives, then "
+        f"episodes on {', '.join(args.eval_bags)}); about 11 minutes on 2 cores, and a rerun skips what "
+        "is done",
+        flush=True,
+    )
     from iim_experiments.table1 import main as table1
 
     argv = ["--quick", "--output-dir", str(args.output_dir), "--rows", "IIM", "oracle"]

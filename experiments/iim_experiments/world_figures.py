@@ -1,14 +1,17 @@
 """The bag world's figures (``iim-benchmark`` without a subcommand, or ``iim-benchmark world``): wall
 seconds per primitive and per episode on one core, steps per second, render ms per image, the DI rate (a
 direct insert-and-lift right after the drop, with the ground-truth rings) and the expert's ASR per variant.
-This module needs no plugin: only the simulated world and the expert."""
+This module needs no plugin: only the simulated world and the expert.
+
+``--variants`` takes what ``--env.bag`` of the ``plastic_bag`` env takes: variant names or JSON objects of
+overrides (``iim-benchmark --variants white '{"variant": "red", "width": 0.4}' --seeds 0 1 2``)."""
 
 from __future__ import annotations
 
 import argparse
 import os
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from typing import Any
 
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -19,7 +22,7 @@ from tqdm import tqdm  # noqa: E402
 
 from iim_experiments.rollout import run_expert_episode  # noqa: E402
 from iim_lerobot.planning.insertion import SKELETON_NORMALS  # noqa: E402
-from iim_lerobot.sim.variants import VARIANTS  # noqa: E402
+from iim_lerobot.sim.variants import VARIANTS, bag_from_text, bag_label, resolve_bag  # noqa: E402
 from iim_lerobot.sim.world import FILLER_OUTSIDE_NOTE, BagWorld  # noqa: E402
 from iim_lerobot.task.primitives import ARMS, MAX_GRASPS  # noqa: E402
 
@@ -31,8 +34,13 @@ PROTOTYPE_PICK_PLACE_S = 6.0  # DESIGN.md section 6: the ~240-vertex prototype, 
 DI_TOO_EASY = 0.2
 
 
-def di_rate(variant: str, drops: int, seed0: int = 1000) -> dict[str, int]:
+def di_rate(
+    variant: str | dict, drops: int, seed0: int = 1000, seeds: Sequence[int] | None = None
+) -> dict[str, int]:
     """A direct insert-and-lift right after each seeded drop, three ways; successes of each, and ``drops``.
+
+    ``variant`` is a variant name or a dict of overrides (``variants.resolve_bag``); the drops use
+    ``seeds`` when given, else ``seed0 .. seed0 + drops - 1``.
 
     - ``tls_centre``: each gripper along its ring's TLS normal through the ring's centre.
     - ``end_step``: the paper's end step as the learned loop plans it (``planning.insertion``: TLS ring
@@ -45,9 +53,10 @@ def di_rate(variant: str, drops: int, seed0: int = 1000) -> dict[str, int]:
     from iim_lerobot.expert import end_action
     from iim_lerobot.planning.insertion import end_action_from_skeleton
 
-    w = BagWorld(VARIANTS[variant])
-    ok = {"tls_centre": 0, "end_step": 0, "expert": 0, "drops": drops}
-    for s in tqdm(range(seed0, seed0 + drops), desc=f"DI {variant}", leave=False):
+    seeds = list(range(seed0, seed0 + drops)) if seeds is None else list(seeds)
+    w = BagWorld(resolve_bag(variant))
+    ok = {"tls_centre": 0, "end_step": 0, "expert": 0, "drops": len(seeds)}
+    for s in tqdm(seeds, desc=f"DI {bag_label(variant)}", leave=False):
         w.reset(s, pose="drop")
         rings = w.ring_geometry()
         ok["tls_centre"] += bool(
@@ -64,18 +73,23 @@ def di_rate(variant: str, drops: int, seed0: int = 1000) -> dict[str, int]:
     return ok
 
 
-def expert_asr(variant: str, episodes: int, seed0: int = 0) -> dict:
-    """The expert on the adjust task (drop -> standing -> insert-and-lift): ASR, grasps, wall s/episode."""
+def expert_asr(
+    variant: str | dict, episodes: int, seed0: int = 0, seeds: Sequence[int] | None = None
+) -> dict:
+    """The expert on the adjust task (drop -> standing -> insert-and-lift): ASR, grasps, wall s/episode, on
+    ``seeds`` when given, else ``seed0 .. seed0 + episodes - 1``."""
     from iim_lerobot.envs.plastic_bag import PlasticBagEnv
 
     tiny = (24, 32)  # the expert reads the ground truth; images are not needed for this figure
     env = PlasticBagEnv(
         task="adjust", bag=variant, side_views=1, top_size=tiny, side_size=tiny, wrist_size=tiny
     )
+    seeds = list(range(seed0, seed0 + episodes)) if seeds is None else list(seeds)
+    episodes = len(seeds)
     ok, grasps, walls, outside = 0, [], [], []
-    for s in tqdm(range(seed0, seed0 + episodes), desc=f"expert {variant}", leave=False):
+    for s in tqdm(seeds, desc=f"expert {bag_label(variant)}", leave=False):
         t = time.perf_counter()
-        ep = run_expert_episode(env, variant, s)
+        ep = run_expert_episode(env, bag_label(variant), s)
         walls.append(time.perf_counter() - t)
         ok += ep.adjusted
         outside.append(ep.filler_outside)
@@ -96,7 +110,9 @@ def expert_asr(variant: str, episodes: int, seed0: int = 0) -> dict:
 END_NOISE_SIGMAS_MM = (0.0, 5.0, 10.0, 20.0, 30.0)
 
 
-def expert_end_states(variant: str, seeds: range, **env_kwargs: Any) -> Iterator[tuple[int, Any, dict]]:
+def expert_end_states(
+    variant: str | dict, seeds: range, **env_kwargs: Any
+) -> Iterator[tuple[int, Any, dict]]:
     """Yield (seed, env, obs) at each state where the expert declares the end of ``variant``'s adjust task,
     before it acts (seeds it does not stand within the grasp limit are skipped). ``env_kwargs`` go to
     ``PlasticBagEnv`` (image sizes, views); the env is closed when the generator is."""
@@ -122,7 +138,7 @@ def expert_end_states(variant: str, seeds: range, **env_kwargs: Any) -> Iterator
 
 
 def end_step_noise(
-    variant: str,
+    variant: str | dict,
     episodes: int,
     sigmas_mm: tuple[float, ...] = END_NOISE_SIGMAS_MM,
     draws: int = 4,
@@ -142,7 +158,7 @@ def end_step_noise(
     states = expert_end_states(
         variant, range(episodes), side_views=1, top_size=tiny, side_size=tiny, wrist_size=tiny
     )
-    for _, env, _ in tqdm(states, total=episodes, desc=f"end noise {variant}", leave=False):
+    for _, env, _ in tqdm(states, total=episodes, desc=f"end noise {bag_label(variant)}", leave=False):
         w = env.world
         snap, kp = w.snapshot(), w.keypoints_3d()
         for s in sigmas_mm:
@@ -184,7 +200,21 @@ def main(argv: list[str] | None = None) -> int:
     """Print the world's figures."""
     ap = argparse.ArgumentParser(prog="iim-benchmark", description=__doc__)
     ap.add_argument("--drops", type=int, default=100, help="seeded drops per variant for the DI rate")
-    ap.add_argument("--variants", nargs="+", default=list(VARIANTS))
+    ap.add_argument(
+        "--variants",
+        nargs="+",
+        default=list(VARIANTS),
+        metavar="BAG",
+        help="variant names or JSON objects of overrides, as --env.bag takes them (default: every variant)",
+    )
+    ap.add_argument(
+        "--seeds",
+        nargs="+",
+        type=int,
+        default=None,
+        help="seeds of the DI drops (instead of 1000 .. 1000 + drops - 1) and, with --episodes N > 0, of the "
+        "expert's episodes (instead of 0 .. N - 1)",
+    )
     ap.add_argument("--skip-di", action="store_true")
     ap.add_argument("--episodes", type=int, default=0, help="expert adjust-task episodes per variant (ASR)")
     ap.add_argument(
@@ -195,6 +225,16 @@ def main(argv: list[str] | None = None) -> int:
         help="N expert end states per variant: lift rate of the paper's end step from noisy true keypoints",
     )
     args = ap.parse_args(argv)
+    bags = []
+    for text in args.variants:
+        try:
+            bag = bag_from_text(text)
+            resolve_bag(bag)
+        except (ValueError, TypeError) as e:
+            ap.error(f"--variants {text!r}: {e}")
+        bags.append(bag)
+    if args.drops < 1 and not args.skip_di and args.seeds is None:
+        ap.error(f"--drops {args.drops} must be >= 1 (or pass --skip-di)")
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     print(f"mujoco {mujoco.__version__}, one thread")
     sp = speed()
@@ -207,8 +247,9 @@ def main(argv: list[str] | None = None) -> int:
         f"side 320x240: {sp['render_side_ms']:.1f} ms"
     )
     if not args.skip_di:
-        for v in args.variants:
-            r = di_rate(v, args.drops)
+        for bag in bags:
+            v = bag_label(bag)
+            r = di_rate(bag, args.drops, seeds=args.seeds)
             n = r["drops"]
             flag = f"  <- world too easy (> {DI_TOO_EASY:.0%})" if r["end_step"] / n > DI_TOO_EASY else ""
             print(
@@ -218,8 +259,9 @@ def main(argv: list[str] | None = None) -> int:
                 f"expert's insertion {100 * r['expert'] / n:5.1f}% ({r['expert']}/{n}){flag}"
             )
     if args.episodes:
-        for v in args.variants:
-            r = expert_asr(v, args.episodes)
+        for bag in bags:
+            v = bag_label(bag)
+            r = expert_asr(bag, args.episodes, seeds=args.seeds)
             flag = "  <- below the 90% target" if r["asr"] < 0.9 else ""
             print(
                 f"expert {v:6s}: ASR {100 * r['asr']:5.1f}% of {r['n']} within {MAX_GRASPS} grasps, "
@@ -229,8 +271,9 @@ def main(argv: list[str] | None = None) -> int:
                 f"{r['filler_poked_out']}/{r['n']} (at most {r['filler_outside_max_m'] * 1000:.0f} mm)"
             )
     if args.end_noise:
-        for v in args.variants:
-            res = end_step_noise(v, args.end_noise, normals=SKELETON_NORMALS)
+        for bag in bags:
+            v = bag_label(bag)
+            res = end_step_noise(bag, args.end_noise, normals=SKELETON_NORMALS)
             for h in SKELETON_NORMALS:
                 rates = {s: kn for (g, s), kn in res.items() if g == h}
                 cells = [f"{s:g} mm {100 * k / max(n, 1):.0f}% ({k}/{n})" for s, (k, n) in rates.items()]

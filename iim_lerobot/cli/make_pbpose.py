@@ -5,6 +5,7 @@ Example::
     iim-make-pbpose --root data/pbpose --scenes-per-variant 40 --views 12 --workers 2
     iim-make-pbpose --root data/pbpose --coco data/pbpose_coco          # plus COCO JSON of every split
     iim-make-pbpose --root data/pbpose --export-only --coco out --splits test grey
+    iim-make-pbpose --root data/pbpose --export-only --push-to-hub --repo-id USER/pbpose   # an existing one
 
 Each scene (one LeRobot episode) is a new simulated bag state: variant, filler, placement (upright or
 dropped), optionally lifted on both grippers, table texture; each of its frames a random camera view
@@ -38,7 +39,11 @@ def build_parser() -> argparse.ArgumentParser:
     d = PBPoseConfig()
     ap = argparse.ArgumentParser(prog="iim-make-pbpose", description=__doc__.split("\n\n")[0])
     ap.add_argument("--root", required=True, help="dataset folder to create (must not exist)")
-    ap.add_argument("--repo-id", default="local/pbpose", help="LeRobot repo id written into the dataset")
+    ap.add_argument(
+        "--repo-id",
+        default="local/pbpose",
+        help="LeRobot repo id written into the dataset (USER/NAME with --push-to-hub)",
+    )
     ap.add_argument("--variants", nargs="+", default=list(d.variants), choices=list(VARIANT_NAMES))
     ap.add_argument("--scenes-per-variant", type=int, default=d.scenes_per_variant)
     ap.add_argument("--views", type=int, default=d.views_per_scene, help="camera views per scene")
@@ -55,6 +60,12 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--coco", default=None, help="also export COCO keypoints JSON + PNGs into this folder")
     ap.add_argument("--splits", nargs="+", default=None, help="splits to export (default: all of them)")
     ap.add_argument("--export-only", action="store_true", help="only export an existing dataset to COCO")
+    ap.add_argument(
+        "--push-to-hub",
+        action="store_true",
+        help="push the dataset to the Hub as --repo-id USER/NAME, with the card of datasets/pbpose.md",
+    )
+    ap.add_argument("--private", action="store_true", help="push as a private dataset")
     ap.add_argument("--quiet", action="store_true")
     return ap
 
@@ -67,6 +78,10 @@ def main(argv: list[str] | None = None) -> int:
 
     datasets.disable_progress_bars()  # one bar per saved episode otherwise
     root = Path(args.root)
+    if args.push_to_hub:
+        from iim_lerobot.hub import check_push_repo_id
+
+        check_push_repo_id(args.repo_id)
     if not args.export_only:
         if root.exists():
             raise SystemExit(f"{root} exists: PBPose is generated into a new folder (or use --export-only)")
@@ -93,6 +108,15 @@ def main(argv: list[str] | None = None) -> int:
                 continue
             path = export_coco(root, args.coco, split, repo_id=args.repo_id)
             print(f"COCO {split}: {path}")
+    if args.push_to_hub:
+        from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+        from iim_lerobot.hub import push_dataset
+
+        if not (root / "meta" / "info.json").is_file():
+            raise SystemExit(f"{root} holds no LeRobot dataset (no meta/info.json) to push")
+        push_dataset(LeRobotDataset(args.repo_id, root=root), "pbpose", private=args.private)
+        print(f"pushed {root} to the Hub as {args.repo_id}")
     return 0
 
 

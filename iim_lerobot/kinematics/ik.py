@@ -4,6 +4,11 @@ IK is local (placo's QP with the joint limits as hard constraints, iterated to c
 from a few starts: the caller's ``q_init`` (or the home pose), then seeded random configurations. A pose
 that no start reaches within the tolerance raises ``UnreachableError`` with the residual: the caller must
 decide what to do with an unreachable grasp, the solver never returns a silent best effort.
+
+placo reports a failed QP step (an infeasible QP, NaN in its solution) as a ``RuntimeError`` whose message
+starts with ``QPError``. One start that fails so is abandoned and the next start is tried; when every start
+fails in the solver the target is refused with ``IKSolverError``, an ``UnreachableError`` whose ``reason`` is
+placo's message, so that every caller that handles an unreachable target handles a failed solver too.
 """
 
 from __future__ import annotations
@@ -24,8 +29,15 @@ ROT_TOL_DEG = 1.0
 
 
 class UnreachableError(ValueError):
-    """No IK start reached the target. ``arm``, ``target`` (4x4), ``pos_err`` (m), ``rot_err_deg`` and
-    ``q_best`` (the closest configuration found) are kept for logs and planners."""
+    """No IK start reached the target. ``arm``, ``target`` (4x4), ``pos_err`` (m), ``rot_err_deg``, ``q_best``
+    (the closest configuration found) and ``reason`` (why, in words) are kept for logs and planners."""
+
+    arm: str
+    target: np.ndarray
+    q_best: np.ndarray
+    pos_err: float
+    rot_err_deg: float
+    reason: str
 
     def __init__(
         self,
@@ -38,6 +50,7 @@ class UnreachableError(ValueError):
         position_only: bool,
         pos_tol: float,
         rot_tol_deg: float,
+        solver_failures: int = 0,
     ):
         self.arm, self.target, self.q_best = arm, np.array(target), np.array(q_best)
         self.pos_err, self.rot_err_deg = float(pos_err), float(rot_err_deg)
@@ -50,8 +63,35 @@ class UnreachableError(ValueError):
                 f"{pos_err:.4f} m and {rot_err_deg:.2f} deg off "
                 f"(tolerance {pos_tol:.4f} m / {rot_tol_deg:.2f} deg; tool z {z})"
             )
-        super().__init__(
-            f"{arm} arm cannot reach target position {p} m: the best of {starts} IK starts is {what}"
+        self.reason = f"the best of {starts} IK starts is {what}"
+        if solver_failures:
+            self.reason += f"; placo's QP failed from {solver_failures} of them"
+        super().__init__(f"{arm} arm cannot reach target position {p} m: {self.reason}")
+
+
+class IKSolverError(UnreachableError):
+    """placo's QP failed (``QPError``: an infeasible QP, NaN in its solution) from every IK start, so the
+    target is refused like an unreachable one. ``reason`` is placo's message; ``q_best`` the joints the
+    failing step started from, ``pos_err`` / ``rot_err_deg`` their residual."""
+
+    def __init__(
+        self,
+        arm: str,
+        target: np.ndarray,
+        reason: str,
+        q_start: np.ndarray,
+        pos_err: float,
+        rot_err_deg: float,
+        starts: int = 1,
+    ):
+        self.arm, self.target, self.q_best = arm, np.array(target), np.array(q_start)
+        self.pos_err, self.rot_err_deg = float(pos_err), float(rot_err_deg)
+        self.reason = reason
+        p = np.round(self.target[:3, 3], 4).tolist()
+        ValueError.__init__(
+            self,
+            f"{arm} arm cannot reach target position {p} m: the IK solver failed from all {starts} starts "
+            f"(first: {reason})",
         )
 
 
@@ -222,19 +262,31 @@ class DualArmKinematics:
     def _iterate(
         self, targets: Mapping[str, np.ndarray], q0: Mapping[str, np.ndarray], position_only: bool, frame: str
     ) -> dict[str, IKResult]:
-        """Run placo from q0 until every target is met (tightly) or the step stalls."""
+        """Run placo from q0 until every target is met (tightly) or the step stalls. Raises ``IKSolverError``
+        (naming the first arm of ``targets``) when placo's QP fails."""
         arms = tuple(a for a in F.ARMS if a in targets)
         solver, tasks = self._solver(arms, position_only, frame)
         self._set_targets(tasks, targets, position_only)
         for arm in arms:
             self._set_q(arm, np.clip(q0[arm], F.JOINT_LOWER, F.JOINT_UPPER))
+        # placo keeps the joint limits as hard constraints on the masked arm too, whose joints the QP holds
+        # still: a masked arm 1e-9 rad outside them (left there by ``fk`` of such joints, e.g. read from the
+        # robot) makes every QP infeasible. Its pose does not enter this IK, so it is clipped as well.
+        for arm in F.ARMS:
+            if arm not in arms:
+                self._set_q(arm, np.clip(self.q[arm], F.JOINT_LOWER, F.JOINT_UPPER))
         self.robot.update_kinematics()
         it = 0
         errs = {arm: self._errors(arm, targets[arm], frame) for arm in arms}
         best, since_best = np.inf, 0
         for it in range(1, self.max_iter + 1):  # noqa: B007 - the count is reported
             q_before = np.array(self.robot.state.q)
-            solver.solve(True)
+            try:
+                solver.solve(True)
+            except RuntimeError as e:  # placo's QPError (solve takes no argument of ours to get wrong)
+                raise self._failed(arms, targets, q_before, errs, str(e)) from e
+            if not np.all(np.isfinite(self.robot.state.q)):
+                raise self._failed(arms, targets, q_before, errs, "placo returned non-finite joints")
             self.robot.update_kinematics()
             errs = {arm: self._errors(arm, targets[arm], frame) for arm in arms}
             if all(e[0] < 1e-6 and (position_only or e[1] < 1e-4) for e in errs.values()):
@@ -251,6 +303,23 @@ class DualArmKinematics:
             self.q[arm] = q
             out[arm] = IKResult(q, errs[arm][0], errs[arm][1], it)
         return out
+
+    def _failed(
+        self,
+        arms: tuple[str, ...],
+        targets: Mapping[str, np.ndarray],
+        q_before: np.ndarray,
+        errs: Mapping[str, tuple[float, float]],
+        reason: str,
+    ) -> IKSolverError:
+        """Put the model back at the joints a failed QP step started from (placo may have written NaN) and
+        return the refusal of the first arm's target."""
+        self.robot.state.q = q_before
+        for arm in arms:
+            self.q[arm] = self._get_q(arm)
+        self.robot.update_kinematics()
+        arm = arms[0]
+        return IKSolverError(arm, targets[arm], reason, self.q[arm], *errs[arm])
 
     def _starts(self, arm: str, T: np.ndarray, q_init: np.ndarray | None) -> list[np.ndarray]:
         """IK starts, most natural first: the caller's q_init, the home pose with joint 1 turned towards the
@@ -275,6 +344,15 @@ class DualArmKinematics:
             raise ValueError(f"{arm} target must be a finite 4x4 pose, got shape {T.shape}")
         return T
 
+    @staticmethod
+    def _check_q_init(arm: str, q_init: object) -> np.ndarray | None:
+        if q_init is None:
+            return None
+        q = np.asarray(q_init, dtype=float)
+        if q.shape != (6,) or not np.all(np.isfinite(q)):
+            raise ValueError(f"{arm} q_init must be 6 finite joint angles, got {q.tolist()}")
+        return q
+
     def solve(
         self,
         arm: str,
@@ -284,12 +362,18 @@ class DualArmKinematics:
         frame: str = "tcp",
     ) -> np.ndarray:
         """Joints (6,) that put the arm's TCP (or flange) at ``T_target`` (4x4, table frame) within the
-        tolerance, inside the joint limits. Raises ``UnreachableError`` naming the arm and the residual."""
+        tolerance, inside the joint limits. Raises ``UnreachableError`` naming the arm and the residual, or
+        ``IKSolverError`` with placo's message when its QP fails from every start."""
         T = self._check_target(arm, T_target)
         best: IKResult | None = None
-        starts = self._starts(arm, T, q_init)
+        failures: list[IKSolverError] = []
+        starts = self._starts(arm, T, self._check_q_init(arm, q_init))
         for q0 in starts:
-            r = self._iterate({arm: T}, {arm: q0}, position_only, frame)[arm]
+            try:
+                r = self._iterate({arm: T}, {arm: q0}, position_only, frame)[arm]
+            except IKSolverError as e:
+                failures.append(e)
+                continue
             if r.ok(self.pos_tol, self.rot_tol_deg, position_only):
                 return r.q
             if (
@@ -298,7 +382,9 @@ class DualArmKinematics:
                 < best.pos_err + np.radians(best.rot_err_deg) * 0.1
             ):
                 best = r
-        assert best is not None
+        if best is None:
+            e = failures[0]
+            raise IKSolverError(arm, T, e.reason, e.q_best, e.pos_err, e.rot_err_deg, len(starts)) from e
         raise UnreachableError(
             arm,
             T,
@@ -309,6 +395,7 @@ class DualArmKinematics:
             position_only,
             self.pos_tol,
             self.rot_tol_deg,
+            len(failures),
         )
 
     def reachable(
@@ -349,14 +436,17 @@ class DualArmKinematics:
         there is retried alone from its other starts. Raises ``UnreachableError`` for the first arm (left,
         then right) that no start reaches, so a dual motion is refused as a whole."""
         T = {arm: self._check_target(arm, t) for arm, t in targets.items()}
-        q_init = dict(q_init or {})
-        q0 = {arm: np.asarray(q_init.get(arm, F.HOME_Q), dtype=float) for arm in T}
-        res = self._iterate(T, q0, position_only, frame)
+        q_init = {arm: self._check_q_init(arm, q) for arm, q in (q_init or {}).items()}
+        q0 = {arm: q if (q := q_init.get(arm)) is not None else F.HOME_Q for arm in T}
+        try:
+            res: dict[str, IKResult] = self._iterate(T, q0, position_only, frame)
+        except IKSolverError:
+            res = {}  # the joint QP failed: each arm from its own starts
         out = {}
         for arm in F.ARMS:
             if arm not in T:
                 continue
-            if res[arm].ok(self.pos_tol, self.rot_tol_deg, position_only):
+            if arm in res and res[arm].ok(self.pos_tol, self.rot_tol_deg, position_only):
                 out[arm] = res[arm].q
             else:
                 out[arm] = self.solve(

@@ -5,6 +5,8 @@ kinds, ``grey`` is held out. Any other bag is a ``BagParams`` passed through the
 
 from __future__ import annotations
 
+import ast
+import json
 from dataclasses import asdict, dataclass, field, fields, replace
 
 
@@ -102,8 +104,85 @@ DEMONSTRATED = ("white", "red", "black")
 HELD_OUT = ("grey",)
 
 
+_FLOAT_FIELDS = ("width", "length", "handle_length", "handle_width", "young", "thickness", "mass", "friction")
+_TUPLE_FIELDS = {"yield_strain": 2, "rgba": 4, "pattern_rgb": 3}
+
+
+def _number(name: str, value: object) -> float:
+    """A bag parameter as a float: numbers, and numeric strings (``"1.2e8"``: a command line's YAML reader
+    keeps an exponent without a dot as a string)."""
+    if value is None:
+        raise ValueError(f"bag parameter {name} has no value")
+    if isinstance(value, bool):
+        raise ValueError(f"bag parameter {name}={value!r} is not a number")
+    if isinstance(value, int | float):
+        return float(value)
+    if isinstance(value, str):
+        try:
+            return float(value.strip())
+        except ValueError:
+            pass
+    raise ValueError(f"bag parameter {name}={value!r} is not a number")
+
+
+def _numbers(name: str, value: object, n: int | None = None) -> tuple[float, ...]:
+    if value is None:
+        raise ValueError(f"bag parameter {name} has no value")
+    if not isinstance(value, list | tuple):
+        raise ValueError(f"bag parameter {name}={value!r} must be a list of numbers")
+    if n is not None and len(value) != n:
+        raise ValueError(f"bag parameter {name}={list(value)!r} must hold {n} numbers, not {len(value)}")
+    return tuple(_number(f"{name}[{i}]", v) for i, v in enumerate(value))
+
+
+def _filler(i: int, f: object) -> Filler:
+    if isinstance(f, Filler):
+        return f
+    if not isinstance(f, dict):
+        raise ValueError(f'bag parameter fillers[{i}]={f!r} must be an object such as {{"kind": "box"}}')
+    known = {x.name for x in fields(Filler)}
+    unknown = sorted(set(f) - known)
+    if unknown:
+        raise ValueError(f"unknown filler parameters {unknown} in fillers[{i}]; known: {sorted(known)}")
+    over: dict = dict(f)
+    if "kind" in over and over["kind"] is None:
+        raise ValueError(f"bag parameter fillers[{i}].kind has no value")
+    for k in ("mass", "edge_radius"):
+        if k in over:
+            over[k] = _number(f"fillers[{i}].{k}", over[k])
+    if "size" in over:
+        over["size"] = _numbers(f"fillers[{i}].size", over["size"])
+    return Filler(**over)
+
+
+def bag_from_text(text: str) -> str | dict:
+    """What a person types for a bag: a variant name stays a string, a JSON object (``'{"variant": "red",
+    "width": 0.4}'``) becomes a dict of overrides. A Python dict literal is taken too: the lerobot command
+    line (draccus reads each value as YAML) hands a JSON value over as the ``str()`` of a dict."""
+    stripped = str(text).strip()
+    if not stripped.startswith("{"):
+        return stripped
+    try:
+        value = json.loads(stripped)
+    except json.JSONDecodeError as e:
+        try:
+            value = ast.literal_eval(stripped)
+        except (ValueError, SyntaxError):
+            raise ValueError(f"bag {text!r} looks like JSON but does not parse: {e}") from e
+    if not isinstance(value, dict):
+        raise ValueError(f"bag {text!r} must be a variant name or a JSON object")
+    return value
+
+
+def bag_label(bag: str | dict) -> str:
+    """A short name of a bag for tables: the variant name, or the JSON of the overrides."""
+    return bag if isinstance(bag, str) else json.dumps(bag, separators=(",", ":"))
+
+
 def resolve_bag(bag: str | BagParams | dict) -> BagParams:
-    """A variant name, a ``BagParams`` or a dict of overrides (``{"variant": "red", "width": 0.4}``)."""
+    """A variant name, a ``BagParams`` or a dict of overrides (``{"variant": "red", "width": 0.4}``).
+
+    Numbers may be given as numeric strings; a parameter given without a value (None) is refused by name."""
     if isinstance(bag, BagParams):
         return bag.validate()
     if isinstance(bag, str):
@@ -112,15 +191,25 @@ def resolve_bag(bag: str | BagParams | dict) -> BagParams:
         return VARIANTS[bag]
     if isinstance(bag, dict):
         over = dict(bag)
-        base = resolve_bag(over.pop("variant", "white"))
+        variant = over.pop("variant", "white")
+        if variant is None:
+            raise ValueError("bag parameter variant has no value")
+        base = resolve_bag(str(variant))
         known = {f.name for f in fields(BagParams)}
         unknown = sorted(set(over) - known)
         if unknown:
             raise ValueError(f"unknown bag parameters {unknown}; known: {sorted(known)}")
-        if "fillers" in over:
-            over["fillers"] = tuple(f if isinstance(f, Filler) else Filler(**f) for f in over["fillers"])
-        for k in ("yield_strain", "rgba", "pattern_rgb"):
+        for k in _FLOAT_FIELDS:
             if k in over:
-                over[k] = tuple(over[k])
+                over[k] = _number(k, over[k])
+        for k, n in _TUPLE_FIELDS.items():
+            if k in over:
+                over[k] = _numbers(k, over[k], n)
+        if "fillers" in over:
+            if over["fillers"] is None:
+                raise ValueError("bag parameter fillers has no value")
+            if not isinstance(over["fillers"], list | tuple):
+                raise ValueError(f"bag parameter fillers={over['fillers']!r} must be a list of objects")
+            over["fillers"] = tuple(_filler(i, f) for i, f in enumerate(over["fillers"]))
         return replace(base, **over).validate()
     raise TypeError(f"bag must be a variant name, BagParams or dict, got {type(bag).__name__}")

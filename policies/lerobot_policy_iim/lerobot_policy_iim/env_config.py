@@ -25,13 +25,16 @@ How LeRobot 0.4.4 uses an env config (read in the installed sources, not guessed
   and after each step, written at ``metadata["render_fps"]`` to ``<output_dir>/videos/<type>_0/``;
   ``eval_info.json`` has ``overall.pc_success``. ``cfg.fps`` is not used by lerobot-eval.
 - CLI values are YAML-parsed by draccus before they reach a ``str`` field: ``--env.bag='{"a": 1}'`` arrives
-  as the Python ``str()`` of a dict, hence ``parse_bag`` also accepts a Python dict literal.
+  as the Python ``str()`` of a dict, hence ``parse_bag`` also accepts a Python dict literal. YAML keeps
+  ``1.2e8`` (no dot) a string and ``"width": }`` becomes None: ``variants.resolve_bag`` takes numeric strings
+  and names a parameter without a value. A value that is not YAML at all (a missing brace) fails inside
+  draccus; ``config_common``'s exception hook prints it as one line naming the argument.
+- Errors here are ``config_common.IIMConfigError`` naming the ``--env.<field>``: uncaught, each is printed
+  as one line (draccus wraps them in its ``ParsingError``; the hook prints the message from inside it).
 """
 
 from __future__ import annotations
 
-import ast
-import json
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -41,6 +44,8 @@ from iim_lerobot.task.cameras import NUM_SIDE_VIEWS, SIDE_SIZE, TOP_SIZE, WRIST_
 from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.envs.configs import EnvConfig
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_IMAGES, OBS_STATE
+
+from lerobot_policy_iim.config_common import IIMConfigError
 
 # task -> gymnasium id registered by ``import iim_lerobot.envs``.
 GYM_IDS: dict[str, str] = {
@@ -59,23 +64,30 @@ def _state_dims() -> tuple[int, int]:
 
 
 def parse_bag(bag: str) -> str | dict[str, Any]:
-    """A variant name stays a string; a JSON object string becomes a dict of overrides for the env.
+    """A variant name stays a string; a JSON object string becomes a dict of overrides for the env
+    (``variants.bag_from_text``; a Python dict literal, what the lerobot CLI makes of a JSON value, too)."""
+    from iim_lerobot.sim.variants import bag_from_text
 
-    A Python dict literal is accepted too: that is what the lerobot CLI makes of a JSON value.
-    """
-    text = bag.strip()
-    if not text.startswith("{"):
-        return text
     try:
-        value = json.loads(text)
-    except json.JSONDecodeError as e:
-        try:
-            value = ast.literal_eval(text)
-        except (ValueError, SyntaxError):
-            raise ValueError(f"env.bag={bag!r} looks like JSON but does not parse: {e}") from e
-    if not isinstance(value, dict):
-        raise ValueError(f"env.bag={bag!r} must be a variant name or a JSON object")
-    return value
+        return bag_from_text(bag)
+    except ValueError as e:
+        raise IIMConfigError(f"--env.bag={bag!r}: {e}") from e
+
+
+def check_bag(bag: str) -> None:
+    """``--env.bag`` must name a variant or hold overrides ``variants.resolve_bag`` accepts."""
+    from iim_lerobot.sim.variants import resolve_bag
+
+    try:
+        resolve_bag(parse_bag(bag))
+    except IIMConfigError:
+        raise
+    except (ValueError, TypeError) as e:
+        raise IIMConfigError(f"--env.bag={bag!r}: {e}") from e
+
+
+def _task_error(task: str) -> IIMConfigError:
+    return IIMConfigError(f"--env.task={task!r}: unknown plastic_bag task; choose one of {sorted(GYM_IDS)}")
 
 
 @EnvConfig.register_subclass("plastic_bag")
@@ -121,10 +133,15 @@ class PlasticBagEnv(EnvConfig):
 
     def __post_init__(self) -> None:
         if self.task not in GYM_IDS:
-            raise ValueError(f"unknown plastic_bag task {self.task!r}; choose one of {sorted(GYM_IDS)}")
-        parse_bag(self.bag)  # fail early on malformed JSON
+            raise _task_error(self.task)
+        check_bag(self.bag)  # fail at parse time, naming the parameter
         if self.side_views < 0:
-            raise ValueError(f"env.side_views={self.side_views} must be >= 0")
+            raise IIMConfigError(f"--env.side_views={self.side_views} must be >= 0")
+        for name in ("side_height", "side_width", "top_height", "top_width", "wrist_height", "wrist_width"):
+            if getattr(self, name) < 1:
+                raise IIMConfigError(f"--env.{name}={getattr(self, name)} must be >= 1 pixel")
+        if self.episode_length is not None and self.episode_length < 1:
+            raise IIMConfigError(f"--env.episode_length={self.episode_length} must be >= 1")
         state_dim, agent_dim = _state_dims()
         self.features[ACTION] = PolicyFeature(type=FeatureType.ACTION, shape=(ACTION_DIM,))
         self.features["agent_pos"] = PolicyFeature(type=FeatureType.STATE, shape=(agent_dim,))
@@ -149,7 +166,7 @@ class PlasticBagEnv(EnvConfig):
     @property
     def gym_id(self) -> str:
         if self.task not in GYM_IDS:
-            raise ValueError(f"unknown plastic_bag task {self.task!r}; choose one of {sorted(GYM_IDS)}")
+            raise _task_error(self.task)
         return GYM_IDS[self.task]
 
     @property

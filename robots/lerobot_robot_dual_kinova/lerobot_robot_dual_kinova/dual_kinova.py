@@ -3,11 +3,11 @@
 One ``send_action`` executes one macro action (``iim_lerobot.task.actions``): the whole primitive is planned
 through IK (``planner.py``), every waypoint and every joint-trajectory sample is checked against the safety
 limits (joint limits, speed, workspace box, minimum TCP distance), and only then does anything move. A refused
-action moves nothing and raises ``UnreachableWaypointError`` (IK) or ``SafetyError`` (a limit, named in the
-message); with ``on_refusal=skip`` it returns the refusal and the episode goes on, with
-``on_refusal=end_episode`` (sim only) it ends the simulated episode instead and says why. With
-``reach_fallbacks=true`` a refused action's alternatives (``reach_fallbacks.py``) are tried first, through the
-same checks.
+action moves nothing and raises ``UnreachableWaypointError`` (IK, or placo's QP failing: the waypoint, arm and
+reason are named) or ``SafetyError`` (a limit, named in the message); with ``on_refusal=skip`` it returns the
+refusal and the episode goes on, with ``on_refusal=end_episode`` (sim only) it ends the simulated episode
+instead and says why. With ``reach_fallbacks=true`` a refused action's alternatives (``reach_fallbacks.py``)
+are tried first, through the same checks.
 
 Observation (``observation_features``): the 12 joint angles (rad) ``right_joint_1.pos`` ..
 ``left_joint_6.pos``, the 2 gripper positions ``right_gripper.pos`` / ``left_gripper.pos`` (0 open .. 1

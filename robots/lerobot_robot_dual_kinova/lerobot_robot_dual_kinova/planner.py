@@ -6,9 +6,10 @@ primitives of ``iim_lerobot.sim.world`` (lift height, release heights, place poi
 imported from there: one source of truth).
 
 ``PrimitivePlanner.plan`` raises :class:`UnreachableWaypointError` (a ``UnreachableError`` naming the
-waypoint) when IK cannot reach a waypoint; ``PrimitivePlanner.check`` raises ``SafetyError`` (naming the limit
-and the waypoint) when a target or any sample of any trajectory breaks the safety limits. Both run before the
-first command is sent, so a refused action moves nothing.
+waypoint, the arm and the reason) when IK cannot reach a waypoint or placo's QP fails there
+(``IKSolverError``, e.g. an infeasible QP); ``PrimitivePlanner.check`` raises ``SafetyError`` (naming the
+limit and the waypoint) when a target or any sample of any trajectory breaks the safety limits. Both run
+before the first command is sent, so a refused action moves nothing.
 
 Waypoints of each primitive (arm moves are ``joint`` = linear in joint space, or ``cartesian`` = IK samples
 every ``CARTESIAN_STEP`` along a straight TCP line, orientation slerped):

@@ -23,12 +23,15 @@ GRIPPER_OPEN, GRIPPER_CLOSED = 0.0, 1.0  # Kortex's gripper position convention:
 
 
 class UnreachableWaypointError(UnreachableError):
-    """IK cannot reach a waypoint of a plan; ``waypoint`` names it and the message says what was tried."""
+    """IK cannot reach a waypoint of a plan, or its solver failed there (``IKSolverError``, then ``cause`` is
+    one). ``waypoint`` names it (``<label>/<arm>``), ``arm`` the arm, ``reason`` why (the IK's residual or
+    placo's message), ``tried`` what was tried; the message says all of it."""
 
     def __init__(self, waypoint: str, err: UnreachableError, tried: str):
-        self.waypoint = waypoint
+        self.waypoint, self.tried, self.cause = waypoint, tried, err
         self.arm, self.target, self.q_best = err.arm, err.target, err.q_best
         self.pos_err, self.rot_err_deg = err.pos_err, err.rot_err_deg
+        self.reason = err.reason
         ValueError.__init__(self, f"waypoint '{waypoint}' unreachable ({tried}): {err}")
 
 

@@ -63,7 +63,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--repo-id", default=None, help="dataset repo id (default local/iim_demos_<bag>)")
     ap.add_argument("--root", default=None, help="dataset folder (default $HF_LEROBOT_HOME/<repo-id>)")
     ap.add_argument(
-        "--push-to-hub", action="store_true", help="push with LeRobotDataset.push_to_hub at the end"
+        "--push-to-hub",
+        action="store_true",
+        help="push to the Hub at the end (LeRobot's push_to_hub, then the card datasets/iim_demos.md)",
     )
     ap.add_argument("--private", action="store_true", help="push as a private dataset")
     ap.add_argument("--seed", type=int, default=0, help="seed of the first attempt; attempt k uses seed + k")
@@ -211,6 +213,10 @@ def main(argv: list[str] | None = None) -> int:
     from lerobot_robot_dual_kinova.config_dual_kinova import SimBackendConfig
 
     repo_id = args.repo_id or f"local/iim_demos_{args.bag}"
+    if args.push_to_hub:
+        from iim_lerobot.hub import check_push_repo_id
+
+        check_push_repo_id(repo_id)  # before hours of recording
     root = Path(args.root) if args.root else HF_LEROBOT_HOME / repo_id
     cfg = DualKinovaConfig(
         id="iim_record_demos",
@@ -293,7 +299,10 @@ def main(argv: list[str] | None = None) -> int:
     if ds.meta.total_episodes < args.episodes:
         print(f"stopped after {attempt} attempts (--max-attempts {max_attempts})", file=sys.stderr)
     if args.push_to_hub:
-        ds.push_to_hub(tags=["iim", "plastic-bag", "dual-kinova", "simulation"], private=args.private)
+        from iim_lerobot.hub import push_dataset
+
+        push_dataset(ds, "iim_demos", private=args.private)  # LeRobot's push, then our card (iim_demos.md)
+        print(f"pushed {repo_id} with the card of datasets/iim_demos.md", flush=True)
     return 0
 
 

@@ -30,6 +30,7 @@ from lerobot.utils.constants import ACTION
 from torch import Tensor, nn
 
 from lerobot_policy_iim.gcn.configuration_iim_gcn import CATEGORY_NAMES, KEYPOINTS_KEY, IIMGcnConfig
+from lerobot_policy_iim.hub import IIMCardMixin
 
 NUM_CLASSES = len(CATEGORY_NAMES)
 
@@ -108,7 +109,7 @@ def category_loss(logits: Tensor, action: Tensor, reduction: str = "mean") -> tu
     return loss, {"accuracy": acc, "frames": float(n)}
 
 
-class IIMGcnPolicy(PreTrainedPolicy):
+class IIMGcnPolicy(IIMCardMixin, PreTrainedPolicy):
     """G as a LeRobot policy: ``forward`` is the training loss; ``predict_proba`` and ``select_action``
     classify."""
 

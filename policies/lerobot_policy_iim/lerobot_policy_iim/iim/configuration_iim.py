@@ -16,7 +16,7 @@ from lerobot.optim.optimizers import AdamConfig, OptimizerConfig
 from lerobot.optim.schedulers import LRSchedulerConfig
 from lerobot.utils.constants import ACTION
 
-from lerobot_policy_iim.config_common import identity_normalization
+from lerobot_policy_iim.config_common import default_device, identity_normalization
 from lerobot_policy_iim.iim.strategies import (
     KNOT_GOAL_STRATEGIES,
     PICK_STRATEGIES,
@@ -162,6 +162,7 @@ class IIMConfig(PreTrainedConfig):
     normalization_mapping: dict[str, NormalizationMode] = field(default_factory=identity_normalization)
 
     def __post_init__(self) -> None:
+        self.device = self.device or default_device()  # LeRobot's own fallback warns twice per config
         super().__post_init__()
         if self.baseline not in ROWS:
             raise ValueError(f"iim baseline={self.baseline!r}; choose one of {sorted(ROWS)}")

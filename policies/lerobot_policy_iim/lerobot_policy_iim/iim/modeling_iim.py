@@ -32,6 +32,7 @@ benchmark reads it).
 
 from __future__ import annotations
 
+import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -52,6 +53,8 @@ from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.utils.constants import OBS_IMAGES, OBS_STATE
 from torch import Tensor, nn
 
+from lerobot_policy_iim.config_common import producer_command
+from lerobot_policy_iim.hub import IIMCardMixin
 from lerobot_policy_iim.iim.configuration_iim import PART_TYPES, IIMConfig
 from lerobot_policy_iim.iim.strategies import END, need
 
@@ -96,7 +99,52 @@ class EpisodeMemory:
     rng: np.random.Generator = field(default_factory=np.random.default_rng)
 
 
-class IIMPolicy(PreTrainedPolicy):
+def is_repo_id(text: str) -> bool:
+    """Whether ``text`` reads as a Hub repo id (``USER/NAME``) rather than a file path."""
+    from huggingface_hub.utils import HFValidationError, validate_repo_id
+
+    if text.count("/") != 1 or text.startswith((".", "~")) or "\\" in text:
+        return False
+    try:
+        validate_repo_id(text)
+    except HFValidationError:
+        return False
+    return True
+
+
+def load_part(name: str, path: str, want: str) -> PreTrainedPolicy:
+    """The ``want`` policy of ``--policy.<name>_path``: a checkpoint folder (``pretrained_model``) or a Hub
+    repo id, through ``from_pretrained``, which takes both."""
+    from huggingface_hub.errors import HfHubHTTPError
+
+    folder = Path(path).expanduser()
+    cls = get_policy_class(want)
+    if folder.is_dir():
+        config = folder / "config.json"
+        if not config.is_file():
+            raise FileNotFoundError(f"iim: --policy.{name}_path={path!r} holds no config.json of a {want}")
+        kind = json.loads(config.read_text()).get("type")
+        if kind != want:
+            raise ValueError(f"iim: --policy.{name}_path={path!r} is a {kind!r} checkpoint, not {want!r}")
+        return cls.from_pretrained(str(folder))
+    if not is_repo_id(path):
+        # a part of the layout the experiments write names the command that writes it
+        hint = f"; run {producer_command(folder)} first" if "parts" in folder.parts else ""
+        raise FileNotFoundError(
+            f"iim: --policy.{name}_path={path!r} is no folder (and not a Hub repo id USER/NAME) of a "
+            f"{want}{hint}"
+        )
+    try:
+        return cls.from_pretrained(path)
+    except (OSError, ValueError, HfHubHTTPError) as e:
+        first = str(e).splitlines()[0] if str(e) else ""
+        raise FileNotFoundError(
+            f"iim: --policy.{name}_path={path!r} is no local folder, and the Hub repo {path!r} gave no "
+            f"{want}: {type(e).__name__}: {first}"
+        ) from e
+
+
+class IIMPolicy(IIMCardMixin, PreTrainedPolicy):
     """The IIM loop as one LeRobot policy (see the module docstring); ``select_action`` -> (B, 19)."""
 
     config_class = IIMConfig
@@ -130,9 +178,7 @@ class IIMPolicy(PreTrainedPolicy):
                 f"iim baseline={cfg.baseline!r} needs the {want} part: set --policy.{name}_path to its "
                 f"trained checkpoint (a pretrained_model folder), or load a saved bundle with --policy.path"
             )
-        if not (Path(path) / "config.json").is_file():
-            raise FileNotFoundError(f"iim: --policy.{name}_path={path!r} holds no config.json of a {want}")
-        part = get_policy_class(want).from_pretrained(path)
+        part = load_part(name, path, want)
         if part.config.type != want:
             raise ValueError(f"iim: --policy.{name}_path={path!r} is a {part.config.type!r}, not {want!r}")
         cfg.parts[name] = encode_part_config(part.config)

@@ -30,6 +30,7 @@ from iim_lerobot.task.skeleton import NUM_KEYPOINTS
 from lerobot.policies.pretrained import PreTrainedPolicy
 from torch import Tensor, nn
 
+from lerobot_policy_iim.hub import IIMCardMixin
 from lerobot_policy_iim.keypoint.configuration_iim_keypoint import KEYPOINTS_KEY, IIMKeypointConfig
 
 LAPLACE_B = 1.0 / math.sqrt(2.0)  # unit-variance Laplace: Q(r) = exp(-|r| / b) / (2 b) per coordinate
@@ -222,7 +223,7 @@ def check_keypoints(kp: Tensor, batch: int) -> Tensor:
 
 
 # ------------------------------------------------------------------------------------------ policy
-class IIMKeypointPolicy(PreTrainedPolicy):
+class IIMKeypointPolicy(IIMCardMixin, PreTrainedPolicy):
     """A thin LeRobot wrapper around ``KeypointNet``: ``forward`` is the training loss, ``predict_keypoints``
     and ``select_action`` the detector."""
 

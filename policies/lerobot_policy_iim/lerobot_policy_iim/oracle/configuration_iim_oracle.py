@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import inspect
+import logging
 from dataclasses import dataclass, field
 
 from iim_lerobot.task.actions import ACTION_DIM
@@ -11,7 +13,33 @@ from lerobot.optim.optimizers import AdamConfig, OptimizerConfig
 from lerobot.optim.schedulers import LRSchedulerConfig
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE
 
-from lerobot_policy_iim.config_common import identity_normalization
+from lerobot_policy_iim.config_common import default_device, identity_normalization
+
+# ``EvalPipelineConfig.__post_init__`` logs this when no ``--policy.path`` is given; the oracle has no weights
+# (it reads the simulator's state), so for it the line is not true and is dropped.
+_RANDOM_WEIGHTS = "built from scratch (random weights)"
+
+
+class _OracleHasNoWeights(logging.Filter):
+    """Drops LeRobot's random-weights warning when the evaluated policy is ``iim_oracle``."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        if _RANDOM_WEIGHTS not in record.getMessage():
+            return True
+        from lerobot.configs.eval import EvalPipelineConfig
+
+        frame = inspect.currentframe()
+        while frame is not None:
+            owner = frame.f_locals.get("self")
+            if isinstance(owner, EvalPipelineConfig):
+                return not isinstance(owner.policy, IIMOracleConfig)
+            frame = frame.f_back
+        return True
+
+
+_eval_logger = logging.getLogger("lerobot.configs.eval")
+if not any(isinstance(f, _OracleHasNoWeights) for f in _eval_logger.filters):
+    _eval_logger.addFilter(_OracleHasNoWeights())
 
 
 @PreTrainedConfig.register_subclass("iim_oracle")
@@ -24,12 +52,21 @@ class IIMOracleConfig(PreTrainedConfig):
     ``iim_lerobot.task.actions.ACTION_DIM``. Nothing is trained: ``forward`` raises, the optimizer and
     scheduler presets exist only because ``PreTrainedConfig`` declares them abstract.
 
+    ``device`` defaults to ``cuda`` when a GPU is there, else ``cpu``; ``push_to_hub`` to false. LeRobot's
+    "built from scratch (random weights)" warning of ``lerobot-eval`` is dropped for this policy.
+
     Args:
         normalization_mapping: feature type -> normalization; identity everywhere, because the expert
             works on the raw state in metres and its actions are metres and radians.
     """
 
     normalization_mapping: dict[str, NormalizationMode] = field(default_factory=identity_normalization)
+    push_to_hub: bool = False
+
+    def __post_init__(self) -> None:
+        if not self.device:
+            self.device = default_device()
+        super().__post_init__()
 
     @property
     def observation_delta_indices(self) -> None:

@@ -9,10 +9,11 @@ from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.utils.constants import OBS_ENV_STATE
 from torch import Tensor
 
+from lerobot_policy_iim.hub import IIMCardMixin
 from lerobot_policy_iim.oracle.configuration_iim_oracle import IIMOracleConfig
 
 
-class IIMOraclePolicy(PreTrainedPolicy):
+class IIMOraclePolicy(IIMCardMixin, PreTrainedPolicy):
     """Maps each row of ``observation.environment_state`` to the expert's macro action.
 
     The oracle has no parameters or buffers at all: ``save_pretrained`` writes an empty

@@ -30,6 +30,7 @@ from lerobot.utils.constants import ACTION
 from torch import Tensor, nn
 from torchvision.transforms.v2 import ColorJitter
 
+from lerobot_policy_iim.hub import IIMCardMixin
 from lerobot_policy_iim.primitive.configuration_iim_primitive import IIMPrimitiveConfig
 
 IMAGE_MEAN, IMAGE_STD = 0.45, 0.25  # fixed input scaling; the normalizer is identity
@@ -110,7 +111,7 @@ def check_wrist_images(images: Any, key: str, size: tuple[int, int]) -> Tensor:
     return images.float()
 
 
-class IIMPrimitivePolicy(PreTrainedPolicy):
+class IIMPrimitivePolicy(IIMCardMixin, PreTrainedPolicy):
     """Both knot networks as one LeRobot policy: ``forward`` is the training loss, ``predict_goal`` the
     regression, ``select_action`` the knot action vector."""
 

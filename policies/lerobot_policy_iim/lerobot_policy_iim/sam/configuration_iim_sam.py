@@ -40,8 +40,10 @@ class IIMSamConfig(SingleFrameAdamWPresets, PreTrainedConfig):
             module G decides this in the IIM loop).
         right_arm_takes_right: for p2, give the right arm the grasp further right (arms never cross).
         placeholder_height: height (m) of the plane a grasp pixel is first put on before its depth is known.
-        fixed_grasp_height: grasp height (m) used when ``select_action`` gets no ``depth_fn``; None makes a
-            missing depth source an error (at run time the depth comes from the SfM cloud).
+        fixed_grasp_height: grasp height (m) used when ``select_action`` gets no ``depth_fn``: 3 cm, the
+            height ``iim``'s ``depth_source=fixed`` uses, so ``lerobot-eval --policy.path=<an iim_sam
+            checkpoint>`` runs as it is; None makes a missing depth source an error. In the IIM loop the
+            depth comes from the SfM cloud of the side views and this value is not used.
         segment_threshold: Lab distance of ``perception.segmentation.segment_bag``.
         lr, weight_decay, warmup_steps, decay_steps, grad_clip_norm: AdamW and a cosine schedule.
     """
@@ -56,7 +58,7 @@ class IIMSamConfig(SingleFrameAdamWPresets, PreTrainedConfig):
     want_p2: bool = False
     right_arm_takes_right: bool = True
     placeholder_height: float = 0.03
-    fixed_grasp_height: float | None = None
+    fixed_grasp_height: float | None = 0.03
     segment_threshold: float = 12.0
     lr: float = 1e-3
     weight_decay: float = 1e-4
@@ -68,6 +70,8 @@ class IIMSamConfig(SingleFrameAdamWPresets, PreTrainedConfig):
 
     def __post_init__(self) -> None:
         super().__post_init__()
+        if self.fixed_grasp_height is not None:
+            self.fixed_grasp_height = float(self.fixed_grasp_height)
         self.image_size = tuple(int(v) for v in self.image_size)
         if len(self.image_size) != 2 or min(self.image_size) < 16:
             raise ValueError(f"iim_sam image_size={self.image_size} must be (height, width), each >= 16")

@@ -64,6 +64,7 @@ from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.utils.constants import ACTION
 from torch import Tensor, nn
 
+from lerobot_policy_iim.hub import IIMCardMixin
 from lerobot_policy_iim.sam.configuration_iim_sam import IIMSamConfig
 
 IMAGE_MEAN, IMAGE_STD = 0.5, 0.25  # fixed input scaling; the normalizer is identity
@@ -172,7 +173,7 @@ def grasp_targets(action: Tensor, calib: CameraCalibration, n: int) -> tuple[np.
 
 
 # ------------------------------------------------------------------------------------------ policy
-class IIMSamPolicy(PreTrainedPolicy):
+class IIMSamPolicy(IIMCardMixin, PreTrainedPolicy):
     """φ as a LeRobot policy: ``forward`` is the training loss, ``select_action`` the grasp planner."""
 
     config_class = IIMSamConfig

@@ -29,6 +29,7 @@ from lerobot.utils.constants import ACTION
 from torch import Tensor, nn
 
 from lerobot_policy_iim.gcn.modeling_iim_gcn import category_loss
+from lerobot_policy_iim.hub import IIMCardMixin
 from lerobot_policy_iim.vbe.configuration_iim_vbe import CATEGORY_NAMES, IIMVbeConfig
 
 NUM_CLASSES = len(CATEGORY_NAMES)
@@ -96,7 +97,7 @@ def check_image(image: Any, key: str, size: tuple[int, int], shrunk: tuple[int, 
     return image.float()
 
 
-class IIMVbePolicy(PreTrainedPolicy):
+class IIMVbePolicy(IIMCardMixin, PreTrainedPolicy):
     """VBE-S / VBE-T as a LeRobot policy: ``forward`` is the training loss; ``predict_proba`` and
     ``select_action`` classify, like G (``IIMGcnPolicy``)."""
 
