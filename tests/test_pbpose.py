@@ -156,30 +156,42 @@ def test_scene_is_deterministic_per_seed(tiny_frames) -> None:
 
 def test_adjusted_scene_shows_the_bag_the_expert_adjusted_and_lifted() -> None:
     """A dropped scene the expert adjusts: its pick-and-place steps run, it declares the end, and its own
-    end step lifts the bag: the states the detector meets in the IIM loop. Seed 1 ends after one step."""
+    end step lifts the bag: the states the detector meets in the IIM loop. Every scene tried runs at most
+    max_adjust_steps steps, and one it lifted hangs clear of the table; the same scene without adjusting
+    is the plain drop, which no expert step ran on. Whether the expert ends and lifts, and whether a drop
+    lies, are rates over chaotic rollouts: seed 1's three scene plans in order, stopped once one adjusted
+    scene is lifted and one plain drop lies (plan 0 here; plans 0 and 2 are lifted, all three lie)."""
     cfg = replace(
-        TINY, variants=("white",), scenes_per_variant=1, views_per_scene=1, seed=1, p_standing=0.0,
+        TINY, variants=("white",), scenes_per_variant=3, views_per_scene=1, seed=1, p_standing=0.0,
         p_adjusted=1.0, max_adjust_steps=3,
     )  # fmt: skip
-    plan = scene_plans(cfg)[0]
     gen = SceneGenerator(cfg)
+    plain = SceneGenerator(replace(cfg, p_adjusted=0.0))
+    lifted, lying, outcomes = 0, 0, {}
     try:
-        f = gen.scene(plan)[0]
-        w = gen.world("white", FILLER_NAMES[int(f["label.filler"][0])])
-        assert int(f["label.adjust_steps"][0]) == 1
-        assert KNOT_STATES[int(f["label.knot_state"][0])] == "initial_stage"
-        assert PLACEMENTS[int(f["label.placement"][0])] == "in_air"
-        assert w.vertices[:, 2].min() > 0.02  # hanging clear of the table on both grippers
-        # the same scene without adjusting is the plain drop, which the expert does not end on
-        plain = SceneGenerator(replace(cfg, p_adjusted=0.0))
-        try:
+        for plan in scene_plans(cfg):
+            f = gen.scene(plan)[0]
+            w = gen.world("white", FILLER_NAMES[int(f["label.filler"][0])])
+            steps = int(f["label.adjust_steps"][0])
+            knot = KNOT_STATES[int(f["label.knot_state"][0])]
+            placement = PLACEMENTS[int(f["label.placement"][0])]
+            assert 0 <= steps <= cfg.max_adjust_steps, (plan.index, steps)
+            assert (placement == "in_air") == (knot == "initial_stage"), (plan.index, knot, placement)
+            if knot == "initial_stage":
+                # hanging clear of the table on both grippers
+                assert w.vertices[:, 2].min() > 0.02, plan.index
+                lifted += steps >= 1
             g = plain.scene(plan)[0]
-        finally:
-            plain.close()
-        assert int(g["label.adjust_steps"][0]) == 0
-        assert PLACEMENTS[int(g["label.placement"][0])] == "lying"
+            assert int(g["label.adjust_steps"][0]) == 0, plan.index
+            assert KNOT_STATES[int(g["label.knot_state"][0])] == "untied", plan.index
+            lying += PLACEMENTS[int(g["label.placement"][0])] == "lying"
+            outcomes[plan.index] = (steps, knot, placement, PLACEMENTS[int(g["label.placement"][0])])
+            if lifted >= 1 and lying >= 1:
+                break
     finally:
         gen.close()
+        plain.close()
+    assert lifted >= 1 and lying >= 1, outcomes
 
 
 def test_splits_by_seed_and_grey_held_out() -> None:

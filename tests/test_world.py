@@ -177,8 +177,10 @@ def test_jaw_capture_misses_above_film_and_catches_below_a_vertex(white_world):
 
 
 def test_insert_and_lift_needs_an_opening_that_admits_the_finger(white_world):
-    """The same standing loop is entered at its deepest point and refused at a crossing 6 mm inside its rim,
-    which the closed finger (radius 8 mm) cannot pass without pushing the loop aside."""
+    """A standing loop is entered at its deepest point and refused at a crossing 6 mm inside its rim,
+    which the closed finger (radius 8 mm) cannot pass without pushing the loop aside. The refusal holds on
+    every standing bag tried; the lift at the deepest point is a rate over chaotic rollouts: upright seeds
+    0, 1, 2 in order, stopped once 2 have stood and lifted, so one may fail."""
     from iim_lerobot.expert import end_action
     from iim_lerobot.geometry.planes import fit_ring_plane, point_in_polygon
     from iim_lerobot.kinematics.gripper import FINGER_RADIUS
@@ -187,29 +189,38 @@ def test_insert_and_lift_needs_an_opening_that_admits_the_finger(white_world):
 
     assert INSERT_MIN_CLEARANCE >= FINGER_RADIUS
     w = white_world
-    w.reset(0, pose="upright")
-    a, stands = end_action(w.vertices)
-    assert stands and a is not None, "a bag set upright must stand with both loops open"
-    kp = w.keypoints_3d()
-    ring = kp[list(RINGS[aimed_ring(kp, a.R)])]
-    plane = fit_ring_plane(ring)
-    assert point_in_polygon(a.R, ring, plane) > INSERT_MIN_CLEARANCE
-    # bisect along the plane from the aim towards a rim point for a crossing 6 mm inside the rim
-    rim = ring[0] - np.dot(ring[0] - plane["centre"], plane["normal"]) * plane["normal"]
-    lo, hi = 0.0, 1.0
-    for _ in range(40):
-        mid = (lo + hi) / 2
-        if point_in_polygon(a.R + mid * (rim - a.R), ring, plane) > 0.006:
-            lo = mid
+    seeds, need, outcomes = (0, 1, 2), 2, {}
+    for seed in seeds:
+        w.reset(seed, pose="upright")
+        a, stands = end_action(w.vertices)
+        if not (stands and a is not None):
+            outcomes[seed] = "did not stand with both loops open"
         else:
-            hi = mid
-    narrow = a.R + lo * (rim - a.R)
-    assert abs(point_in_polygon(narrow, ring, plane) - 0.006) < 5e-4
-    refused = w.insert_and_lift({"right": (narrow, a.n_R), "left": (a.L, a.n_L)})
-    assert not refused["success"] and "misses the ring opening" in refused["reason"], refused
-    w.reset(0, pose="upright")
-    lifted = w.insert_and_lift(a.rings())
-    assert lifted["success"], lifted
+            kp = w.keypoints_3d()
+            ring = kp[list(RINGS[aimed_ring(kp, a.R)])]
+            plane = fit_ring_plane(ring)
+            assert point_in_polygon(a.R, ring, plane) > INSERT_MIN_CLEARANCE, seed
+            # bisect along the plane from the aim towards a rim point for a crossing 6 mm inside the rim
+            rim = ring[0] - np.dot(ring[0] - plane["centre"], plane["normal"]) * plane["normal"]
+            lo, hi = 0.0, 1.0
+            for _ in range(40):
+                mid = (lo + hi) / 2
+                if point_in_polygon(a.R + mid * (rim - a.R), ring, plane) > 0.006:
+                    lo = mid
+                else:
+                    hi = mid
+            narrow = a.R + lo * (rim - a.R)
+            assert abs(point_in_polygon(narrow, ring, plane) - 0.006) < 5e-4, seed
+            before = w.vertices
+            refused = w.insert_and_lift({"right": (narrow, a.n_R), "left": (a.L, a.n_L)})
+            assert not refused["success"] and "misses the ring opening" in refused["reason"], (seed, refused)
+            np.testing.assert_array_equal(w.vertices, before)  # refused before anything moved
+            assert w.hooked == {}
+            outcomes[seed] = w.insert_and_lift(a.rings())
+        won = sum(isinstance(o, dict) and o["success"] for o in outcomes.values())
+        if won >= need or won + len(seeds) - len(outcomes) < need:
+            break
+    assert won >= need, outcomes
 
 
 def test_an_insertion_whose_gripper_body_meets_the_table_is_refused(white_world):

@@ -167,7 +167,7 @@ class DualKinovaConfig(RobotConfig):
             on, so the policy decides again from an unchanged world (``iim`` then adjusts before it tries
             another end step; LeRobot gives a policy no other word of a refusal), or, sim only,
             ``end_episode``: the simulated episode ends as a failure, as the env does with an action that
-            does not fit its stage, and the refusal is returned (a long ``lerobot-record`` session goes on).
+            does not fit its stage, and the refusal is returned (a long ``lerobot-record`` run goes on).
         reach_fallbacks: when IK or the safety checks refuse an action, first try its alternatives of
             ``reach_fallbacks.reach_alternatives`` (released in place, p1 instead of p2, the insertion turned
             through a cone or entered from the ring's other side) and execute the first one the same checks
