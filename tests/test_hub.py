@@ -190,6 +190,22 @@ def test_make_pbpose_pushes_an_existing_dataset(fake_hub: FakeHub, tmp_path: Pat
     assert card_meta(fake_hub.readme(DATASET_REPO, "dataset"))["task_categories"] == ["keypoint-detection"]
 
 
+def test_push_dataset_uploads_a_recorded_dataset_with_our_card(fake_hub: FakeHub, tmp_path: Path) -> None:
+    """What ``lerobot-record --dataset.push_to_hub=false`` left on disk goes up with the demos card."""
+    from iim_lerobot.cli import push_dataset
+
+    root = tmp_path / "recorded"
+    tiny_dataset(root, "tester/iim_demos_white")
+    argv = ["--root", str(root), "--repo-id", "tester/iim_demos_white", "--card", "iim_demos"]
+    assert push_dataset.main(argv) == 0
+    text = fake_hub.readme("tester/iim_demos_white", "dataset")
+    assert card_meta(text)["task_categories"] == ["robotics"] and hub.PAPER_TITLE in text
+    with pytest.raises(SystemExit, match="no meta/info.json"):
+        push_dataset.main(["--root", str(tmp_path / "none"), "--repo-id", "tester/x", "--card", "iim_demos"])
+    with pytest.raises(SystemExit, match="USER/NAME"):
+        push_dataset.main(["--root", str(root), "--repo-id", "local/x", "--card", "iim_demos"])
+
+
 def test_pushes_refuse_a_local_repo_id_before_any_work(tmp_path: Path) -> None:
     from lerobot_robot_dual_kinova import record_demos
 
