@@ -210,3 +210,21 @@ def test_lerobot_eval_runs_the_oracle(tmp_path: Path) -> None:
     assert overall["pc_success"] == 100.0
     videos = sorted((out_dir / "videos").rglob("*.mp4"))
     assert videos and all(v.stat().st_size > 0 for v in videos)
+
+
+def _modules_loaded_by(statement: str, prefixes: tuple[str, ...]) -> list[str]:
+    """The modules of ``prefixes`` a fresh interpreter holds after ``statement``."""
+    listing = f"sorted(m for m in sys.modules if m.startswith({prefixes!r}))"
+    code = f"import json, sys\n{statement}\nprint(json.dumps({listing}))"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def test_importing_the_plugins_loads_no_simulator_and_no_opencv() -> None:
+    """Every ``lerobot-*`` command imports both plugins at start-up: they stand on the task layer (no MuJoCo,
+    no simulated world, env or expert, no OpenCV, no pycolmap). The robot's sim backend config reads the bag
+    variants (``iim_lerobot.sim.variants``, plain dataclasses) to check ``--robot.backend.bag``."""
+    heavy = ("mujoco", "cv2", "pycolmap", "iim_lerobot.envs", "iim_lerobot.expert", "iim_lerobot.sim")
+    assert _modules_loaded_by("import lerobot_policy_iim", heavy) == []
+    loaded = _modules_loaded_by("import lerobot_policy_iim, lerobot_robot_dual_kinova", heavy)
+    assert set(loaded) <= {"iim_lerobot.sim", "iim_lerobot.sim.variants"}, loaded

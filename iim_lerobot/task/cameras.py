@@ -4,10 +4,8 @@ two wrist views of the knot stage. Poses are in the table frame (see ``iim_lerob
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from iim_lerobot.geometry.camera import CameraCalibration, from_mujoco_camera
-from iim_lerobot.geometry.rotations import quat_from_minus_z, quat_matrix
 from iim_lerobot.task.primitives import INSERT_LIFT_HEIGHT, KNOT_OUTWARDS, knot_tcp
 
 # C_right looks straight down over 75.4 cm x 56.6 cm with the bag centred (paper, section 3.1).
@@ -100,6 +98,11 @@ def _knot_view(arm: str) -> tuple[np.ndarray, np.ndarray]:
 def wrist_camera_mount(arm: str) -> tuple[np.ndarray, np.ndarray]:
     """Position and quaternion (w, x, y, z) of ``arm``'s wrist camera in its gripper's frame: the view that
     ``WRIST_EYE`` and ``WRIST_LOOK_AT`` give in the knot pose."""
+    # scipy only here, where the scene is built: the plugins read this module at start-up
+    from scipy.spatial.transform import Rotation
+
+    from iim_lerobot.geometry.rotations import quat_from_minus_z, quat_matrix
+
     eye, world_from_cam = _knot_view(arm)
     world_from_gripper = quat_matrix(quat_from_minus_z(KNOT_OUTWARDS[arm]))
     rot = Rotation.from_matrix(world_from_gripper.T @ world_from_cam)

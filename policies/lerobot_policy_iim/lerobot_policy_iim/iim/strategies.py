@@ -19,15 +19,15 @@ from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
 import torch
-from iim_lerobot.perception.segmentation import segment_bag
 from iim_lerobot.planning import grasp_selection as gs
 from iim_lerobot.planning.placement import placement_side
 from iim_lerobot.task.actions import MIN_GRASP_SEPARATION, MacroAction, Primitive, encode
-from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.utils.constants import OBS_IMAGES
 from torch import Tensor, nn
 
-if TYPE_CHECKING:
+if TYPE_CHECKING:  # annotations only: the config imports this module at plugin import
+    from lerobot.policies.pretrained import PreTrainedPolicy
+
     from lerobot_policy_iim.iim.configuration_iim import IIMConfig
     from lerobot_policy_iim.iim.modeling_iim import EpisodeMemory
 
@@ -180,6 +180,8 @@ class RandomPick(PickStrategy):
         from iim_lerobot.task.cameras import top_calibration
 
         rng = mem.rng
+        from iim_lerobot.perception.segmentation import segment_bag  # OpenCV: not at plugin import
+
         mask = segment_bag(top[0].cpu().numpy())
         calib = top_calibration(tuple(mask.shape))
         rows, cols = np.nonzero(mask)
