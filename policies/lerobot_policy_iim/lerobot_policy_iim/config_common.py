@@ -20,7 +20,7 @@ from types import FrameType, TracebackType
 from typing import Any
 
 from lerobot.configs.types import NormalizationMode
-from lerobot.optim.optimizers import AdamWConfig, OptimizerConfig
+from lerobot.optim.optimizers import AdamConfig, AdamWConfig, OptimizerConfig
 from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig, LRSchedulerConfig
 
 
@@ -175,24 +175,13 @@ def _training_pipeline(frame: FrameType | None) -> Any:
     return None
 
 
-class SingleFrameAdamWPresets:
-    """Mixin for a ``PreTrainedConfig`` dataclass with fields ``lr``, ``weight_decay``, ``grad_clip_norm``,
-    ``warmup_steps`` and ``decay_steps``; list it before ``PreTrainedConfig`` in the bases.
+class SingleFrameConfig:
+    """Mixin for every iim ``PreTrainedConfig`` dataclass; list it before ``PreTrainedConfig`` in the bases.
 
-    Every iim model decides from the current frame alone (no observation or action history, no chunks),
-    and trains with AdamW, a linear warm-up and a cosine decay to 1 % of the peak rate.
+    Every iim policy decides from the current frame alone (no observation or action history, no chunks).
+    For every subclass ``push_to_hub`` defaults to false (a checkpoint stays local; set
+    ``--policy.push_to_hub=true --policy.repo_id=...`` to upload) and ``device`` to ``default_device()``."""
 
-    It also sets, for every subclass: ``push_to_hub`` defaults to false (a trained part stays local; set
-    ``--policy.push_to_hub=true --policy.repo_id=...`` to upload), ``device`` defaults to
-    ``default_device()``, and ``lerobot-train``'s ``validate`` (which asks for the optimizer preset before
-    it loads the dataset) checks that a local ``dataset.root`` holds a dataset, in one line naming the path
-    and the command that writes it."""
-
-    lr: float
-    weight_decay: float
-    grad_clip_norm: float
-    warmup_steps: int
-    decay_steps: int
     device: str | None
 
     def __init_subclass__(cls, **kwargs: Any) -> None:
@@ -221,6 +210,32 @@ class SingleFrameAdamWPresets:
     @property
     def reward_delta_indices(self) -> None:
         return None
+
+
+class UntrainedPresets(SingleFrameConfig):
+    """``SingleFrameConfig`` of a policy with nothing of its own to train (the loop, whose parts are
+    trained, and the oracle): the optimizer and scheduler presets exist only because ``PreTrainedConfig``
+    declares them abstract."""
+
+    def get_optimizer_preset(self) -> OptimizerConfig:
+        return AdamConfig()
+
+    def get_scheduler_preset(self) -> LRSchedulerConfig | None:
+        return None
+
+
+class SingleFrameAdamWPresets(SingleFrameConfig):
+    """``SingleFrameConfig`` of a trained part, with fields ``lr``, ``weight_decay``, ``grad_clip_norm``,
+    ``warmup_steps`` and ``decay_steps``: AdamW, a linear warm-up and a cosine decay to 1 % of the peak rate.
+    ``lerobot-train``'s ``validate`` (which asks for the optimizer preset before it loads the dataset) checks
+    that a local ``dataset.root`` holds a dataset, in one line naming the path and the command that writes
+    it."""
+
+    lr: float
+    weight_decay: float
+    grad_clip_norm: float
+    warmup_steps: int
+    decay_steps: int
 
     def get_optimizer_preset(self) -> OptimizerConfig:
         pipeline = _training_pipeline(inspect.currentframe())

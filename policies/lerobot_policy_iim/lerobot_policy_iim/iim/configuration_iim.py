@@ -12,11 +12,9 @@ from iim_lerobot.task.cameras import NUM_SIDE_VIEWS
 from iim_lerobot.task.primitives import GRASP_BELOW, KNOT_GRASP_OFFSETS, MAX_GRASPS
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.configs.types import NormalizationMode
-from lerobot.optim.optimizers import AdamConfig, OptimizerConfig
-from lerobot.optim.schedulers import LRSchedulerConfig
 from lerobot.utils.constants import ACTION
 
-from lerobot_policy_iim.config_common import default_device, identity_normalization
+from lerobot_policy_iim.config_common import UntrainedPresets, identity_normalization
 from lerobot_policy_iim.iim.strategies import (
     KNOT_GOAL_STRATEGIES,
     PICK_STRATEGIES,
@@ -98,7 +96,7 @@ SFM_PRESET_NAMES = ("fast", "exhaustive")  # sfm.SFM_FAST / SFM_EXHAUSTIVE, see 
 
 @PreTrainedConfig.register_subclass("iim")
 @dataclass
-class IIMConfig(PreTrainedConfig):
+class IIMConfig(UntrainedPresets, PreTrainedConfig):
     """The IIM loop: f on the side views -> G -> p1 / p2 with φ, the SfM grasp depth and the placement rule,
     or the end with the triangulated skeleton's ring planes -> the two learned knot primitives.
 
@@ -162,7 +160,6 @@ class IIMConfig(PreTrainedConfig):
     normalization_mapping: dict[str, NormalizationMode] = field(default_factory=identity_normalization)
 
     def __post_init__(self) -> None:
-        self.device = self.device or default_device()  # LeRobot's own fallback warns twice per config
         super().__post_init__()
         if self.baseline not in ROWS:
             raise ValueError(f"iim baseline={self.baseline!r}; choose one of {sorted(ROWS)}")
@@ -192,24 +189,6 @@ class IIMConfig(PreTrainedConfig):
     def part_path(self, part: str) -> str | None:
         """The ``--policy.<part>_path`` checkpoint of ``part`` (None: not given)."""
         return getattr(self, f"{part}_path")
-
-    @property
-    def observation_delta_indices(self) -> None:
-        return None
-
-    @property
-    def action_delta_indices(self) -> None:
-        return None
-
-    @property
-    def reward_delta_indices(self) -> None:
-        return None
-
-    def get_optimizer_preset(self) -> OptimizerConfig:
-        return AdamConfig()  # never used: the loop is not trained, its parts are
-
-    def get_scheduler_preset(self) -> LRSchedulerConfig | None:
-        return None
 
     def validate_features(self) -> None:
         """When outputs are declared, the 19-float macro action; the image inputs are checked per part."""

@@ -9,11 +9,9 @@ from dataclasses import dataclass, field
 from iim_lerobot.task.actions import ACTION_DIM
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.configs.types import NormalizationMode
-from lerobot.optim.optimizers import AdamConfig, OptimizerConfig
-from lerobot.optim.schedulers import LRSchedulerConfig
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE
 
-from lerobot_policy_iim.config_common import default_device, identity_normalization
+from lerobot_policy_iim.config_common import UntrainedPresets, identity_normalization
 
 # ``EvalPipelineConfig.__post_init__`` logs this when no ``--policy.path`` is given; the oracle has no weights
 # (it reads the simulator's state), so for it the line is not true and is dropped.
@@ -44,7 +42,7 @@ if not any(isinstance(f, _OracleHasNoWeights) for f in _eval_logger.filters):
 
 @PreTrainedConfig.register_subclass("iim_oracle")
 @dataclass
-class IIMOracleConfig(PreTrainedConfig):
+class IIMOracleConfig(UntrainedPresets, PreTrainedConfig):
     """The oracle reads the simulator's ground truth and returns the expert's macro action.
 
     It is the upper reference of the benchmark and the teacher that records demonstrations; it needs
@@ -61,30 +59,6 @@ class IIMOracleConfig(PreTrainedConfig):
     """
 
     normalization_mapping: dict[str, NormalizationMode] = field(default_factory=identity_normalization)
-    push_to_hub: bool = False
-
-    def __post_init__(self) -> None:
-        if not self.device:
-            self.device = default_device()
-        super().__post_init__()
-
-    @property
-    def observation_delta_indices(self) -> None:
-        return None
-
-    @property
-    def action_delta_indices(self) -> None:
-        return None
-
-    @property
-    def reward_delta_indices(self) -> None:
-        return None
-
-    def get_optimizer_preset(self) -> OptimizerConfig:
-        return AdamConfig()
-
-    def get_scheduler_preset(self) -> LRSchedulerConfig | None:
-        return None
 
     def validate_features(self) -> None:
         """Require the privileged state in the inputs and a flat macro action of ``ACTION_DIM``."""
