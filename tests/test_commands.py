@@ -135,13 +135,26 @@ def test_push_to_hub_is_off_and_the_device_is_set_without_warnings(caplog) -> No
     assert IIMSamConfig(push_to_hub=True, repo_id="me/x").push_to_hub is True
 
 
-def test_oracle_eval_does_not_warn_about_random_weights(monkeypatch, caplog) -> None:
-    path = CONFIGS / "eval_oracle.json"
+@pytest.mark.parametrize(
+    ("config", "policy_type"), [("eval_oracle.json", "iim_oracle"), ("eval_iim.json", "iim")]
+)
+def test_evals_of_policies_without_own_weights_do_not_warn_about_random_weights(
+    monkeypatch, caplog, config: str, policy_type: str
+) -> None:
+    """The oracle reads the simulator and the loop's weights are its parts': LeRobot's "built from scratch
+    (random weights)" line is dropped for them, and kept for a part evaluated without a checkpoint."""
+    path = CONFIGS / config
     monkeypatch.setattr(sys, "argv", ["lerobot-eval", f"--config_path={path}"])
     with caplog.at_level(logging.WARNING):
         cfg = decode(EvalPipelineConfig, path)
-    assert cfg.policy.type == "iim_oracle"
+    assert cfg.policy.type == policy_type
     assert "random weights" not in caplog.text and "is not available" not in caplog.text
+    from lerobot_policy_iim.sam.configuration_iim_sam import IIMSamConfig
+
+    caplog.clear()
+    with caplog.at_level(logging.WARNING):
+        EvalPipelineConfig(env=cfg.env, policy=IIMSamConfig())
+    assert "random weights" in caplog.text
 
 
 def test_iim_sam_checkpoint_evaluates_without_a_depth_flag(tmp_path: Path) -> None:

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import inspect
 import json
+import logging
 import sys
 from pathlib import Path
 from types import FrameType, TracebackType
@@ -222,6 +223,34 @@ class UntrainedPresets(SingleFrameConfig):
 
     def get_scheduler_preset(self) -> LRSchedulerConfig | None:
         return None
+
+
+# ``EvalPipelineConfig.__post_init__`` logs this when no ``--policy.path`` is given. The oracle has no weights
+# (it reads the simulator's state) and the loop's weights are its parts' (``--policy.<part>_path``), so for an
+# ``UntrainedPresets`` policy the line is not true and is dropped.
+_RANDOM_WEIGHTS = "built from scratch (random weights)"
+
+
+class _NoOwnWeights(logging.Filter):
+    """Drops LeRobot's random-weights warning when the evaluated policy has no weights of its own."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        if _RANDOM_WEIGHTS not in record.getMessage():
+            return True
+        from lerobot.configs.eval import EvalPipelineConfig
+
+        frame = inspect.currentframe()
+        while frame is not None:
+            owner = frame.f_locals.get("self")
+            if isinstance(owner, EvalPipelineConfig):
+                return not isinstance(owner.policy, UntrainedPresets)
+            frame = frame.f_back
+        return True
+
+
+_eval_logger = logging.getLogger("lerobot.configs.eval")
+if not any(isinstance(f, _NoOwnWeights) for f in _eval_logger.filters):
+    _eval_logger.addFilter(_NoOwnWeights())
 
 
 class SingleFrameAdamWPresets(SingleFrameConfig):

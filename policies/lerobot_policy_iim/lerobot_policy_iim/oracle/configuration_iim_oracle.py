@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import inspect
-import logging
 from dataclasses import dataclass, field
 
 from iim_lerobot.task.actions import ACTION_DIM
@@ -12,32 +10,6 @@ from lerobot.configs.types import NormalizationMode
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE
 
 from lerobot_policy_iim.config_common import UntrainedPresets, identity_normalization
-
-# ``EvalPipelineConfig.__post_init__`` logs this when no ``--policy.path`` is given; the oracle has no weights
-# (it reads the simulator's state), so for it the line is not true and is dropped.
-_RANDOM_WEIGHTS = "built from scratch (random weights)"
-
-
-class _OracleHasNoWeights(logging.Filter):
-    """Drops LeRobot's random-weights warning when the evaluated policy is ``iim_oracle``."""
-
-    def filter(self, record: logging.LogRecord) -> bool:
-        if _RANDOM_WEIGHTS not in record.getMessage():
-            return True
-        from lerobot.configs.eval import EvalPipelineConfig
-
-        frame = inspect.currentframe()
-        while frame is not None:
-            owner = frame.f_locals.get("self")
-            if isinstance(owner, EvalPipelineConfig):
-                return not isinstance(owner.policy, IIMOracleConfig)
-            frame = frame.f_back
-        return True
-
-
-_eval_logger = logging.getLogger("lerobot.configs.eval")
-if not any(isinstance(f, _OracleHasNoWeights) for f in _eval_logger.filters):
-    _eval_logger.addFilter(_OracleHasNoWeights())
 
 
 @PreTrainedConfig.register_subclass("iim_oracle")
