@@ -38,6 +38,17 @@ RECORD_FLAGS = [
 ]
 
 
+# The sim robot at small renders, driven by the expert teleoperator, ending an episode on a refusal.
+SMALL_SIM_EXPERT = [
+    "--robot.type=dual_kinova",
+    "--robot.backend.type=sim",
+    "--robot.side_views=3",
+    *[f"--robot.{k}_{d}={v}" for k in ("top", "side", "wrist") for d, v in (("height", 48), ("width", 64))],
+    "--robot.on_refusal=end_episode",
+    "--teleop.type=iim_expert",
+]
+
+
 def _env() -> dict[str, str]:
     env = dict(os.environ)
     env.update(HF_HUB_OFFLINE="1", MUJOCO_GL="egl", OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
@@ -51,16 +62,7 @@ def test_lerobot_record_with_the_sim_robot_and_the_expert_teleop(tmp_path: Path)
     root = tmp_path / "iim_demos_test"
     cmd = [
         str(VENV_BIN / "lerobot-record"),
-        "--robot.type=dual_kinova",
-        "--robot.backend.type=sim",
-        "--robot.side_views=3",
-        *[
-            f"--robot.{k}_{d}={v}"
-            for k in ("top", "side", "wrist")
-            for d, v in (("height", 48), ("width", 64))
-        ],
-        "--robot.on_refusal=end_episode",
-        "--teleop.type=iim_expert",
+        *SMALL_SIM_EXPERT,
         "--dataset.repo_id=local/iim_demos_test",
         f"--dataset.root={root}",
         "--dataset.num_episodes=2",
@@ -136,16 +138,7 @@ def test_lerobot_record_keeps_the_finished_episode_when_the_next_one_crashes(tmp
         "-c",
         CRASH_DRIVER,
         str(stats),
-        "--robot.type=dual_kinova",
-        "--robot.backend.type=sim",
-        "--robot.side_views=3",
-        *[
-            f"--robot.{k}_{d}={v}"
-            for k in ("top", "side", "wrist")
-            for d, v in (("height", 48), ("width", 64))
-        ],
-        "--robot.on_refusal=end_episode",
-        "--teleop.type=iim_expert",
+        *SMALL_SIM_EXPERT,
         "--dataset.repo_id=local/iim_demos_crash2",
         f"--dataset.root={root}",
         "--dataset.num_episodes=2",
