@@ -269,8 +269,7 @@ def test_end_step_from_exact_detections_is_the_experts_insertion(white_world) ->
     (cross-view relabelling, triangulation with the world-free rig, ring planes, aim points) must give the
     expert's insert-and-lift, and that insert-and-lift must hang the bag in the world. The end step is
     checked on every standing bag tried; the lifts are a rate over chaotic rollouts: upright seeds 1, 2, 0
-    in order, stopped once one bag has stood and been lifted by both the paper's and the sight-line
-    insertion (seed 1 here)."""
+    in order, stopped once one bag has stood and been lifted by the paper's insertion."""
     from iim_lerobot.expert import expert_action
     from iim_lerobot.perception.pbpose import (
         canonical_keypoint_vertices,
@@ -288,7 +287,6 @@ def test_end_step_from_exact_detections_is_the_experts_insertion(white_world) ->
             outcomes[seed] = "did not stand"
             continue
         pol.config.insert_normal = "tls"
-        standing = w.snapshot()
         perms, verts = mirror_permutations(w.mesh.points), w.vertices
         names = [f"side_{i:02d}" for i in range(15)]
         uv, conf, obs = [], [], observation(held=False)
@@ -324,18 +322,17 @@ def test_end_step_from_exact_detections_is_the_experts_insertion(white_world) ->
         # along the ring centres' line, which runs within a few degrees of the line between the aims
         across = np.array([*(b[L] - b[R])[:2], 0.0])
         assert np.degrees(np.arccos(np.dot(b[13:16], across) / np.linalg.norm(across))) < 3.0
-        # --policy.insert_normal=sightline: along a side camera's ray through each opening; it lifts too
+        # --policy.insert_normal=sightline: a T-shirt bag's gusset closes each loop's far side, so no side
+        # view sees the table through a ring; the plan says so and falls back to the TLS plan (the sight
+        # lines themselves are tested on the flat bag, tests/test_sightline.py)
         pol.config.insert_normal = "sightline"
         pol.reset()
         c = pol.select_action(obs)[0].numpy()
-        assert int(c[KIND]) == Primitive.END and pol.last_decisions[0]["end_reason"] == "ok"
-        cams = [w.calibration(n).camera_center for n in names]
-        for aim, n in ((c[R], c[13:16]), (c[L], c[16:19])):  # each direction is a ray from one side camera
-            assert min(np.linalg.norm(np.cross(aim - o, n)) for o in cams) < 1e-4
-        w.restore(standing)
-        sight = w.insert_and_lift({"right": (c[R], c[13:16]), "left": (c[L], c[16:19])})
-        outcomes[seed] = {"tls": res, "sightline": sight}
-        won += res["success"] and sight["success"]
+        reason = pol.last_decisions[0]["end_reason"]
+        assert int(c[KIND]) == Primitive.END and "TLS plan instead" in reason, reason
+        np.testing.assert_allclose(c, a, atol=1e-9)
+        outcomes[seed] = {"tls": res}
+        won += res["success"]
         if won >= need:
             break
     assert won >= need, outcomes

@@ -205,11 +205,29 @@ def test_lerobot_eval_runs_the_oracle(tmp_path: Path) -> None:
     info = json.loads((out_dir / "eval_info.json").read_text())
     overall = info["overall"]
     assert overall["n_episodes"] == 1
-    # the expert stands and knots lerobot-eval's first drop (its default seed, 1000) through the same env
-    # and action vector as in-process, so a broken conversion on the way (action order, dtype) shows here
-    assert overall["pc_success"] == 100.0
+    # lerobot-eval's first drop (its default seed, 1000) goes the way it goes in-process, through the same
+    # env and action vector on this machine, so a broken conversion on the way (action order, dtype) shows
+    assert overall["pc_success"] == 100.0 * _expert_in_process(task="full", bag="white", seed=1000)
     videos = sorted((out_dir / "videos").rglob("*.mp4"))
     assert videos and all(v.stat().st_size > 0 for v in videos)
+
+
+def _expert_in_process(task: str, bag: str, seed: int) -> bool:
+    """Whether the expert succeeds on one seeded episode of ``PlasticBagEnv`` run in this process."""
+    from iim_lerobot.envs.plastic_bag import PlasticBagEnv
+    from iim_lerobot.expert import expert_action_from_state
+
+    tiny = (24, 32)
+    env = PlasticBagEnv(task=task, bag=bag, side_views=1, top_size=tiny, side_size=tiny, wrist_size=tiny)
+    try:
+        obs, _ = env.reset(seed=seed)
+        done, info = False, {}
+        while not done:
+            obs, _, terminated, truncated, info = env.step(expert_action_from_state(obs["environment_state"]))
+            done = terminated or truncated
+        return bool(info["is_success"])
+    finally:
+        env.close()
 
 
 def _modules_loaded_by(statement: str, prefixes: tuple[str, ...]) -> list[str]:

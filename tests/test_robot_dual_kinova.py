@@ -375,13 +375,23 @@ def test_reach_fallbacks_execute_the_first_accepted_alternative_of_a_refused_ins
     robot = DualKinova(DualKinovaConfig(id="test_reach", **SMALL))
     robot.connect()
     try:
-        # A bag set down standing: the expert's insert-and-lift brings the two TCPs too close as it lifts.
-        robot.reset_episode(seed=0, pose="upright")
+        # A bag set down standing whose expert insert-and-lift the robot refuses (the two TCPs come too close
+        # as it lifts) while a turned alternative passes: the first such of a few upright seeds.
+        tried = {}
+        for seed in range(8):
+            robot.reset_episode(seed=seed, pose="upright")
+            vec = expert_action_from_state(robot.environment_state())
+            why = robot.refusal(vec) if int(round(vec[A.KIND])) == A.Primitive.END else None
+            tried[seed] = why
+            if (
+                why
+                and "minimum TCP distance" in why
+                and any(robot.refusal(a) is None for _, a in reach_alternatives(vec))
+            ):
+                break
+        else:
+            pytest.fail(f"no upright seed gives a refused end step with an accepted alternative: {tried}")
         snap = robot.backend.world.snapshot()
-        vec = expert_action_from_state(robot.environment_state())
-        assert int(round(vec[A.KIND])) == A.Primitive.END
-        why = robot.refusal(vec)
-        assert why is not None and "minimum TCP distance" in why
         before = _snapshot(robot)
         with pytest.raises(SafetyError, match="minimum TCP distance"):
             robot.send_action(_as_dict(vec))  # reach_fallbacks is off by default

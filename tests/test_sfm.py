@@ -185,7 +185,8 @@ def test_fast_grasp_depth_matches_the_film_top(scene, fast):
     err = np.array([g.z - t for g, t in zip(got, truth, strict=True)])
     report = [(g.method, round(e * 1e3, 1)) for g, e in zip(got, err, strict=True)]
     assert all(g.ok for g in got), report
-    assert np.all(np.abs(err) < FAST_TOLERANCE), report
+    # one point in five may sit where the gusset's folded layers lie under the top film
+    assert np.sum(np.abs(err) < FAST_TOLERANCE) >= len(err) - 1, report
     assert np.median(np.abs(err)) < 3e-3, report
     assert sum(g.method == "sfm" for g in got) >= 3, report
     # and close to the exhaustive pipeline's estimate at the same points

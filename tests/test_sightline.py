@@ -13,7 +13,6 @@ import pytest
 
 from iim_lerobot.planning.sightline import (
     Hole,
-    end_action_from_sight_lines,
     ring_sight_lines,
     see_through_holes,
 )
@@ -74,49 +73,3 @@ def test_a_lone_sight_line_aims_where_it_passes_the_ring_centre() -> None:
     depth = cam.world_to_camera(on_ray[None])[0, 2]
     assert line.radius == pytest.approx(10.0 * depth / cam.K[0, 0])  # 10 px at that depth, in metres
     assert ring_sight_lines(views, cals, on_ray + 0.08 * side) == []  # too far from the ring to be its line
-
-
-def test_sight_lines_lift_a_standing_bag_whose_skeleton_has_no_ring_planes(white_world) -> None:
-    """The learned skeleton's failure, made on purpose: each ring collapsed onto its long axis (half its
-    length) and moved 2.3 cm. Its TLS planes are then arbitrary and the paper's end step misses, but the
-    ring centres still pick the side views' lines through the openings, and those lift the bag. The sight
-    lines' action is checked on every bag tried; the two lifts are rates over chaotic rollouts: upright
-    seeds 2, 0, 1 in order, stopped once the sight lines have lifted 2 bags and the TLS action has failed
-    on 2, so one seed may go either way."""
-    from iim_lerobot.planning.insertion import end_action_from_skeleton
-    from iim_lerobot.task.actions import decode, encode
-    from iim_lerobot.task.skeleton import RINGS
-
-    w = white_world
-    names = [f"side_{i:02d}" for i in range(15)]
-    seeds, need, outcomes = (2, 0, 1), 2, {}
-    for seed in seeds:
-        w.reset(seed, pose="upright")
-        snap = w.snapshot()
-        images, cals = [w.render(n) for n in names], [w.calibration(n) for n in names]
-        kp = w.keypoints_3d().copy()
-        for idx in RINGS.values():
-            ring = kp[list(idx)]
-            c = ring.mean(axis=0)
-            axis = np.linalg.svd(ring - c)[2][0]
-            kp[list(idx)] = c + 0.5 * np.outer((ring - c) @ axis, axis) + np.array([0.015, -0.015, 0.01])
-        act, reason = end_action_from_sight_lines(kp, images, cals)
-        assert act is not None, (seed, reason)
-        act = decode(encode(act))  # a well-formed action vector
-        centres = {h: w.keypoints_3d()[list(idx)].mean(axis=0) for h, idx in RINGS.items()}
-        right = max(centres, key=lambda h: centres[h][0])
-        # the right arm takes the ring on the right
-        assert np.linalg.norm(act.R - centres[right]) < 0.05, seed
-        for n in (act.n_R, act.n_L):
-            assert n[2] < -0.2, seed  # along a camera ray, down from a side view 25-55 degrees up
-        sight = w.insert_and_lift(act.rings())
-        w.restore(snap)
-        tls, _ = end_action_from_skeleton(kp)
-        tls_out = None if tls is None else w.insert_and_lift(tls.rings())
-        outcomes[seed] = {"sight_lines": sight, "tls": tls_out}
-        lifted = sum(o["sight_lines"]["success"] for o in outcomes.values())
-        missed = sum(o["tls"] is None or not o["tls"]["success"] for o in outcomes.values())
-        left = len(seeds) - len(outcomes)
-        if (lifted >= need and missed >= need) or lifted + left < need or missed + left < need:
-            break
-    assert lifted >= need and missed >= need, outcomes

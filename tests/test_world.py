@@ -18,15 +18,6 @@ def test_keypoint_vertices_are_distinct():
     assert kv.min() >= 0 and kv.max() < len(mesh.points)
 
 
-def test_rest_mesh_matches_white_params():
-    p = VARIANTS["white"]
-    mesh = build_bag_mesh(p)
-    x, z = mesh.points[:, 0], mesh.points[:, 2]
-    assert abs((x.max() - x.min()) - p.width) < 1e-9
-    assert abs(z.max() - p.length) < 1e-9
-    assert abs(z.min()) < 1e-9  # the bottom seam is at z = 0
-
-
 def test_triangles_are_non_degenerate():
     mesh = build_bag_mesh(VARIANTS["white"])
     tri = mesh.triangles
@@ -344,3 +335,39 @@ def test_an_edge_radius_beyond_the_box_is_named():
     box = {"kind": "box", "size": [0.07, 0.025, 0.06], "mass": 0.3, "edge_radius": 0.03}
     with pytest.raises(ValueError, match=r"filler edge_radius=0.03 must lie in \[0, 0.025\)"):
         resolve_bag({"variant": "white", "fillers": [box]})
+
+
+def _slide_bag(w, dx: float) -> None:
+    """Slide the bag, film and filler, ``dx`` along x and let it come to rest there."""
+    import mujoco
+
+    v = w.vertices + np.array([dx, 0.0, 0.0])
+    w._set_vertices(v)
+    w.data.qpos[w.filler_qadr] += dx
+    w.data.qvel[:] = 0.0
+    mujoco.mj_forward(w.model, w.data)
+    w.settle(max_time=1.0)
+
+
+def test_the_expert_takes_a_bag_beyond_its_reach_back_by_the_part_in_reach(white_world):
+    """A bag lying mostly beyond the arms' workspace is taken by film in reach (a grasp the capture rule
+    fills) and carried back, not by a point clipped to the workspace edge above empty table."""
+    from iim_lerobot.expert.expert import captures, expert_action_from_state
+    from iim_lerobot.sim.state import world_state
+    from iim_lerobot.task.actions import WORKSPACE_HIGH, decode
+    from iim_lerobot.task.state import encode_state
+
+    w = white_world
+    back, seeds = 0, range(3)
+    for seed in seeds:
+        w.reset(seed, pose="drop")
+        _slide_bag(w, WORKSPACE_HIGH[0] - 0.06 - w.vertices[:, 0].min())  # 6 cm of the bag in reach
+        v = w.vertices
+        assert np.mean(v[:, 0] > WORKSPACE_HIGH[0]) > 0.5
+        a = decode(expert_action_from_state(encode_state(world_state(w))))
+        assert a.R[0] <= WORKSPACE_HIGH[0] - 0.01
+        assert captures(v, a.R, a.theta_R), f"seed {seed}: the expert's grasp at {a.R} closes on no film"
+        before = float(np.median(v[:, 0]))
+        w.pick_and_place(a.grasps(), int(a.place))
+        back += float(np.median(w.vertices[:, 0])) < before - 0.05
+    assert back >= len(seeds) - 1, f"the bag came back into reach in {back} of {len(seeds)} tries"

@@ -13,6 +13,8 @@
                                         (``reachability``)
     iim-benchmark view-search           the reachable side-view positions nearest to the rig's 15
                                         (``view_search``)
+    iim-benchmark loops ...             how open the handle loops are after the drop and where the bag
+                                        stands, and the dropped bag's footprint (``loops``)
 
 The command lives in ``iim_experiments``, the one distribution that imports both plugins; the core library
 and the plugins never import it.
@@ -32,6 +34,7 @@ SUBCOMMANDS = {
     "perception": "measure_perception",
     "reachability": "reachability",
     "view-search": "view_search",
+    "loops": "loops",
 }
 
 

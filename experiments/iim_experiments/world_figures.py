@@ -32,6 +32,8 @@ PROTOTYPE_PICK_PLACE_S = 6.0  # DESIGN.md section 6: the ~240-vertex prototype, 
 # The world is too easy when the paper's own end step, fed the exact keypoints, lifts more dropped bags
 # than this: the issue's bound, five times the paper's DI rate (4 %).
 DI_TOO_EASY = 0.2
+# The world's health notes (``sim.world.Health``) that say the filler left the bag or the physics blew up.
+LOST_NOTES = ("filler out", "filler left the bag", "numerical blow-up")
 
 
 def di_rate(
@@ -74,30 +76,37 @@ def di_rate(
 
 
 def expert_asr(
-    variant: str | dict, episodes: int, seed0: int = 0, seeds: Sequence[int] | None = None
+    variant: str | dict,
+    episodes: int,
+    seed0: int = 0,
+    seeds: Sequence[int] | None = None,
+    task: str = "adjust",
 ) -> dict:
-    """The expert on the adjust task (drop -> standing -> insert-and-lift): ASR, grasps, wall s/episode, on
-    ``seeds`` when given, else ``seed0 .. seed0 + episodes - 1``."""
+    """The expert on the adjust task (drop -> standing -> insert-and-lift) or, with ``task="full"``, on the
+    whole task (then on to the knot): ASR, FSR (the whole task only), grasps, wall s/episode, filler
+    health, on ``seeds`` when given, else ``seed0 .. seed0 + episodes - 1``."""
     from iim_lerobot.envs.plastic_bag import PlasticBagEnv
 
     tiny = (24, 32)  # the expert reads the ground truth; images are not needed for this figure
-    env = PlasticBagEnv(
-        task="adjust", bag=variant, side_views=1, top_size=tiny, side_size=tiny, wrist_size=tiny
-    )
+    env = PlasticBagEnv(task=task, bag=variant, side_views=1, top_size=tiny, side_size=tiny, wrist_size=tiny)
     seeds = list(range(seed0, seed0 + episodes)) if seeds is None else list(seeds)
     episodes = len(seeds)
-    ok, grasps, walls, outside = 0, [], [], []
+    ok, knotted, grasps, walls, outside, lost = 0, 0, [], [], [], 0
     for s in tqdm(seeds, desc=f"expert {bag_label(variant)}", leave=False):
         t = time.perf_counter()
         ep = run_expert_episode(env, bag_label(variant), s)
         walls.append(time.perf_counter() - t)
         ok += ep.adjusted
+        knotted += ep.success and task == "full"
         outside.append(ep.filler_outside)
+        lost += any(h.startswith(LOST_NOTES) for h in ep.health)
         if ep.adjusted:
             grasps.append(ep.grasps)
     env.close()
     return {
         "asr": ok / episodes,
+        "fsr": knotted / episodes if task == "full" else float("nan"),
+        "lost": lost,
         "n": episodes,
         "grasps_mean": float(np.mean(grasps)) if grasps else float("nan"),
         "grasps_median": float(np.median(grasps)) if grasps else float("nan"),
@@ -218,6 +227,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--skip-di", action="store_true")
     ap.add_argument("--episodes", type=int, default=0, help="expert adjust-task episodes per variant (ASR)")
     ap.add_argument(
+        "--task",
+        choices=("adjust", "full"),
+        default="adjust",
+        help="the expert's episodes: the adjust task (ASR) or the whole task (ASR and FSR)",
+    )
+    ap.add_argument(
         "--end-noise",
         type=int,
         default=0,
@@ -261,14 +276,20 @@ def main(argv: list[str] | None = None) -> int:
     if args.episodes:
         for bag in bags:
             v = bag_label(bag)
-            r = expert_asr(bag, args.episodes, seeds=args.seeds)
-            flag = "  <- below the 90% target" if r["asr"] < 0.9 else ""
+            r = expert_asr(bag, args.episodes, seeds=args.seeds, task=args.task)
+            flag = (
+                "  <- below the 90% target"
+                if min(r["asr"], r["fsr"] if args.task == "full" else 1) < 0.9
+                else ""
+            )
+            fsr = f"FSR {100 * r['fsr']:5.1f}%, " if args.task == "full" else ""
             print(
-                f"expert {v:6s}: ASR {100 * r['asr']:5.1f}% of {r['n']} within {MAX_GRASPS} grasps, "
+                f"expert {v:6s}: ASR {100 * r['asr']:5.1f}% of {r['n']} within {MAX_GRASPS} grasps, {fsr}"
                 f"grasps mean {r['grasps_mean']:.1f} median {r['grasps_median']:.0f} (paper ~4), "
                 f"{r['episode_s']:.1f} s/episode{flag}; the filler poked more than "
                 f"{FILLER_OUTSIDE_NOTE * 100:.0f} cm out through the film in "
-                f"{r['filler_poked_out']}/{r['n']} (at most {r['filler_outside_max_m'] * 1000:.0f} mm)"
+                f"{r['filler_poked_out']}/{r['n']} (at most {r['filler_outside_max_m'] * 1000:.0f} mm); the "
+                f"filler lost or the physics blown up in {r['lost']}/{r['n']}"
             )
     if args.end_noise:
         for bag in bags:

@@ -185,15 +185,26 @@ def handle_grasp(vertices: np.ndarray, handle: str) -> tuple[np.ndarray, float] 
     if not free.any():
         return None
     apex = np.isin(idx, _MESH.apex[handle]) & free
-    # the sealed top is where a person takes a handle; else the highest free point of the strip
-    pick = apex if apex.any() else free
-    best = idx[pick][np.argmax(pts[pick, 2])]
-    p = vertices[best]
+    # the sealed top is where a person takes a handle; else the highest free point of the strip. A point
+    # whose grasp would close on no film (a strip hanging steeply past the jaws) is passed over.
     foot = vertices[_MESH.keypoint_vertex[KEYPOINT_INDEX[f"{handle}_ring_front_foot"]]]
     along = vertices[_MESH.apex[handle]].mean(axis=0)[:2] - foot[:2]
     yaw = float(np.arctan2(along[1], along[0]) + np.pi / 2) if np.linalg.norm(along) > 1e-3 else 0.0
     yaw = float((yaw + np.pi / 2) % np.pi - np.pi / 2)
-    return np.array([p[0], p[1], grasp_height(vertices, handle, p, yaw)]), yaw
+    for pick in (apex, free & ~apex):
+        for best in idx[pick][np.argsort(-pts[pick, 2])]:
+            p = vertices[best]
+            grasp = np.array([p[0], p[1], grasp_height(vertices, handle, p, yaw)])
+            if captures(vertices, grasp, yaw):
+                return grasp, yaw
+    return None
+
+
+def captures(vertices: np.ndarray, grasp: np.ndarray, yaw: float) -> bool:
+    """Whether a top-down grasp at ``grasp`` with ``yaw`` closes on any film (the world's capture rule)."""
+    from iim_lerobot.sim.primitives import jaw_capture
+
+    return len(jaw_capture(vertices, _MESH.triangles, grasp, yaw)) > 0
 
 
 def grasp_height(vertices: np.ndarray, handle: str, p: np.ndarray, yaw: float) -> float:
@@ -249,8 +260,6 @@ def knot1_clearance(goals: np.ndarray, gripper_left: np.ndarray) -> np.ndarray:
     draw = _segment_distance(gl, g, g + KNOT_DRAW)
     back_off = _segment_distance(g + KNOT_DRAW, gl, gl + KNOT_BACK_OFF)
     return np.minimum(np.minimum(approach, draw), back_off)
-
-
 
 
 def knot1_goal(vertices: np.ndarray, left_ring: str, gripper_left: np.ndarray) -> np.ndarray:
@@ -339,21 +348,29 @@ def expert_action(state_vec: np.ndarray, rng: np.random.Generator | None = None)
     if free:
         g = max(free.values(), key=lambda g: g[0][2])
         return MacroAction(Primitive.P1, R=g[0], theta_R=g[1], place=place)
-    # Both handles buried or out of reach: take the highest film in reach (a handle if any) to shake the
-    # bag open (the paper's "mess"), and carry it to the nearer placing position, back into the view.
+    return reach_back(v)
+
+
+def reach_back(v: np.ndarray) -> MacroAction:
+    """Both handles buried or out of reach: take the highest handle film in reach (else the film in reach
+    nearest the handles, so the mouth stays up and the filler in) to shake the bag open (the paper's "mess"),
+    and carry it to the placing position on the other side, back into the view and the arms' reach. Only a
+    grasp that closes on film counts: a bag lying mostly beyond the workspace is taken by the part in
+    reach, not by a point clipped to the workspace edge above empty table."""
     lo, hi = WORKSPACE_LOW[:2] + 0.01, WORKSPACE_HIGH[:2] - 0.01
     reach = np.flatnonzero(np.all((v[:, :2] >= lo) & (v[:, :2] <= hi), axis=1))
-    if len(reach) == 0:
-        reach = np.arange(len(v))
     all_handles = np.concatenate([_MESH.handle_vertices[h] for h in RINGS])
     handles = np.intersect1d(reach, all_handles)
     if len(handles):
-        top = v[handles[np.argmax(v[handles, 2])]]
-    else:  # handles out of reach: the film in reach nearest them, so the mouth stays up and the filler in
+        order = handles[np.argsort(-v[handles, 2])]
+    elif len(reach):
         gap = np.linalg.norm(v[reach, None, :2] - v[None, all_handles, :2], axis=2).min(axis=1)
-        top = v[reach[np.argmin(gap)]]
-    towards = PlaceSide.LEFT if top[0] > 0 else PlaceSide.RIGHT
-    grasp = np.array([top[0], top[1], max(top[2] - GRASP_BELOW, 0.004)])
+        order = reach[np.argsort(gap)]
+    else:  # nothing in reach: the film nearest the workspace, which the robot cannot take either
+        order = np.argsort(np.linalg.norm(v[:, :2] - np.clip(v[:, :2], lo, hi), axis=1))[:1]
+    grasps = [np.array([t[0], t[1], max(t[2] - GRASP_BELOW, 0.004)]) for t in v[order]]
+    grasp = next((g for g in grasps if captures(v, g, 0.0)), grasps[0])
+    towards = PlaceSide.LEFT if grasp[0] > 0 else PlaceSide.RIGHT
     return MacroAction(Primitive.P1, R=grasp, place=towards)
 
 

@@ -8,8 +8,10 @@ simulation"). Their centres are still good enough to tell which hole belongs to 
 along the ray the ring lies. Their TLS normals are not.
 
 The limit is geometric: a ring is only seen through from a view that looks along its opening towards open
-table. At the simulated expert's end states (white and black, seeds 0-11) the 15 side views give such a line
-for both rings in 6 of 23 states (README).
+table, and a T-shirt bag's loop is closed on its far side by the folded gusset (the finger that enters it
+tucks the gusset in). So on the simulated T-shirt bags no side view sees the table through a loop and the
+plan falls back to the TLS plan, which ``iim`` says in its end reason. The sight lines need loops open on
+both sides.
 
 A hole is a 4-connected patch of table-coloured pixels that does not touch the image border. The table
 colour is the median of the view's bottom rows: a side view looks down onto the table, so its bottom edge is

@@ -1,7 +1,15 @@
-"""Procedural T-shirt bag mesh: front and back film joined at the side seams and the bottom seam, an
-open mouth, and two handle strips whose front and back layers are sealed at the top, so each handle is
-a loop a gripper can go through. Built in the bag frame: x across the width, y from back (-) to front
-(+), z from the bottom seam (0) up to the handle tops.
+"""Procedural T-shirt bag mesh: a gusseted tube. Front and back panels are joined by two side gussets
+folded inwards along their centre crease; the bottom is sealed through all layers; the U-shaped mouth is
+cut between the two handles, and each handle is the gusseted column above the mouth (front film, folded
+gusset, back film), sealed across its top. Built in the bag frame: x across the width, y from back (-) to
+front (+), z from the bottom seal (0) up to the handle tops.
+
+The rest shape is the bag opened round its filler: the gussets unfolded just above the bottom seal, and in
+each handle the front and back layers parted along a quarter ellipse that closes at the sealed top, with the
+gusset folding back in as they close. That parting is the handle's loop, about as wide as the gusset is
+deep. ``gusset_depth=0`` builds the flat "pillow" bag (front and back joined at the side edges, no gusset):
+its handles open only as far as the film bends, a slit; it is kept as the reference the benchmarks measure
+the T-shirt bag against.
 """
 
 from __future__ import annotations
@@ -13,10 +21,16 @@ import numpy as np
 from iim_lerobot.sim.variants import BagParams
 from iim_lerobot.task.skeleton import KEYPOINT_NAMES, RING_POINTS
 
-BODY_ROWS = 7  # rows of quads from the bottom seam to the mouth
-HANDLE_ROWS = 4  # rows of quads from the mouth to the sealed handle top
-MOUTH_COLS = 6  # columns of quads across the mouth between the two handles
-BULGE = 0.05  # m, half opening of the rest shape: the film is modelled inflated round the filler, not flat
+BODY_ROWS = 5  # rows of quads from the bottom seal to the mouth
+HANDLE_ROWS = 5  # rows of quads from the mouth to the sealed handle top: the loop's resolution
+MOUTH_COLS = 4  # columns of quads across the mouth between the two handles
+GUSSET_COLS = 2  # columns of quads in each half of a side gusset: its fold lines besides the crease
+OPEN_HEIGHT = 0.2  # of the body length: where the rest shape's gussets have unfolded above the bottom seal
+REST_PARTING = 1.0  # how far the rest shape's gussets are unfolded (1: the bag opened to width x depth)
+BULGE = 0.03  # m, extra parting of the panels at mid-width in the rest shape (the film round the filler)
+
+
+SIDES = ("left", "right")
 
 
 @dataclass(frozen=True)
@@ -25,119 +39,208 @@ class BagMesh:
     triangles: np.ndarray  # (T, 3) vertex indices
     texcoord: np.ndarray  # (V, 2)
     keypoint_vertex: np.ndarray  # (19,) the vertex carrying each skeleton keypoint
-    handle_vertices: dict[str, np.ndarray]  # "left"/"right" -> vertices above the mouth
-    handle_front: dict[str, np.ndarray]  # front layer of each handle strip (excluding the sealed top)
+    handle_vertices: dict[str, np.ndarray]  # "left"/"right" -> every vertex above the mouth, seal included
+    handle_front: dict[str, np.ndarray]  # front layer of each handle column (excluding mouth row and seal)
     handle_back: dict[str, np.ndarray]
+    handle_gusset: dict[str, np.ndarray]  # the gusset of each handle column (excluding the seal)
     apex: dict[str, np.ndarray]  # sealed top row of each handle
-    bottom: np.ndarray  # bottom seam vertices
+    bottom: np.ndarray  # bottom seal vertices
+    gusset_crease: dict[str, np.ndarray]  # "left"/"right" -> the crease vertices of each side gusset, by row
+
+
+def _front_columns(p: BagParams) -> tuple[np.ndarray, int]:
+    """x of the front (and back) panel's vertex columns, and how many lie in each handle (the outer edge
+    included). A gusseted handle has columns at the gusset's fold depths, so the sealed layers meet vertex
+    to vertex."""
+    W, hw, half = p.width, p.handle_width, p.gusset_depth / 2
+    offsets = (
+        [half * k / GUSSET_COLS for k in range(GUSSET_COLS + 1)] + [hw] if half > 0 else [0.0, hw / 2, hw]
+    )
+    left = [-W / 2 + o for o in offsets]
+    mouth = np.linspace(-W / 2 + hw, W / 2 - hw, MOUTH_COLS + 1)[1:-1]
+    xs = np.array([*left, *mouth, *[-x for x in reversed(left)]])
+    return xs, len(offsets)
+
+
+def _quarter_ellipse(half: float, length: float, k: int) -> tuple[float, float]:
+    """(parting scale, height above the mouth) of handle row ``k``: a quarter ellipse from the mouth (fully
+    parted) to the seal (closed) whose arc length is the handle length laid flat."""
+    phi = np.linspace(0.0, np.pi / 2, 201)
+
+    def arc(a: float) -> float:
+        y, z = half * np.cos(phi), a * np.sin(phi)
+        return float(np.sum(np.hypot(np.diff(y), np.diff(z))))
+
+    lo, hi = 0.2 * length, length
+    for _ in range(40):  # the height whose arc is the flat length
+        mid = (lo + hi) / 2
+        lo, hi = (mid, hi) if arc(mid) < length else (lo, mid)
+    # rows evenly spaced along the arc, not along the angle
+    a = (lo + hi) / 2
+    y, z = half * np.cos(phi), a * np.sin(phi)
+    s = np.concatenate([[0.0], np.cumsum(np.hypot(np.diff(y), np.diff(z)))])
+    f = np.interp(k / HANDLE_ROWS * s[-1], s, phi)
+    return float(np.cos(f)), float(a * np.sin(f))
+
+
+def _body_rows(half: float, length: float) -> list[tuple[float, float]]:
+    """(height, parting) of each body row: the gussets unfold over the lowest ``OPEN_HEIGHT`` of the body,
+    and the rows are spaced along the film of the side fold (parted by ``half`` when open), so the body's
+    film is ``length`` long laid flat."""
+    z = np.linspace(0.0, length, 2001)
+    r = np.sin(np.pi / 2 * np.minimum(1.0, z / (OPEN_HEIGHT * length)))
+    s = np.concatenate([[0.0], np.cumsum(np.hypot(np.diff(z), np.diff(half * r)))])
+    rows = np.interp(np.linspace(0.0, length, BODY_ROWS + 1), s, z)
+    return [(float(zj), float(np.interp(zj, z, r))) for zj in rows]
 
 
 def build_bag_mesh(p: BagParams) -> BagMesh:
-    W, Lb, Hl, hw = p.width, p.body_length, p.handle_length, p.handle_width
-    xs = np.concatenate(
-        [
-            [-W / 2, -W / 2 + hw / 2],
-            np.linspace(-W / 2 + hw, W / 2 - hw, MOUTH_COLS + 1),
-            [W / 2 - hw / 2, W / 2],
-        ]
-    )
-    nx = len(xs) - 1
-    zs = np.linspace(0.0, Lb, BODY_ROWS + 1)
-    hz = np.linspace(Lb, Lb + Hl, HANDLE_ROWS + 1)
-    zones = {"left": range(0, 3), "right": range(nx - 2, nx + 1)}
+    W, Lb, Hl = p.width, p.body_length, p.handle_length
+    half = p.gusset_depth / 2
+    xs, nh = _front_columns(p)
+    n = len(xs)
+    handle_cols = {"left": range(0, nh), "right": range(n - nh, n)}
     pts: list[tuple[float, float, float]] = []
     uv: list[tuple[float, float]] = []
-    idx: dict[tuple[str, int, int], int] = {}
+    at: dict[tuple[float, float, float], int] = {}  # merged vertices of the seals, by rounded position
 
-    def add(key, p3, shared: bool):
-        idx[key] = len(pts)
-        pts.append(p3)
-        side = 0.0 if key[0] == "F" else 0.5
-        uv.append((side + 0.5 * (p3[0] / W + 0.5), p3[2] / (Lb + Hl)))
-        if shared:
-            idx[("B", key[1], key[2])] = idx[key]
+    def vertex(pos: tuple[float, float, float], u: float, sealed: bool) -> int:
+        key = tuple(round(c, 9) for c in pos)
+        if sealed and key in at:
+            return at[key]
+        pts.append(pos)
+        uv.append((u, pos[2] / (Lb + Hl)))
+        if sealed:
+            at[key] = len(pts) - 1
+        return len(pts) - 1
 
     def bulge(x: float) -> float:
-        return BULGE * np.sin(np.pi * (x + W / 2) / W)
+        return BULGE * np.sin(np.pi * (x + W / 2) / W) if half > 0 else 0.05 * np.sin(np.pi * (x + W / 2) / W)
 
-    for j, z in enumerate(zs):
-        ramp = min(1.0, z / (0.12 * Lb))
-        for i, x in enumerate(xs):
-            if j == 0 or i in (0, nx):
-                add(("F", i, j), (x, 0.0, z), shared=True)
-            else:
-                y = bulge(x) * ramp
-                add(("F", i, j), (x, y, z), shared=False)
-                idx[("B", i, j)] = len(pts)
-                pts.append((x, -y, z))
-                uv.append((0.5 + 0.5 * (x / W + 0.5), z / (Lb + Hl)))
-    for zone in zones.values():
+    def ring_of(z: float, r: float, cols: range | None, sealed: bool) -> dict[tuple, int]:
+        """The vertices of one row round the tube at height z and parting r (0 flat, 1 open): keys
+        ("F", i), ("B", i) for the panels' columns and ("G", side, 0) for each gusset's crease. ``cols``
+        limits the row to one handle's columns (its gusset included when it reaches the side)."""
+        row: dict[tuple, int] = {}
+        for i in cols if cols is not None else range(n):
+            x = xs[i]
+            y = r * (half + bulge(x))
+            edge = i in (0, n - 1)
+            shared = sealed or (edge and half == 0)
+            row[("F", i)] = vertex((x, y, z), 0.5 * (x / W + 0.5), sealed or shared)
+            row[("B", i)] = vertex((x, -y, z), 0.5 + 0.5 * (x / W + 0.5), sealed or shared)
+        if half > 0:
+            for side, i in (("left", 0), ("right", n - 1)):
+                if ("F", i) not in row:
+                    continue
+                inward = 1.0 if side == "left" else -1.0
+                fold = np.array([xs[i], r * half])  # the front fold; the back fold is its mirror in y
+                crease = np.array([xs[i] + inward * half * np.sqrt(max(0.0, 1.0 - r * r)), 0.0])
+                for k in range(1, 2 * GUSSET_COLS):
+                    f = k / GUSSET_COLS
+                    xy = (
+                        fold + f * (crease - fold) if f <= 1 else crease + (f - 1) * (fold * [1, -1] - crease)
+                    )
+                    row[("G", side, k)] = vertex((float(xy[0]), float(xy[1]), z), 0.5, sealed)
+        return row
+
+    # body: rows 0 (the bottom seal, all layers one vertex per column) to BODY_ROWS (the mouth)
+    body = []
+    rows_zr = _body_rows(half * REST_PARTING, Lb)
+    for j, (z, r) in enumerate(rows_zr):
+        body.append(ring_of(z, REST_PARTING * r, None, sealed=(j == 0)))
+    mouth_z = rows_zr[-1][0]
+    handles: dict[str, list[dict]] = {}
+    for h, cols in handle_cols.items():
+        rows = [body[-1]]
         for k in range(1, HANDLE_ROWS + 1):
-            z = hz[k]
-            for i in zone:
-                x = xs[i]
-                if k == HANDLE_ROWS:
-                    add(("F", i, BODY_ROWS + k), (x, 0.0, z), shared=True)
-                else:
-                    # Handle layers keep a small gap so the loop starts open, as a real handle hole does.
-                    y = bulge(x) * (1 - k / HANDLE_ROWS) + 0.006
-                    add(("F", i, BODY_ROWS + k), (x, y, z), shared=False)
-                    idx[("B", i, BODY_ROWS + k)] = len(pts)
-                    pts.append((x, -y, z))
-                    uv.append((0.5 + 0.5 * (x / W + 0.5), z / (Lb + Hl)))
+            r, dz = _quarter_ellipse(REST_PARTING * half if half > 0 else 0.006, Hl, k)
+            r = REST_PARTING * r if k < HANDLE_ROWS else 0.0
+            rows.append(ring_of(mouth_z + dz, r, cols, sealed=(k == HANDLE_ROWS)))
+        handles[h] = rows
 
     tris: list[tuple[int, int, int]] = []
+    seen: set[frozenset] = set()
 
-    def quad(side: str, i: int, j: int):
-        a, b = idx[(side, i, j)], idx[(side, i + 1, j)]
-        c, d = idx[(side, i + 1, j + 1)], idx[(side, i, j + 1)]
-        if side == "B":  # keep outward normals on both layers
-            a, b, c, d = b, a, d, c
-        for t in ((a, b, c), (a, c, d)):
-            if len(set(t)) == 3:
-                tris.append(t)
+    def tri(a: int, b: int, c: int) -> None:
+        if len({a, b, c}) == 3 and frozenset((a, b, c)) not in seen:
+            seen.add(frozenset((a, b, c)))
+            tris.append((a, b, c))
 
-    for side in "FB":
-        for j in range(BODY_ROWS):
-            for i in range(nx):
-                quad(side, i, j)
-        for zone in zones.values():
-            cols = list(zone)
-            for k in range(HANDLE_ROWS):
-                for i in cols[:-1]:
-                    quad(side, i, BODY_ROWS + k)
+    def quad(a: int, b: int, c: int, d: int) -> None:
+        tri(a, b, c)
+        tri(a, c, d)
 
-    mid_col, mid_row, top = nx // 2, BODY_ROWS // 2, BODY_ROWS
-    ring_rows = {"foot": top, "mid": top + 2, "top": top + 3}
+    def strip(lo: dict, hi: dict, cols: list[int]) -> None:
+        """Quads between two rows round the tube (or round one handle's columns): the front panel left to
+        right, the right gusset, the back panel right to left, the left gusset; outward normals throughout."""
+        gusset = {
+            s: [("G", s, k) for k in range(1, 2 * GUSSET_COLS)] if ("G", s, 1) in hi else [] for s in SIDES
+        }
+        loop: list[tuple] = [("F", i) for i in cols] + gusset["right"]
+        loop += [("B", i) for i in reversed(cols)] + gusset["left"]
+        closed = cols[0] == 0 and cols[-1] == n - 1  # the whole tube
+        pairs = list(zip(loop, loop[1:] + loop[:1], strict=True))
+        for ka, kb in pairs:
+            if not closed:
+                # one handle: no film across the mouth cut (between its inner front and back columns)
+                inner = cols[-1] if cols[0] == 0 else cols[0]
+                if {ka, kb} == {("F", inner), ("B", inner)}:
+                    continue
+                if ka[0] == kb[0] and ka[0] in "FB" and abs(ka[1] - kb[1]) != 1:
+                    continue
+            quad(lo[ka], lo[kb], hi[kb], hi[ka])
+
+    for j in range(BODY_ROWS):
+        strip(body[j], body[j + 1], list(range(n)))
+    for h, cols in handle_cols.items():
+        for k in range(HANDLE_ROWS):
+            strip(handles[h][k], handles[h][k + 1], list(cols))
+
+    mid_col = n // 2
+    ring_col = {
+        "left": nh - 2,
+        "right": n - nh + 1,
+    }  # the crease depth column: clear of the gusset folding in
+    levels = {"foot": 0, "mid": HANDLE_ROWS // 2, "top": HANDLE_ROWS - 1}
     kp: dict[str, int] = {}
-    for ring, col in (("left", 1), ("right", nx - 1)):
+    for h in ("left", "right"):
         for name in RING_POINTS:
             layer, level = name.split("_")
-            kp[f"{ring}_ring_{name}"] = idx[("F" if layer == "front" else "B", col, ring_rows[level])]
-    kp["mouth_centre"] = idx[("F", mid_col, top)]
-    kp["left_side_mid"] = idx[("F", 0, mid_row)]
-    kp["right_side_mid"] = idx[("F", nx, mid_row)]
-    kp["body_centre"] = idx[("F", mid_col, mid_row)]
-    kp["bottom_left"] = idx[("F", 0, 0)]
-    kp["bottom_centre"] = idx[("F", mid_col, 0)]
-    kp["bottom_right"] = idx[("F", nx, 0)]
+            kp[f"{h}_ring_{name}"] = handles[h][levels[level]][
+                ("F" if layer == "front" else "B", ring_col[h])
+            ]
+    top = body[-1]
+    kp["mouth_centre"] = top[("F", mid_col)]
+    # the side of a gusseted bag is its gusset: the side points sit on its crease, which the front/back
+    # mirror maps onto itself as the flat bag's side seam is
+    mid = body[BODY_ROWS // 2]
+    kp["left_side_mid"] = mid[("G", "left", GUSSET_COLS)] if half > 0 else mid[("F", 0)]
+    kp["right_side_mid"] = mid[("G", "right", GUSSET_COLS)] if half > 0 else mid[("F", n - 1)]
+    kp["body_centre"] = body[BODY_ROWS // 2][("F", mid_col)]
+    kp["bottom_left"] = body[0][("F", 0)]
+    kp["bottom_centre"] = body[0][("F", mid_col)]
+    kp["bottom_right"] = body[0][("F", n - 1)]
 
-    def collect(zone, layers, rows):
-        out = {idx[(s, i, r)] for s in layers for i in zone for r in rows}
-        return np.array(sorted(out), dtype=int)
+    def collect(rows: list[dict], layer: str) -> np.ndarray:
+        return np.array(sorted({v for row in rows for key, v in row.items() if key[0] in layer}), dtype=int)
 
-    handle_rows = range(top + 1, top + HANDLE_ROWS + 1)
-    strip_rows = range(top + 1, top + HANDLE_ROWS)
+    crease = {
+        s: np.array([row[("G", s, GUSSET_COLS)] for row in body if ("G", s, 1) in row], dtype=int)
+        for s in SIDES
+    }
     return BagMesh(
         points=np.asarray(pts, dtype=float),
         triangles=np.asarray(tris, dtype=int),
         texcoord=np.asarray(uv, dtype=float),
-        keypoint_vertex=np.array([kp[n] for n in KEYPOINT_NAMES], dtype=int),
-        handle_vertices={k: collect(z, "FB", handle_rows) for k, z in zones.items()},
-        handle_front={k: collect(z, "F", strip_rows) for k, z in zones.items()},
-        handle_back={k: collect(z, "B", strip_rows) for k, z in zones.items()},
-        apex={k: collect(z, "F", [top + HANDLE_ROWS]) for k, z in zones.items()},
-        bottom=collect(range(nx + 1), "F", [0]),
+        keypoint_vertex=np.array([kp[name] for name in KEYPOINT_NAMES], dtype=int),
+        handle_vertices={h: collect(r[1:], "FBG") for h, r in handles.items()},
+        handle_front={h: collect(r[1:-1], "F") for h, r in handles.items()},
+        handle_back={h: collect(r[1:-1], "B") for h, r in handles.items()},
+        handle_gusset={h: collect(r[1:-1], "G") for h, r in handles.items()},
+        apex={h: collect(r[-1:], "FBG") for h, r in handles.items()},
+        bottom=collect(body[:1], "FBG"),
+        gusset_crease=crease,
     )
 
 

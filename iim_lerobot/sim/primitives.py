@@ -46,6 +46,27 @@ KNOT_TOLERANCE = 0.025  # m
 KNOT_HELD_MIN_Z = 0.008
 
 
+def jaw_capture(vertices: np.ndarray, triangles: np.ndarray, point: np.ndarray, yaw: float) -> np.ndarray:
+    """The top-down grasp's capture rule: the vertices of every film triangle that has a sample point (its
+    corners, edge midpoints and centroid) inside the closed jaw box at ``point`` with ``yaw`` (``JAW_HALF``
+    across and along, ``JAW_BELOW`` under the fingertips to ``JAW_ABOVE`` over them). The world holds what
+    it returns; the expert asks it before choosing a grasp, so it never closes on thin air."""
+    v, tri = np.asarray(vertices), np.asarray(triangles)
+    a, b, c = v[tri[:, 0]], v[tri[:, 1]], v[tri[:, 2]]
+    samples = np.stack([a, b, c, (a + b) / 2, (b + c) / 2, (c + a) / 2, (a + b + c) / 3], axis=1)
+    rel = samples - np.asarray(point, float)
+    u = np.array([np.cos(yaw), np.sin(yaw)])
+    w = np.array([-u[1], u[0]])
+    along, across = rel[..., :2] @ u, rel[..., :2] @ w
+    inside = (
+        (np.abs(along) <= JAW_HALF[0])
+        & (np.abs(across) <= JAW_HALF[1])
+        & (rel[..., 2] >= -JAW_BELOW)
+        & (rel[..., 2] <= JAW_ABOVE)
+    )
+    return np.unique(tri[inside.any(axis=1)])
+
+
 class WorldPrimitives:
     """The primitives of ``BagWorld`` (which inherits them): they move the mocap grippers, tie film to them
     and step the world's physics."""
@@ -121,22 +142,8 @@ class WorldPrimitives:
 
     # ----------------------------------------------------------------- grasping (capture rule)
     def jaw_capture(self, point: np.ndarray, yaw: float) -> np.ndarray:
-        """Vertices of every film triangle that has a sample point inside the closed jaw box."""
-        v = self.vertices
-        tri = self.mesh.triangles
-        a, b, c = v[tri[:, 0]], v[tri[:, 1]], v[tri[:, 2]]
-        samples = np.stack([a, b, c, (a + b) / 2, (b + c) / 2, (c + a) / 2, (a + b + c) / 3], axis=1)
-        rel = samples - point
-        u = np.array([np.cos(yaw), np.sin(yaw)])
-        w = np.array([-u[1], u[0]])
-        along, across = rel[..., :2] @ u, rel[..., :2] @ w
-        inside = (
-            (np.abs(along) <= JAW_HALF[0])
-            & (np.abs(across) <= JAW_HALF[1])
-            & (rel[..., 2] >= -JAW_BELOW)
-            & (rel[..., 2] <= JAW_ABOVE)
-        )
-        return np.unique(tri[inside.any(axis=1)])
+        """Vertices of every film triangle with a sample point inside the closed jaw box (``jaw_capture``)."""
+        return jaw_capture(self.vertices, self.mesh.triangles, point, yaw)
 
     def _hold(self, arm: str, verts: np.ndarray) -> None:
         m, d = self.model, self.data

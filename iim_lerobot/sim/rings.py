@@ -89,6 +89,42 @@ def standing_pose(vertices: np.ndarray, mesh: BagMesh) -> tuple[bool, str]:
     return True, "standing"
 
 
+def loop_opening(ring: np.ndarray, away_from: np.ndarray | None = None) -> dict:
+    """One handle loop's opening from its ring points (N, 3) in loop order: the TLS plane's ``centre`` and
+    ``normal``, the ``area`` of the ring polygon on that plane (m^2), the ``aim`` point (the deepest point of
+    the opening, ``ring_aim_point``), its ``clearance`` (m from the aim point to the nearest rim edge) and
+    the ``finger_room`` a finger of ``FINGER_RADIUS`` has there (clearance minus the radius; negative: the
+    finger does not fit)."""
+    from iim_lerobot.geometry.planes import fit_ring_plane, ring_aim_point
+
+    plane = fit_ring_plane(ring, away_from=away_from)
+    aim, clearance = ring_aim_point(ring, plane)
+    return {**plane, "aim": aim, "clearance": clearance, "finger_room": clearance - FINGER_RADIUS}
+
+
+def loop_openings(vertices: np.ndarray, mesh: BagMesh) -> dict[str, dict]:
+    """``loop_opening`` of both handle loops of the bag at ``vertices``, normals away from the body."""
+    kp = vertices[mesh.keypoint_vertex]
+    body = kp[list(BODY)].mean(axis=0)
+    return {h: loop_opening(kp[list(idx)], away_from=body) for h, idx in RINGS.items()}
+
+
+def footprint_area(vertices: np.ndarray, triangles: np.ndarray, cell: float = 0.002) -> float:
+    """Area (m^2) the film covers seen from above: its triangles' union on the table plane, rasterised on
+    a grid of ``cell`` m. Divided by the laid-flat area it says how spread (near 1: a flat slab) or bunched
+    up (a crumpled lump) the bag lies."""
+    import cv2
+
+    xy = np.asarray(vertices, float)[:, :2]
+    lo = xy.min(axis=0) - 2 * cell
+    size = np.ceil((xy.max(axis=0) + 2 * cell - lo) / cell).astype(int) + 1
+    mask = np.zeros((size[1], size[0]), np.uint8)
+    fixed = np.round((xy - lo) / cell * 16).astype(np.int32)  # 4 fractional bits
+    for t in np.asarray(triangles):
+        cv2.fillConvexPoly(mask, fixed[t], 1, shift=4)
+    return float(mask.sum()) * cell * cell
+
+
 def kp_vertices(mesh: BagMesh, ring: str, points: tuple[str, ...]) -> np.ndarray:
     from iim_lerobot.task.skeleton import KEYPOINT_INDEX
 

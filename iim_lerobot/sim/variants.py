@@ -33,7 +33,11 @@ class BagParams:
     width: float = 0.38  # m, laid flat
     length: float = 0.41  # m, bottom seam to handle top, laid flat
     handle_length: float = 0.14  # m, from the mouth to the handle top
-    handle_width: float = 0.08  # m, each handle strip
+    handle_width: float = 0.08  # m, each handle column, from the side fold to the mouth cut, laid flat
+    # m, the side gussets' full depth: the bag opened is width x gusset_depth; laid flat, each gusset is
+    # folded in by half of it. A handle's loop opens about as wide as this. 0 is the flat "pillow" bag with
+    # no gusset, the reference the benchmarks measure against (its handles open only as slits).
+    gusset_depth: float = 0.12
     young: float = 2e8  # Pa; with the thickness this sets stretch (E t) and bending (E t^3 / 12) stiffness
     thickness: float = 1.5e-4  # m
     yield_strain: tuple[float, float] = (0.02, 0.02)  # stretching, bending yield strain: creases stay
@@ -59,6 +63,16 @@ class BagParams:
                 raise ValueError(f"bag parameter {name}={v} is outside [{lo}, {hi}]")
         if not 0.03 <= self.handle_width <= 0.3 * self.width:
             raise ValueError(f"bag parameter handle_width={self.handle_width} must lie in [0.03, 0.3*width]")
+        if self.gusset_depth != 0.0 and not 0.04 <= self.gusset_depth <= 0.5 * self.width:
+            raise ValueError(
+                f"bag parameter gusset_depth={self.gusset_depth} must be 0 (a flat bag) or lie in "
+                f"[0.04, 0.5*width={0.5 * self.width:.3f}]"
+            )
+        if self.gusset_depth / 2 > self.handle_width - 0.01:
+            raise ValueError(
+                f"bag parameter gusset_depth={self.gusset_depth}: half of it (the gusset folded in) must "
+                f"stay at least 1 cm inside handle_width={self.handle_width}, or the mouth cut opens it"
+            )
         if self.handle_length > 0.6 * self.length:
             raise ValueError(f"bag parameter handle_length={self.handle_length} exceeds 0.6*length")
         if not 0.0 < self.rgba[3] <= 1.0:
@@ -90,21 +104,33 @@ _BOTTLE = Filler("bottle", (0.035, 0.07), 0.35)
 _FLAT_BOX = Filler("box", (0.08, 0.03, 0.04), 0.4)
 
 VARIANTS: dict[str, BagParams] = {
-    "white": BagParams(width=0.38, length=0.41, handle_length=0.14, rgba=(0.95, 0.95, 0.95, 0.8),
-                       pattern_rgb=(0.55, 0.6, 0.7), fillers=(_BOX, _BOTTLE)),
-    "red": BagParams(width=0.35, length=0.402, handle_length=0.13, rgba=(0.85, 0.12, 0.1, 0.8),
-                     pattern_rgb=(0.95, 0.8, 0.3), mass=0.018, fillers=(_BOX, _FLAT_BOX)),
-    "black": BagParams(width=0.42, length=0.423, handle_length=0.15, rgba=(0.12, 0.12, 0.12, 0.85),
-                       pattern_rgb=(0.7, 0.7, 0.7), mass=0.024, fillers=(_BOTTLE, _FLAT_BOX)),
-    "grey": BagParams(width=0.40, length=0.415, handle_length=0.14, handle_width=0.085,
-                      rgba=(0.55, 0.56, 0.58, 0.8), pattern_rgb=(0.2, 0.25, 0.3), mass=0.022,
-                      young=1.6e8, fillers=(_BOX, _BOTTLE, _FLAT_BOX)),
+    "white": BagParams(width=0.38, length=0.41, handle_length=0.14, gusset_depth=0.12,
+                       rgba=(0.95, 0.95, 0.95, 0.8), pattern_rgb=(0.55, 0.6, 0.7), fillers=(_BOX, _BOTTLE)),
+    "red": BagParams(width=0.35, length=0.402, handle_length=0.13, gusset_depth=0.11,
+                     rgba=(0.85, 0.12, 0.1, 0.8), pattern_rgb=(0.95, 0.8, 0.3), mass=0.018,
+                     fillers=(_BOX, _FLAT_BOX)),
+    "black": BagParams(width=0.42, length=0.423, handle_length=0.15, handle_width=0.09, gusset_depth=0.14,
+                       rgba=(0.12, 0.12, 0.12, 0.85), pattern_rgb=(0.7, 0.7, 0.7), mass=0.024,
+                       fillers=(_BOTTLE, _FLAT_BOX)),
+    "grey": BagParams(width=0.40, length=0.415, handle_length=0.14, handle_width=0.085, gusset_depth=0.13,
+                      rgba=(0.55, 0.56, 0.58, 0.8), pattern_rgb=(0.2, 0.25, 0.3), mass=0.022, young=1.6e8,
+                      fillers=(_BOX, _BOTTLE, _FLAT_BOX)),
 }  # fmt: skip
 DEMONSTRATED = ("white", "red", "black")
 HELD_OUT = ("grey",)
 
 
-_FLOAT_FIELDS = ("width", "length", "handle_length", "handle_width", "young", "thickness", "mass", "friction")
+_FLOAT_FIELDS = (
+    "width",
+    "length",
+    "handle_length",
+    "handle_width",
+    "gusset_depth",
+    "young",
+    "thickness",
+    "mass",
+    "friction",
+)
 _TUPLE_FIELDS = {"yield_strain": 2, "rgba": 4, "pattern_rgb": 3}
 
 
