@@ -190,3 +190,10 @@ def test_footprint_of_a_hand_made_sheet_flat_and_folded():
     folded = np.array([sq[0], mid[0], [0, 0, 0.01], [0, 0.2, 0.01], mid[1], sq[3]])
     tri2 = np.array([[0, 1, 4], [0, 4, 5], [1, 2, 3], [1, 3, 4]])
     assert footprint_area(folded, tri2) == pytest.approx(0.03, rel=0.05)
+
+
+def test_the_env_refuses_the_flat_bag_by_name():
+    from iim_lerobot.envs.plastic_bag import PlasticBagEnv
+
+    with pytest.raises(ValueError, match="gusset_depth=0"):
+        PlasticBagEnv(task="adjust", bag={"variant": "white", "gusset_depth": 0.0})

@@ -181,18 +181,19 @@ def end_step_noise(
     return {key: (k, n) for key, (k, n) in tally.items()}
 
 
-def speed(variant: str = "white", n: int = 3) -> dict:
-    from iim_lerobot.envs.plastic_bag import PlasticBagEnv
-    from iim_lerobot.expert import expert_action
-
-    env = PlasticBagEnv(task="adjust", bag=variant)
-    w = env.world
+def speed(variant: str | dict = "white", n: int = 3) -> dict:
+    """Wall seconds of one p1 pick-and-place with settling and physics steps per second, on ``n`` seeded
+    drops (seeds 0 on) of ``variant``, each grasped at its highest film point and placed in situ (one rule
+    for every bag, so a bag and its flat reference are timed on the same motion); render ms per image."""
+    w = BagWorld(resolve_bag(variant))
     out = {"pick_place_s": [], "steps_per_s": [], "render_top_ms": [], "render_side_ms": []}
     for s in range(n):
         w.reset(s, pose="drop")
-        a = expert_action(env.environment_state())
+        v = w.vertices
+        top = v[np.argmax(v[:, 2])]
+        grasp = np.array([top[0], top[1], max(top[2] - 0.01, 0.004)])
         t, t_sim = time.perf_counter(), w.data.time
-        w.pick_and_place({"right": (a.R, a.theta_R)}, int(a.place))  # always p1: the figure the target names
+        w.pick_and_place({"right": (grasp, 0.0)}, 0)
         dt = time.perf_counter() - t
         out["pick_place_s"].append(dt)
         out["steps_per_s"].append((w.data.time - t_sim) / w.model.opt.timestep / dt)
@@ -201,7 +202,7 @@ def speed(variant: str = "white", n: int = 3) -> dict:
             for _ in range(10):
                 w.render(cam)
             out[key].append((time.perf_counter() - t) * 100)
-    env.close()
+    w.close()
     return {k: float(np.mean(v)) for k, v in out.items()}
 
 
@@ -225,6 +226,7 @@ def main(argv: list[str] | None = None) -> int:
         "expert's episodes (instead of 0 .. N - 1)",
     )
     ap.add_argument("--skip-di", action="store_true")
+    ap.add_argument("--speed-drops", type=int, default=5, help="drops the p1 wall time is averaged over")
     ap.add_argument("--episodes", type=int, default=0, help="expert adjust-task episodes per variant (ASR)")
     ap.add_argument(
         "--task",
@@ -252,14 +254,18 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(f"--drops {args.drops} must be >= 1 (or pass --skip-di)")
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     print(f"mujoco {mujoco.__version__}, one thread")
-    sp = speed()
+    sp = speed("white", n=args.speed_drops)
+    flat = speed({"variant": "white", "gusset_depth": 0.0}, n=args.speed_drops)
     print(
-        f"pick-and-place (p1, with settling): {sp['pick_place_s']:.2f} s wall "
-        f"(prototype {PROTOTYPE_PICK_PLACE_S:.0f} s: ratio {sp['pick_place_s'] / PROTOTYPE_PICK_PLACE_S:.2f})"
+        f"pick-and-place (p1, with settling, white, {args.speed_drops} drops): {sp['pick_place_s']:.2f} s "
+        "wall; "
+        f"the flat bag of the same size in the same run {flat['pick_place_s']:.2f} s: ratio "
+        f"{sp['pick_place_s'] / flat['pick_place_s']:.2f} (prototype {PROTOTYPE_PICK_PLACE_S:.0f} s: ratio "
+        f"{sp['pick_place_s'] / PROTOTYPE_PICK_PLACE_S:.2f})"
     )
     print(
-        f"physics: {sp['steps_per_s']:.0f} steps/s; render top 160x120: {sp['render_top_ms']:.1f} ms, "
-        f"side 320x240: {sp['render_side_ms']:.1f} ms"
+        f"physics: {sp['steps_per_s']:.0f} steps/s (flat bag {flat['steps_per_s']:.0f}); render top 160x120: "
+        f"{sp['render_top_ms']:.1f} ms, side 320x240: {sp['render_side_ms']:.1f} ms"
     )
     if not args.skip_di:
         for bag in bags:

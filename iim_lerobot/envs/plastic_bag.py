@@ -53,6 +53,12 @@ class PlasticBagEnv(gym.Env):
         self.task = task
         self.render_mode = render_mode
         self.params = resolve_bag(bag)
+        if self.params.gusset_depth == 0.0:
+            raise ValueError(
+                "bag parameter gusset_depth=0 (the flat bag) is a reference of the world's benchmarks "
+                "(iim-benchmark loops --flat), not a bag of the env: its mesh has another environment_state "
+                "layout; give a gusset_depth of at least 0.04"
+            )
         self.world = BagWorld(self.params, side_views, tuple(top_size), tuple(side_size), tuple(wrist_size))
         cams = {}
         for name in self.world.camera_names():
