@@ -6,8 +6,9 @@ area (``sim.rings.footprint_area``).
 
     iim-benchmark loops [--variants BAG ...] [--drops N] [--episodes N] [--flat] [--pictures DIR]
 
-``--flat`` measures each bag again with ``gusset_depth=0`` (the flat pillow bag of the same size) in the same
-run. ``--pictures DIR`` writes, per bag, a dropped and a standing bag seen from a side camera at 320x240.
+``--flat`` measures each bag's drops again with ``gusset_depth=0`` (the flat pillow bag of the same size)
+in the same run (the expert's env runs T-shirt bags only, so the flat bag has no standing states).
+``--pictures DIR`` writes, per bag, a dropped and a standing bag seen from a side camera at 320x240.
 """
 
 from __future__ import annotations
@@ -138,7 +139,9 @@ def main(argv: list[str] | None = None) -> int:
         pic = {k: args.pictures / f"{name}_{k}.png" if name else None for k in ("dropped", "standing")}
         seeds = list(range(1000, 1000 + args.drops))
         drops = drop_states(params, seeds, pic["dropped"]) if args.drops else []
-        stand = standing_states(bag, list(range(args.episodes)), pic["standing"]) if args.episodes else []
+        # the expert's env runs T-shirt bags only (the flat bag's mesh has another state layout)
+        episodes = args.episodes if params.gusset_depth > 0 else 0
+        stand = standing_states(bag, list(range(episodes)), pic["standing"]) if episodes else []
         print(_row(label, "dropped", summary(drops)))
         print(_row(label, "standing", summary(stand)), flush=True)
     return 0
