@@ -24,10 +24,14 @@ from iim_lerobot.task.skeleton import KEYPOINT_NAMES, RING_POINTS
 BODY_ROWS = 5  # rows of quads from the bottom seal to the mouth
 HANDLE_ROWS = 5  # rows of quads from the mouth to the sealed handle top: the loop's resolution
 MOUTH_COLS = 4  # columns of quads across the mouth between the two handles
-GUSSET_COLS = 2  # columns of quads in each half of a side gusset: its fold lines besides the crease
+GUSSET_COLS = 1  # columns of quads in each half of a side gusset (1: the crease is its only inner fold line)
 OPEN_HEIGHT = 0.2  # of the body length: where the rest shape's gussets have unfolded above the bottom seal
 REST_PARTING = 1.0  # how far the rest shape's gussets are unfolded (1: the bag opened to width x depth)
 BULGE = 0.03  # m, extra parting of the panels at mid-width in the rest shape (the film round the filler)
+# The flat bag (no gusset): its panels bulge round the filler, and its handle layers keep a small gap so each
+# loop starts as a slit, not as two coincident films.
+FLAT_BULGE = 0.05
+FLAT_HANDLE_GAP = 0.006
 
 
 SIDES = ("left", "right")
@@ -115,11 +119,12 @@ def build_bag_mesh(p: BagParams) -> BagMesh:
         return len(pts) - 1
 
     def bulge(x: float) -> float:
-        return BULGE * np.sin(np.pi * (x + W / 2) / W) if half > 0 else 0.05 * np.sin(np.pi * (x + W / 2) / W)
+        return (BULGE if half > 0 else FLAT_BULGE) * np.sin(np.pi * (x + W / 2) / W)
 
     def ring_of(z: float, r: float, cols: range | None, sealed: bool) -> dict[tuple, int]:
         """The vertices of one row round the tube at height z and parting r (0 flat, 1 open): keys
-        ("F", i), ("B", i) for the panels' columns and ("G", side, 0) for each gusset's crease. ``cols``
+        ("F", i), ("B", i) for the panels' columns and ("G", side, k) for each gusset's inner fold lines
+        (k = GUSSET_COLS is the crease). ``cols``
         limits the row to one handle's columns (its gusset included when it reaches the side)."""
         row: dict[tuple, int] = {}
         for i in cols if cols is not None else range(n):
@@ -154,7 +159,7 @@ def build_bag_mesh(p: BagParams) -> BagMesh:
     for h, cols in handle_cols.items():
         rows = [body[-1]]
         for k in range(1, HANDLE_ROWS + 1):
-            r, dz = _quarter_ellipse(REST_PARTING * half if half > 0 else 0.006, Hl, k)
+            r, dz = _quarter_ellipse(REST_PARTING * half if half > 0 else FLAT_HANDLE_GAP, Hl, k)
             r = REST_PARTING * r if k < HANDLE_ROWS else 0.0
             rows.append(ring_of(mouth_z + dz, r, cols, sealed=(k == HANDLE_ROWS)))
         handles[h] = rows
