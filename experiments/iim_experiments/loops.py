@@ -25,8 +25,9 @@ from tqdm import tqdm  # noqa: E402
 from iim_lerobot.sim.rings import INSERT_MIN_CLEARANCE, footprint_area, loop_openings  # noqa: E402
 from iim_lerobot.sim.variants import VARIANTS, BagParams, bag_from_text, bag_label, resolve_bag  # noqa: E402
 
-PICTURE_SIZE = (240, 320)  # (height, width) of the side view in the pictures
-PICTURE_CAMERA = "side_00"
+PICTURE_SIZE = (240, 320)  # (height, width) of the pictures
+PICTURE_DISTANCE = 0.75  # m from the bag's centre
+PICTURE_ELEVATION = -20.0  # degrees
 
 
 def state_record(world, params: BagParams) -> dict:
@@ -50,7 +51,7 @@ def drop_states(params: BagParams, seeds: list[int], picture: Path | None = None
         w.reset(s, pose="drop")
         out.append({"seed": s, "ok": w.health.ok, **state_record(w, params)})
         if picture is not None and i == 0:
-            _save(picture, w.render(PICTURE_CAMERA))
+            _save(picture, side_picture(w))
     w.close()
     return out
 
@@ -69,8 +70,25 @@ def standing_states(bag: str | dict, seeds: list[int], picture: Path | None = No
     for seed, env, _ in tqdm(states, total=len(seeds), desc="standing", leave=False):
         out.append({"seed": seed, **state_record(env.world, params)})
         if picture is not None and len(out) == 1:
-            _save(picture, env.world.render(PICTURE_CAMERA))
+            _save(picture, side_picture(env.world))
     return out
+
+
+def side_picture(world) -> np.ndarray:
+    """The bag from its front or back at 320x240: a free camera aimed at the bag's centre, looking across its
+    handles' loops (at right angles to their normals), slightly from above."""
+    import mujoco
+
+    n = loop_openings(world.vertices, world.mesh)["left"]["normal"]
+    cam = mujoco.MjvCamera()
+    cam.type = mujoco.mjtCamera.mjCAMERA_FREE
+    cam.lookat[:] = world.vertices.mean(axis=0)
+    cam.distance = PICTURE_DISTANCE
+    cam.azimuth = float(np.degrees(np.arctan2(n[1], n[0]))) + 90.0
+    cam.elevation = PICTURE_ELEVATION
+    r = world.renderer(PICTURE_SIZE)
+    r.update_scene(world.data, camera=cam)
+    return r.render().copy()
 
 
 def _save(path: Path, rgb: np.ndarray) -> None:
