@@ -197,3 +197,18 @@ def test_the_env_refuses_the_flat_bag_by_name():
 
     with pytest.raises(ValueError, match="gusset_depth=0"):
         PlasticBagEnv(task="adjust", bag={"variant": "white", "gusset_depth": 0.0})
+
+
+def test_layers_tilt_of_hand_made_loops_side_by_side_and_stacked():
+    from iim_lerobot.sim.rings import layers_tilt
+
+    zs = np.array([0.0, 0.05, 0.1, 0.1, 0.05, 0.0])
+    side_by_side = np.column_stack([np.zeros(6), [0.05, 0.05, 0.05, -0.05, -0.05, -0.05], zs])
+    assert layers_tilt(side_by_side) == pytest.approx(0.0, abs=1e-9)
+    # the same loop laid on its back: the front layer 10 cm above the back one
+    stacked = side_by_side[:, [0, 2, 1]] * [1, 1, -1] + [0, 0, 0.05]
+    assert layers_tilt(stacked) == pytest.approx(90.0, abs=1e-6)
+    # tipped half way: 45 degrees
+    c = np.cos(np.pi / 4)
+    half = np.column_stack([side_by_side[:, 0], side_by_side[:, 1] * c, side_by_side[:, 1] * c + zs])
+    assert layers_tilt(half) == pytest.approx(45.0, abs=1e-6)

@@ -1,14 +1,15 @@
 """``iim-benchmark loops``: how open the handle loops are, per bag, right after the drop and at the states
 where the expert declares the end (the bag standing, before insert-and-lift), and how spread the dropped bag
 lies. Per state and loop: the opening's area on its TLS plane and the clearance round its aim point (the
-deepest point of the opening: ``sim.rings.loop_opening``); per drop: the top-view footprint over the laid-flat
+deepest point of the opening: ``sim.rings.loop_opening``) and how its layers lie (``sim.rings.layers_tilt``:
+0 side by side, 90 one above the other); per drop: the top-view footprint over the laid-flat
 area (``sim.rings.footprint_area``).
 
     iim-benchmark loops [--variants BAG ...] [--drops N] [--episodes N] [--flat] [--pictures DIR]
 
 ``--flat`` measures each bag's drops again with ``gusset_depth=0`` (the flat pillow bag of the same size)
 in the same run (the expert's env runs T-shirt bags only, so the flat bag has no standing states).
-``--pictures DIR`` writes, per bag, a dropped and a standing bag seen from a side camera at 320x240.
+``--pictures DIR`` writes, per bag, a dropped and a standing bag seen from the side at 320x240.
 """
 
 from __future__ import annotations
@@ -37,6 +38,7 @@ def state_record(world, params: BagParams) -> dict:
     return {
         "clearance_mm": [1000 * loops[h]["clearance"] for h in ("left", "right")],
         "area_cm2": [1e4 * loops[h]["area"] for h in ("left", "right")],
+        "tilt_deg": [loops[h]["tilt_deg"] for h in ("left", "right")],
         "footprint": footprint_area(v, world.mesh.triangles) / (params.width * params.length),
     }
 
@@ -109,6 +111,9 @@ def summary(states: list[dict]) -> dict:
         "states": len(states),
         "clearance_mm": np.percentile(c, [25, 50, 75]).round(1).tolist(),
         "area_cm2": np.percentile(a, [25, 50, 75]).round(1).tolist(),
+        "tilt_deg": np.percentile(np.concatenate([s["tilt_deg"] for s in states]), [25, 50, 75])
+        .round(0)
+        .tolist(),
         "open": float(np.mean(c >= 1000 * INSERT_MIN_CLEARANCE)),
         "footprint": float(np.median([s["footprint"] for s in states])),
     }
@@ -116,11 +121,12 @@ def summary(states: list[dict]) -> dict:
 
 def _row(label: str, kind: str, s: dict) -> str:
     if not s["states"]:
-        return f"| {label} | {kind} | 0 | - | - | - | - |"
-    c, a = s["clearance_mm"], s["area_cm2"]
+        return f"| {label} | {kind} | 0 | - | - | - | - | - |"
+    c, a, t = s["clearance_mm"], s["area_cm2"], s["tilt_deg"]
     return (
         f"| {label} | {kind} | {s['states']} | {c[1]:.0f} ({c[0]:.0f}-{c[2]:.0f}) "
-        f"| {a[1]:.0f} ({a[0]:.0f}-{a[2]:.0f}) | {100 * s['open']:.0f} % | {s['footprint']:.2f} |"
+        f"| {a[1]:.0f} ({a[0]:.0f}-{a[2]:.0f}) | {t[1]:.0f} ({t[0]:.0f}-{t[2]:.0f}) "
+        f"| {100 * s['open']:.0f} % | {s['footprint']:.2f} |"
     )
 
 
@@ -148,9 +154,9 @@ def main(argv: list[str] | None = None) -> int:
         if args.flat:
             bags.append({**({"variant": bag} if isinstance(bag, str) else bag), "gusset_depth": 0.0})
     os.environ.setdefault("OMP_NUM_THREADS", "1")
-    print("| bag | state | states | clearance mm, median (quartiles) | area cm^2 | loops a finger enters "
-          "| footprint / laid flat |")  # fmt: skip
-    print("|---|---|---|---|---|---|---|")
+    print("| bag | state | states | clearance mm, median (quartiles) | area cm^2 | layers' tilt deg "
+          "| loops a finger enters | footprint / laid flat |")  # fmt: skip
+    print("|---|---|---|---|---|---|---|---|")
     for bag in bags:
         label, params = bag_label(bag), resolve_bag(bag)
         name = label if isinstance(bag, str) and args.pictures else None

@@ -273,9 +273,7 @@ def _table(rows: list[dict], cols: list[tuple[str, str, str]]) -> str:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Command-line entry point; prints the tables and returns 0."""
-    ap = argparse.ArgumentParser(
-        prog="iim-benchmark perception", description=__doc__.split("\n")[0]
-    )
+    ap = argparse.ArgumentParser(prog="iim-benchmark perception", description=__doc__.split("\n")[0])
     ap.add_argument("--seeds", type=int, default=5, help="number of seeded drops (seeds 0..N-1)")
     ap.add_argument("--first-seed", type=int, default=0)
     ap.add_argument("--grasps", type=int, default=30, help="random grasp points per drop")

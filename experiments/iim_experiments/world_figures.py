@@ -22,6 +22,7 @@ from tqdm import tqdm  # noqa: E402
 
 from iim_experiments.rollout import run_expert_episode  # noqa: E402
 from iim_lerobot.planning.insertion import SKELETON_NORMALS  # noqa: E402
+from iim_lerobot.sim.rings import loop_openings  # noqa: E402
 from iim_lerobot.sim.variants import VARIANTS, bag_from_text, bag_label, resolve_bag  # noqa: E402
 from iim_lerobot.sim.world import FILLER_OUTSIDE_NOTE, BagWorld  # noqa: E402
 from iim_lerobot.task.primitives import ARMS, MAX_GRASPS  # noqa: E402
@@ -32,6 +33,7 @@ PROTOTYPE_PICK_PLACE_S = 6.0  # DESIGN.md section 6: the ~240-vertex prototype, 
 # The world is too easy when the paper's own end step, fed the exact keypoints, lifts more dropped bags
 # than this: the bound, five times the paper's DI rate (4 %).
 DI_TOO_EASY = 0.2
+STACKED_TILT_DEG = 45.0  # a loop's layers lie more above each other than side by side
 # The world's health notes (``sim.world.Health``) that say the filler left the bag or the physics blew up.
 LOST_NOTES = ("filler out", "filler left the bag", "numerical blow-up")
 
@@ -48,6 +50,8 @@ def di_rate(
     - ``end_step``: the paper's end step as the learned loop plans it (``planning.insertion``: TLS ring
       planes, deepest point of each opening, arms by table side), from the exact 3-D keypoints. It is the
       DI baseline of Table 1 with perfect perception, so the bound ``DI_TOO_EASY`` applies to it.
+    - ``end_step_stacked``: of the ``end_step`` lifts, those from a bag whose two loops both lay with one
+      layer above the other (``layers_tilt`` at least ``STACKED_TILT_DEG``), where a real film falls shut.
     - ``expert``: the privileged expert's own insertion (``expert.end_action`` without the standing
       condition: deepest point of each opening, levelled, a search for a path no other film crosses).
       It reads the whole mesh, which no method from images has; no path counts as a failure.
@@ -57,9 +61,11 @@ def di_rate(
 
     seeds = list(range(seed0, seed0 + drops)) if seeds is None else list(seeds)
     w = BagWorld(resolve_bag(variant))
-    ok = {"tls_centre": 0, "end_step": 0, "expert": 0, "drops": len(seeds)}
+    ok = {"tls_centre": 0, "end_step": 0, "expert": 0, "drops": len(seeds), "end_step_stacked": 0}
     for s in tqdm(seeds, desc=f"DI {bag_label(variant)}", leave=False):
         w.reset(s, pose="drop")
+        loops = loop_openings(w.vertices, w.mesh)
+        stacked = min(lo["tilt_deg"] for lo in loops.values()) >= STACKED_TILT_DEG
         rings = w.ring_geometry()
         ok["tls_centre"] += bool(
             w.insert_and_lift({a: (rings[a]["centre"], -rings[a]["normal"]) for a in ARMS})["success"]
@@ -71,7 +77,9 @@ def di_rate(
             w.reset(s, pose="drop")
             a, _ = plan()
             if a is not None:
-                ok[key] += bool(w.insert_and_lift(a.rings())["success"])
+                lifted = bool(w.insert_and_lift(a.rings())["success"])
+                ok[key] += lifted
+                ok["end_step_stacked"] += lifted and stacked and key == "end_step"
     return ok
 
 
@@ -277,7 +285,9 @@ def main(argv: list[str] | None = None) -> int:
                 f"DI rate {v:6s} (paper 4%): the paper's end step from the exact keypoints "
                 f"{100 * r['end_step'] / n:5.1f}% ({r['end_step']}/{n}), along the TLS normals through the "
                 f"ring centres {100 * r['tls_centre'] / n:5.1f}% ({r['tls_centre']}/{n}), the privileged "
-                f"expert's insertion {100 * r['expert'] / n:5.1f}% ({r['expert']}/{n}){flag}"
+                f"expert's insertion {100 * r['expert'] / n:5.1f}% ({r['expert']}/{n}){flag}; of the end "
+                f"step's lifts, {r['end_step_stacked']} from a bag whose loops both lay layer above layer "
+                f"(tilt >= {STACKED_TILT_DEG:.0f} deg)"
             )
     if args.episodes:
         for bag in bags:

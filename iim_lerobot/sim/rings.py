@@ -102,11 +102,22 @@ def loop_opening(ring: np.ndarray, away_from: np.ndarray | None = None) -> dict:
     return {**plane, "aim": aim, "clearance": clearance, "finger_room": clearance - FINGER_RADIUS}
 
 
+def layers_tilt(ring: np.ndarray) -> float:
+    """Degrees from the horizontal of the line from a loop's back layer to its front layer (the mean of its
+    back ring points to the mean of its front ones, ``RING_POINTS`` order): about 0 when the layers stand
+    side by side, as on a standing bag, 90 when one lies above the other, as on a bag lying on its front."""
+    d = np.asarray(ring[:3], float).mean(axis=0) - np.asarray(ring[3:], float).mean(axis=0)
+    return float(np.degrees(np.arcsin(min(1.0, abs(d[2]) / max(np.linalg.norm(d), 1e-12)))))
+
+
 def loop_openings(vertices: np.ndarray, mesh: BagMesh) -> dict[str, dict]:
     """``loop_opening`` of both handle loops of the bag at ``vertices``, normals away from the body."""
     kp = vertices[mesh.keypoint_vertex]
     body = kp[list(BODY)].mean(axis=0)
-    return {h: loop_opening(kp[list(idx)], away_from=body) for h, idx in RINGS.items()}
+    return {
+        h: {**loop_opening(kp[list(idx)], away_from=body), "tilt_deg": layers_tilt(kp[list(idx)])}
+        for h, idx in RINGS.items()
+    }
 
 
 def footprint_area(vertices: np.ndarray, triangles: np.ndarray, cell: float = 0.002) -> float:
