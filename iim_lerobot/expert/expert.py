@@ -22,7 +22,6 @@ from iim_lerobot.planning.placement import placement_side
 from iim_lerobot.sim.bag import build_bag_mesh, layer_surface, layer_triangles
 from iim_lerobot.sim.rings import (
     INSERT_MIN_CLEARANCE,
-    RING_MIN_AREA,
     ring_geometry,
     segment_film_hit,
     standing_pose,
@@ -63,20 +62,10 @@ LEVEL_MIN_COS = 0.4  # a loop is entered level when the level direction meets it
 
 
 def upright_open(vertices: np.ndarray) -> bool:
-    """``standing_pose`` without its ring-height condition: the bottom seam on the table, the mouth above it,
-    both loops open and apart, and each loop centre at least ``LOW_RING_MIN_Z`` up. A handle that has flopped
-    over on a standing bag is still entered from the side (insert-and-lift decides by executing it)."""
-    kp = vertices[_MESH.keypoint_vertex]
-    bottom_z = vertices[_MESH.bottom, 2].mean()
-    if bottom_z > 0.06 or kp[KEYPOINT_INDEX["mouth_centre"], 2] - bottom_z < 0.08:
-        return False
-    rings = ring_geometry(vertices, _MESH)
-    for h, r in rings.items():
-        if r["centre"][2] < LOW_RING_MIN_Z or r["area"] < RING_MIN_AREA:
-            return False
-        if ring_aim_point(kp[list(RINGS[h])], r)[1] < INSERT_MIN_CLEARANCE:
-            return False
-    return bool(np.linalg.norm(rings["left"]["centre"] - rings["right"]["centre"]) >= 0.10)
+    """``standing_pose`` with loops allowed down to ``LOW_RING_MIN_Z``: the bottom seam on the table, the
+    mouth above it, both loops open and apart. A handle that has flopped over on a standing bag is still
+    entered from the side (insert-and-lift decides by executing it)."""
+    return standing_pose(vertices, _MESH, min_ring_z=LOW_RING_MIN_Z)[0]
 
 
 def aim_in_reach(ring: np.ndarray, plane: dict) -> tuple[np.ndarray, float]:

@@ -60,10 +60,15 @@ def ring_geometry(vertices: np.ndarray, mesh: BagMesh) -> dict[str, dict]:
     return {k: fit_ring_plane(kp[list(idx)], away_from=body) for k, idx in RINGS.items()}
 
 
-def standing_pose(vertices: np.ndarray, mesh: BagMesh) -> tuple[bool, str]:
+STANDING_RING_MIN_Z = 0.10  # m: a standing bag's loop centres are at least this high
+
+
+def standing_pose(
+    vertices: np.ndarray, mesh: BagMesh, min_ring_z: float = STANDING_RING_MIN_Z
+) -> tuple[bool, str]:
     """The standing pose, geometrically: the bottom seam on the table (mean z <= 6 cm), the mouth at least
-    8 cm above it, both handle rings raised (centre z >= 0.10 m), open (area on their TLS plane at least
-    ``RING_MIN_AREA``, and the deepest point of the opening, ``ring_aim_point``, at least
+    8 cm above it, both handle rings raised (centre z >= ``min_ring_z``), open (area on their TLS plane at
+    least ``RING_MIN_AREA``, and the deepest point of the opening, ``ring_aim_point``, at least
     ``INSERT_MIN_CLEARANCE`` inside the loop) and apart (centres >= 0.10 m apart). Whether
     insert-and-lift then works is decided by executing it."""
     from iim_lerobot.geometry.planes import ring_aim_point
@@ -77,7 +82,7 @@ def standing_pose(vertices: np.ndarray, mesh: BagMesh) -> tuple[bool, str]:
         return False, f"mouth not above the bottom (dz {mouth_z - bottom_z:.3f})"
     rings = ring_geometry(vertices, mesh)
     for k, r in rings.items():
-        if r["centre"][2] < 0.10:
+        if r["centre"][2] < min_ring_z:
             return False, f"{k} ring low (z {r['centre'][2]:.3f})"
         if r["area"] < RING_MIN_AREA:
             return False, f"{k} ring closed (area {r['area'] * 1e4:.1f} cm^2)"
