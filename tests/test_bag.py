@@ -212,3 +212,26 @@ def test_layers_tilt_of_hand_made_loops_side_by_side_and_stacked():
     c = np.cos(np.pi / 4)
     half = np.column_stack([side_by_side[:, 0], side_by_side[:, 1] * c, side_by_side[:, 1] * c + zs])
     assert layers_tilt(half) == pytest.approx(45.0, abs=1e-6)
+
+
+@pytest.mark.parametrize("bag", ["white", "grey"])
+def test_the_loops_of_the_bags_the_expert_stands_are_open(bag):
+    """Where the expert declares the end (the bag standing, before insert-and-lift), a finger enters every
+    loop by the expert's own condition; the T-shirt bag's loops are open far wider than that: at least 30 mm
+    round the aim point in most of them (the median measured by ``iim-benchmark loops``: 43-49 mm), and they
+    stand side by side rather than one above the other. Rates over the states of seeds 0-3: a rollout is
+    chaotic, so no one seed's state is asserted."""
+    from iim_experiments.world_figures import expert_end_states
+
+    tiny = (24, 32)
+    clearance, tilt = [], []
+    for _, env, _ in expert_end_states(
+        bag, range(4), side_views=1, top_size=tiny, side_size=tiny, wrist_size=tiny
+    ):
+        for lo in loop_openings(env.world.vertices, env.world.mesh).values():
+            clearance.append(lo["clearance"])
+            tilt.append(lo["tilt_deg"])
+    assert len(clearance) >= 4, f"the expert stood {len(clearance) // 2} of 4 {bag} bags"
+    clearance = np.array(clearance)
+    assert np.mean(clearance >= 0.030) >= 0.6 and np.median(clearance) >= 0.030, np.round(clearance, 3)
+    assert np.median(tilt) < 60.0, tilt
