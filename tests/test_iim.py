@@ -266,8 +266,9 @@ def test_errors_name_what_is_wrong() -> None:
 
 def test_end_step_from_exact_detections_is_the_experts_insertion(white_world) -> None:
     """Ground-truth view-canonical keypoints (as PBPose labels them) in place of f: the loop's end step
-    (cross-view relabelling, triangulation with the world-free rig, ring planes, aim points) must give the
-    expert's insert-and-lift, and that insert-and-lift must hang the bag in the world. The end step is
+    (cross-view relabelling, triangulation with the world-free rig, ring planes, aim points) must aim where
+    the expert aims and enter as the paper's end step from the exact keypoints does, and that insert-and-lift
+    must hang the bag in the world. The end step is
     checked on every standing bag tried; the lifts are a rate over chaotic rollouts: upright seeds 1, 2, 0
     in order, stopped once one bag has stood and been lifted by the paper's insertion."""
     from iim_lerobot.expert import expert_action
@@ -276,6 +277,7 @@ def test_end_step_from_exact_detections_is_the_experts_insertion(white_world) ->
         mirror_permutations,
         project_keypoints,
     )
+    from iim_lerobot.planning.insertion import end_action_from_skeleton
     from iim_lerobot.task.state import EnvState, encode_state
 
     w = white_world
@@ -302,14 +304,18 @@ def test_end_step_from_exact_detections_is_the_experts_insertion(white_world) ->
         pol.parts["keypoint"].predict_keypoints = lambda images, exact=exact: exact
         pol.reset()
         a = pol.select_action(obs)[0].numpy()
+        # the expert aims at the same deepest points; its insertion direction follows its own path search
+        # (it levels a loop up to 66 degrees off, the paper's rule up to 45), so the directions are compared
+        # with the paper's end step planned from the exact 3-D keypoints
         state = EnvState(
             0, 0, w.gripper_pos("right"), w.gripper_pos("left"), w.filler_pose(), w.keypoints_3d(), verts
         )
         want = expert_action(encode_state(state))
-        assert want.kind is Primitive.END and int(a[KIND]) == Primitive.END
+        plan, _ = end_action_from_skeleton(w.keypoints_3d())
+        assert want.kind is Primitive.END and int(a[KIND]) == Primitive.END and plan is not None
         np.testing.assert_allclose(a[R], want.R, atol=5e-3)
         np.testing.assert_allclose(a[L], want.L, atol=5e-3)
-        for got, ref in ((a[13:16], want.n_R), (a[16:19], want.n_L)):
+        for got, ref in ((a[13:16], plan.n_R), (a[16:19], plan.n_L)):
             assert np.degrees(np.arccos(np.clip(np.dot(got / np.linalg.norm(got), ref), -1, 1))) < 2.0
         res = w.insert_and_lift({"right": (a[R], a[13:16]), "left": (a[L], a[16:19])})
         # --policy.insert_normal=ring_axis: the same aims, each arm entering along the line to the other ring

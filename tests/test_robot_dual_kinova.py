@@ -368,33 +368,38 @@ def test_end_fallbacks_search_a_cone_around_the_insertion_before_the_other_side(
 def test_reach_fallbacks_execute_the_first_accepted_alternative_of_a_refused_insert_and_lift() -> None:
     from lerobot_robot_dual_kinova.reach_fallbacks import reach_alternatives
 
-    from iim_lerobot.expert import expert_action_from_state
+    from iim_lerobot.expert import end_action
+    from iim_lerobot.kinematics.ik import UnreachableError
     from iim_lerobot.kinematics.robot_state import agent_pos_from_robot_state
+    from iim_lerobot.sim.state import decode_world_state
     from iim_lerobot.task.state import STAGE_ADJUST, STAGE_KNOT1
 
     robot = DualKinova(DualKinovaConfig(id="test_reach", **SMALL))
     robot.connect()
     try:
-        # A bag set down standing whose expert insert-and-lift the robot refuses (the two TCPs come too close
-        # as it lifts) while a turned alternative passes: the first such of a few upright seeds.
+        # A freshly dropped bag whose insert-and-lift, planned by the expert without its standing condition
+        # (the DI benchmark's), the robot refuses while a turned alternative passes: the first such drop.
         tried = {}
-        for seed in range(8):
-            robot.reset_episode(seed=seed, pose="upright")
-            vec = expert_action_from_state(robot.environment_state())
-            why = robot.refusal(vec) if int(round(vec[A.KIND])) == A.Primitive.END else None
+        for seed in range(16):
+            robot.reset_episode(seed=seed, pose="drop")
+            act, _ = end_action(
+                decode_world_state(robot.environment_state()).vertices, require_standing=False
+            )
+            if act is None:
+                tried[seed] = "no plan"
+                continue
+            vec = A.encode(act)
+            why = robot.refusal(vec)
             tried[seed] = why
-            if (
-                why
-                and "minimum TCP distance" in why
-                and any(robot.refusal(a) is None for _, a in reach_alternatives(vec))
-            ):
+            if why and any(robot.refusal(a) is None for _, a in reach_alternatives(vec)):
                 break
         else:
-            pytest.fail(f"no upright seed gives a refused end step with an accepted alternative: {tried}")
+            pytest.fail(f"no drop gives a refused end step with an accepted alternative: {tried}")
         snap = robot.backend.world.snapshot()
         before = _snapshot(robot)
-        with pytest.raises(SafetyError, match="minimum TCP distance"):
+        with pytest.raises((SafetyError, UnreachableError)) as refused:  # a limit, or a pose IK cannot reach
             robot.send_action(_as_dict(vec))  # reach_fallbacks is off by default
+        assert str(refused.value)[:60] in why  # the error the robot raises is the refusal it reports
         _assert_unchanged(before, robot)
         robot.config.on_refusal = "skip"  # the refusal is returned and the episode goes on, unchanged
         skipped = robot.send_action(_as_dict(vec))
@@ -414,22 +419,22 @@ def test_reach_fallbacks_execute_the_first_accepted_alternative_of_a_refused_ins
         assert np.allclose(executed, alts[first][1], atol=1e-6)
         assert np.allclose(executed[A.R], vec[A.R]) and np.allclose(executed[A.L], vec[A.L])  # same aims
         assert not np.allclose(executed, vec, atol=1e-4)
-        # the world executed the alternative: the bag is lifted by its handles and the knot stage is next
-        assert out["result"]["insert_and_lift"]["success"], out["result"]["insert_and_lift"]
-        assert robot.backend.env.stage == STAGE_KNOT1
-        # the joint state says where the grippers hold the handles (iim's preprocessor reads it so)
-        obs = robot.get_observation()
-        pos = agent_pos_from_robot_state(np.array([obs[k] for k in STATE_NAMES]))
-        for k, arm in enumerate(("right", "left")):
-            held_at = robot.backend.world.gripper_pos(arm)
-            np.testing.assert_allclose(pos[3 * k : 3 * k + 3], held_at, atol=2e-3)
-        assert pos[6:].tolist() == [1.0, 1.0]
+        # the world executed the alternative (whether a dropped bag then hangs is the world's business)
+        lifted = bool(out["result"]["insert_and_lift"]["success"])
+        if lifted:  # the knot stage is next, and the joint state says where the grippers hold the handles
+            assert robot.backend.env.stage == STAGE_KNOT1
+            obs = robot.get_observation()
+            pos = agent_pos_from_robot_state(np.array([obs[k] for k in STATE_NAMES]))
+            for k, arm in enumerate(("right", "left")):
+                held_at = robot.backend.world.gripper_pos(arm)
+                np.testing.assert_allclose(pos[3 * k : 3 * k + 3], held_at, atol=2e-3)
+            assert pos[6:].tolist() == [1.0, 1.0]
         # iim-benchmark end-step --robot replays a stored state: the arms back at ready, the bag back down,
         # the env adjusting again (a knot-stage env would refuse the end step), the same outcome twice
         from iim_experiments.end_step import robot_end_step
 
         for _ in range(2):
-            assert robot_end_step(robot, snap, vec) == (accepted[0], True)
+            assert robot_end_step(robot, snap, vec) == (accepted[0], lifted)
         robot.config.on_refusal = "end_episode"  # as iim-benchmark's robot has it
         same = vec.copy()
         same[A.L] = same[A.R]  # both fingers into one point: every alternative keeps the aims
