@@ -24,7 +24,7 @@ import numpy as np  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
 from iim_lerobot.sim.rings import INSERT_MIN_CLEARANCE, footprint_area, loop_openings  # noqa: E402
-from iim_lerobot.sim.variants import VARIANTS, BagParams, bag_from_text, bag_label, resolve_bag  # noqa: E402
+from iim_lerobot.sim.variants import VARIANTS, BagParams, bag_label, resolve_bag  # noqa: E402
 
 PICTURE_SIZE = (240, 320)  # (height, width) of the pictures
 PICTURE_DISTANCE = 0.75  # m from the bag's centre
@@ -143,13 +143,10 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if args.drops < 0 or args.episodes < 0:
         ap.error(f"--drops {args.drops} and --episodes {args.episodes} must be >= 0")
+    from iim_experiments.world_figures import parse_variants
+
     bags: list[str | dict] = []
-    for text in args.variants:
-        try:
-            bag = bag_from_text(text)
-            resolve_bag(bag)
-        except (ValueError, TypeError) as e:
-            ap.error(f"--variants {text!r}: {e}")
+    for bag in parse_variants(ap, args.variants):
         bags.append(bag)
         if args.flat:
             bags.append({**({"variant": bag} if isinstance(bag, str) else bag), "gusset_depth": 0.0})

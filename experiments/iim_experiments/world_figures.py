@@ -22,10 +22,11 @@ from tqdm import tqdm  # noqa: E402
 
 from iim_experiments.rollout import run_expert_episode  # noqa: E402
 from iim_lerobot.planning.insertion import SKELETON_NORMALS  # noqa: E402
-from iim_lerobot.sim.rings import loop_openings  # noqa: E402
+from iim_lerobot.sim.rings import layers_tilt  # noqa: E402
 from iim_lerobot.sim.variants import VARIANTS, bag_from_text, bag_label, resolve_bag  # noqa: E402
 from iim_lerobot.sim.world import FILLER_OUTSIDE_NOTE, BagWorld  # noqa: E402
 from iim_lerobot.task.primitives import ARMS, MAX_GRASPS  # noqa: E402
+from iim_lerobot.task.skeleton import RINGS  # noqa: E402
 
 PROTOTYPE_PICK_PLACE_S = 6.0  # DESIGN.md section 6: the ~240-vertex prototype, one pick-and-place
 
@@ -64,8 +65,8 @@ def di_rate(
     ok = {"tls_centre": 0, "end_step": 0, "expert": 0, "drops": len(seeds), "end_step_stacked": 0}
     for s in tqdm(seeds, desc=f"DI {bag_label(variant)}", leave=False):
         w.reset(s, pose="drop")
-        loops = loop_openings(w.vertices, w.mesh)
-        stacked = min(lo["tilt_deg"] for lo in loops.values()) >= STACKED_TILT_DEG
+        kp = w.keypoints_3d()
+        stacked = min(layers_tilt(kp[list(idx)]) for idx in RINGS.values()) >= STACKED_TILT_DEG
         rings = w.ring_geometry()
         ok["tls_centre"] += bool(
             w.insert_and_lift({a: (rings[a]["centre"], -rings[a]["normal"]) for a in ARMS})["success"]
@@ -214,6 +215,20 @@ def speed(variant: str | dict = "white", n: int = 3) -> dict:
     return {k: float(np.mean(v)) for k, v in out.items()}
 
 
+def parse_variants(ap: argparse.ArgumentParser, texts: Sequence[str]) -> list[str | dict]:
+    """``--variants``: each a variant name or a JSON object of overrides (``variants.bag_from_text``),
+    checked by ``resolve_bag``; a bad one ends the command with ``ap.error`` naming it."""
+    bags: list[str | dict] = []
+    for text in texts:
+        try:
+            bag = bag_from_text(text)
+            resolve_bag(bag)
+        except (ValueError, TypeError) as e:
+            ap.error(f"--variants {text!r}: {e}")
+        bags.append(bag)
+    return bags
+
+
 def main(argv: list[str] | None = None) -> int:
     """Print the world's figures."""
     ap = argparse.ArgumentParser(prog="iim-benchmark", description=__doc__)
@@ -250,14 +265,7 @@ def main(argv: list[str] | None = None) -> int:
         help="N expert end states per variant: lift rate of the paper's end step from noisy true keypoints",
     )
     args = ap.parse_args(argv)
-    bags = []
-    for text in args.variants:
-        try:
-            bag = bag_from_text(text)
-            resolve_bag(bag)
-        except (ValueError, TypeError) as e:
-            ap.error(f"--variants {text!r}: {e}")
-        bags.append(bag)
+    bags = parse_variants(ap, args.variants)
     if args.drops < 1 and not args.skip_di and args.seeds is None:
         ap.error(f"--drops {args.drops} must be >= 1 (or pass --skip-di)")
     os.environ.setdefault("OMP_NUM_THREADS", "1")
