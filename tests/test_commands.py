@@ -74,10 +74,12 @@ def test_train_config_without_its_dataset_says_which_command_writes_it(path, mon
     cfg = decode(TrainPipelineConfig, path)
     assert cfg.policy.push_to_hub is False and cfg.policy.device == "cpu"
     root = Path(cfg.dataset.root)
-    assert root.parts[:2] == ("outputs", "quickstart"), root  # where iim-quickstart writes
+    # where iim-quickstart writes, or the paper-size PBPose
+    producer = "iim-make-pbpose --root outputs/pbpose" if root == Path("outputs/pbpose") else "iim-quickstart"
+    assert root.parts[:2] == ("outputs", "quickstart") or producer != "iim-quickstart", root
     with pytest.raises(IIMConfigError) as e:
         cfg.validate()
-    assert str(e.value) == f"{rel}: dataset root {root} does not exist; run iim-quickstart first"
+    assert str(e.value) == f"{rel}: dataset root {root} does not exist; run {producer} first"
     (tmp_path / root / "meta").mkdir(parents=True)  # a folder that is no dataset
     with pytest.raises(IIMConfigError, match=f"{re.escape(str(root))} has no meta/info.json"):
         decode(TrainPipelineConfig, path).validate()

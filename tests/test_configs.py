@@ -27,11 +27,26 @@ def parse(cls: type, path: Path, monkeypatch: pytest.MonkeyPatch):
 def test_train_configs_parse(path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     cfg = parse(TrainPipelineConfig, path, monkeypatch)
     name = path.stem.removeprefix("train_")
+    if name == "iim_keypoint_pbpose":  # f at the paper's size: checked below
+        return
     assert cfg.policy.type == ("iim_vbe" if name.startswith("iim_vbe") else name)
     if cfg.policy.type == "iim_vbe":
         assert cfg.policy.view == {"s": "side", "t": "top"}[name[-1]]
     assert cfg.steps > 0 and cfg.batch_size > 0 and cfg.dataset.root.startswith("outputs/quickstart/")
     assert cfg.policy.push_to_hub is False
+
+
+def test_the_paper_size_keypoint_config_trains_on_pbpose_train_no_grey(monkeypatch) -> None:
+    """f at the paper's size trains on the default PBPose's ``train_no_grey`` split: the episode list in the
+    config is the one ``split_episodes`` gives for the default config (no val, test or grey scene)."""
+    from iim_lerobot.perception.pbpose import PBPoseConfig, scene_plans, split_episodes
+
+    cfg = parse(TrainPipelineConfig, CONFIGS / "train_iim_keypoint_pbpose.json", monkeypatch)
+    splits = split_episodes(scene_plans(PBPoseConfig()))
+    assert cfg.policy.type == "iim_keypoint" and cfg.policy.top_down
+    assert cfg.dataset.root == "outputs/pbpose" and cfg.dataset.episodes == splits["train_no_grey"]
+    assert not set(cfg.dataset.episodes) & set(splits["grey"] + splits["val"] + splits["test"])
+    assert cfg.steps >= 10_000 and cfg.save_freq <= 2000 and cfg.policy.push_to_hub is False
 
 
 @pytest.mark.parametrize("path", sorted(CONFIGS.glob("eval_*.json")), ids=lambda p: p.stem)

@@ -126,10 +126,13 @@ def test_rle_loss_decreases_on_a_fixed_batch() -> None:
     policy = IIMKeypointPolicy(_config(augment=False))
     images = torch.rand(8, 3, 60, 80)
     kp = torch.cat([torch.rand(8, 19, 2) * torch.tensor([80.0, 60.0]), torch.full((8, 19, 1), 2.0)], dim=2)
+    whole = torch.tensor([[0.0, 0.0, 80.0, 60.0]]).repeat(8, 1)
     opt = torch.optim.AdamW(policy.parameters(), lr=1e-3)
     losses, errors = [], []
     for _ in range(25):
-        loss, info = policy.forward({"observation.image": images, "observation.keypoints": kp})
+        loss, info = policy.forward(
+            {"observation.image": images, "observation.keypoints": kp, "observation.bbox": whole}
+        )
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -160,8 +163,69 @@ def test_corrupt_inputs_raise_errors_that_name_them() -> None:
         policy.predict_keypoints(nan_img)
     with pytest.raises(KeyError, match=r"observation\.keypoints"):
         policy.forward({"observation.image": torch.rand(2, 3, 60, 80)})
+    with pytest.raises(KeyError, match=r"observation\.bbox.*top_down=false"):
+        policy.forward({"observation.image": torch.rand(2, 3, 60, 80), "observation.keypoints": good_kp})
+    with pytest.raises(ValueError, match=r"observation\.bbox.*\(2, 4\).*got \(2, 3\)"):
+        policy.forward(
+            {
+                "observation.image": torch.rand(2, 3, 60, 80),
+                "observation.keypoints": good_kp,
+                "observation.bbox": torch.ones(2, 3),
+            }
+        )
+    with pytest.raises(ValueError, match=r"boxes.*NaN"):
+        policy.predict_keypoints(torch.rand(1, 3, 60, 80), torch.tensor([[0.0, 0.0, float("nan"), 5.0]]))
     with pytest.raises(ValueError, match="backbone"):
         IIMKeypointConfig(backbone="vgg16")
+
+
+def test_crop_window_is_the_grown_box_at_the_input_aspect_and_maps_back() -> None:
+    """The window of a box: grown by the margin, widened to the input's aspect about the box's centre; a
+    point's window units map back to the same pixel, and the crop shows at a window pixel what the image
+    shows at the pixel it maps back to."""
+    from lerobot_policy_iim.keypoint.modeling_iim_keypoint import (
+        crop_images,
+        crop_windows,
+        from_window,
+        to_window,
+    )
+
+    boxes = torch.tensor([[40.0, 20.0, 60.0, 100.0], [100.0, 50.0, 80.0, 20.0], [5.0, 5.0, 0.0, 0.0]])
+    win = crop_windows(boxes, (64, 48), margin=0.25)  # input 64 high, 48 wide: aspect w / h = 0.75
+    # box 1: 60 x 100 grows to 90 x 150, then the width is what the height needs: 150 x 0.75 = 112.5
+    torch.testing.assert_close(win[0], torch.tensor([70.0 - 56.25, 70.0 - 75.0, 70.0 + 56.25, 70.0 + 75.0]))
+    # box 2: 80 x 20 grows to 120 x 30; the height widens to 120 / 0.75 = 160
+    torch.testing.assert_close(win[1], torch.tensor([80.0, -20.0, 200.0, 140.0]))
+    size = win[:, 2:] - win[:, :2]
+    torch.testing.assert_close(size[:, 0] / size[:, 1], torch.full((3,), 0.75))
+    assert float(size[2].min()) >= 8.0  # an empty box still gives a window
+    xy = torch.rand(3, 19, 2) * 200.0
+    torch.testing.assert_close(from_window(to_window(xy, win), win), xy, atol=1e-4, rtol=0)
+
+    # a smooth image: the crop's pixel centre (i + 0.5) maps back to where the image has the same value
+    yy, xx = torch.meshgrid(torch.arange(240.0), torch.arange(320.0), indexing="ij")
+    img = torch.stack([(xx + 0.5) / 320.0, (yy + 0.5) / 240.0, torch.zeros_like(xx)])[None]
+    win = crop_windows(torch.tensor([[100.0, 60.0, 90.0, 120.0]]), (64, 48), margin=0.1)
+    crop = crop_images(img, win, (64, 48))
+    r, c = 40, 10
+    u = torch.tensor([[[(c + 0.5) / 48 - 0.5, (r + 0.5) / 64 - 0.5]]])
+    px = from_window(u, win)[0, 0]
+    assert abs(float(crop[0, 0, r, c]) * 320.0 - float(px[0])) < 0.05
+    assert abs(float(crop[0, 1, r, c]) * 240.0 - float(px[1])) < 0.05
+
+
+def test_top_down_prediction_follows_the_box() -> None:
+    """The same bag image placed at two spots of a larger frame, each with its box: the top-down detector
+    sees the same crop, so its keypoints move with the box, to the pixel."""
+    torch.manual_seed(0)
+    policy = IIMKeypointPolicy(_config())
+    patch = torch.rand(3, 40, 30)
+    frames = torch.zeros(2, 3, 120, 160)
+    frames[0, :, 10:50, 20:50] = patch
+    frames[1, :, 60:100, 110:140] = patch
+    boxes = torch.tensor([[20.0, 10.0, 30.0, 40.0], [110.0, 60.0, 30.0, 40.0]])
+    xy, _ = policy.predict_keypoints(frames, boxes)
+    torch.testing.assert_close(xy[1] - xy[0], torch.tensor([90.0, 50.0]).expand(19, 2), atol=1e-3, rtol=0)
 
 
 def test_inference_shapes_one_image_and_15_views() -> None:
@@ -213,7 +277,7 @@ def test_briefly_trained_model_beats_the_mean_pose(small_root: Path) -> None:
     train = load_arrays(small_root, splits["train"], "local/pbpose_small")
     assert len(train) == 96
     policy, _ = train_detector(_config(augment=False), train, steps=250, batch_size=16, seed=0, log=False)
-    xy, conf = predict(policy, train.images)
+    xy, conf = predict(policy, train.images, train.bbox)
     model = keypoint_metrics(xy, conf, train, has_conf=True)
     mp = mean_pose(train) * np.array([80.0, 60.0])
     base = keypoint_metrics(np.broadcast_to(mp, xy.shape), np.ones(conf.shape), train, has_conf=False)
@@ -237,10 +301,10 @@ def test_lerobot_train_makes_a_checkpoint_that_loads_and_predicts(small_root: Pa
         f"--policy.input_size=[{SIZE[0]},{SIZE[1]}]",
         "--policy.device=cpu",
         "--policy.push_to_hub=false",
-        "--steps=3",
+        "--steps=2",
         "--batch_size=4",
         "--num_workers=0",
-        "--save_freq=3",
+        "--save_freq=2",
         "--log_freq=1",
         "--eval_freq=0",
         "--wandb.enable=false",
@@ -248,6 +312,16 @@ def test_lerobot_train_makes_a_checkpoint_that_loads_and_predicts(small_root: Pa
     ]
     proc = subprocess.run(cmd, env=_env(), capture_output=True, text=True, timeout=600, cwd=tmp_path)
     assert proc.returncode == 0, (proc.stdout[-3000:], proc.stderr[-6000:])
+    # a run stopped at step 2 resumes from its last checkpoint (LeRobot's --resume) and goes on to step 4
+    config = out / "checkpoints" / "last" / "pretrained_model" / "train_config.json"
+    resume = [cmd[0], f"--config_path={config}", "--resume=true", "--steps=4"]
+    proc = subprocess.run(resume, env=_env(), capture_output=True, text=True, timeout=600, cwd=tmp_path)
+    assert proc.returncode == 0, (proc.stdout[-3000:], proc.stderr[-6000:])
+    log = proc.stdout + proc.stderr
+    assert "step:3 " in log and "step:4 " in log and "step:1 " not in log, log[-3000:]
+    assert sorted(p.name for p in (out / "checkpoints").iterdir()) == ["000002", "000004", "last"]
+    state = json.loads((out / "checkpoints" / "last" / "training_state" / "training_step.json").read_text())
+    assert state["step"] == 4
     ckpt = out / "checkpoints" / "last" / "pretrained_model"
     policy = IIMKeypointPolicy.from_pretrained(ckpt)
     assert policy.config.backbone == "resnet10" and tuple(policy.config.input_size) == SIZE

@@ -124,12 +124,18 @@ def test_labels_are_view_canonical(tiny_frames) -> None:
 
 
 def test_factors_vary_and_are_labelled(tiny_frames) -> None:
-    first = [frames[0] for frames in tiny_frames]
-    variants = {VARIANT_NAMES[int(f["label.variant"][0])] for f in first}
+    last = [frames[-1] for frames in tiny_frames]
+    variants = {VARIANT_NAMES[int(f["label.variant"][0])] for f in last}
     assert variants == {"white", "grey"}
-    knots = {KNOT_STATES[int(f["label.knot_state"][0])] for f in first}
-    places = {PLACEMENTS[int(f["label.placement"][0])] for f in first}
+    knots = {KNOT_STATES[int(f["label.knot_state"][0])] for f in last}
+    places = {PLACEMENTS[int(f["label.placement"][0])] for f in last}
     assert "initial_stage" in knots and "in_air" in places  # the lifted, grippers-in-view state exists
+    # a lifted scene shows the bag standing before the lift too: every state it passed through
+    for frames in tiny_frames:
+        shown = [KNOT_STATES[int(f["label.knot_state"][0])] for f in frames]
+        if shown[-1] == "initial_stage":
+            assert shown[0] == "untied", shown
+            assert PLACEMENTS[int(frames[0]["label.placement"][0])] != "in_air"
     views = np.stack([f["label.view"] for frames in tiny_frames for f in frames])
     assert np.ptp(views[:, 0]) > 30.0 and np.ptp(views[:, 1]) > 5.0  # view angles differ
     light = np.stack([f["label.illumination"] for frames in tiny_frames for f in frames])
@@ -269,3 +275,55 @@ def test_oks_ap_measure() -> None:
     assert good_first > good_last
     with pytest.raises(ValueError, match="NaN"):
         coco.coco_dict(np.full((1, 19, 3), np.nan), np.zeros((1, 4)), np.zeros(1), ["a.png"], (60, 80))
+
+
+def test_interrupted_generation_resumes_to_the_same_dataset(tmp_path: Path, monkeypatch) -> None:
+    """Stopped after its first shard and a part of the second, the same call keeps the finished shard,
+    redoes the unfinished one and ends with the dataset an uninterrupted run
+    writes; another config is refused naming the field, and so is a finished dataset."""
+    from iim_lerobot.perception.pbpose import dataset as pbpose_dataset
+    from iim_lerobot.perception.pbpose import parts_folder, write_dataset
+
+    cfg = replace(TINY, views_per_scene=2, p_standing=0.0, p_in_air=0.0, p_adjusted=0.0)
+    ref = write_dataset(cfg, "local/pbpose", tmp_path / "ref", progress=False, shard_scenes=2)
+
+    real = pbpose_dataset.iter_scenes
+
+    def stops_after(n: int):
+        def gen(*a, **k):
+            for i, frames in enumerate(real(*a, **k)):
+                if i == n:
+                    raise KeyboardInterrupt
+                yield frames
+
+        return gen
+
+    root = tmp_path / "ds"
+    monkeypatch.setattr(pbpose_dataset, "iter_scenes", stops_after(3))
+    with pytest.raises(KeyboardInterrupt):
+        write_dataset(cfg, "local/pbpose", root, progress=False, shard_scenes=2)
+    parts = parts_folder(root)
+    assert (parts / "shard_0000" / "shard.json").is_file()
+    assert not (parts / "shard_0001" / "shard.json").exists() and not (root / "meta" / "pbpose.json").exists()
+
+    with pytest.raises(ValueError, match="views_per_scene"):
+        write_dataset(replace(cfg, views_per_scene=3), "local/pbpose", root, progress=False, shard_scenes=2)
+
+    scenes_seen: list[int] = []
+
+    def counts(*a, **k):
+        for frames in real(*a, **k):
+            scenes_seen.append(int(frames[0]["label.scene"][0]))
+            yield frames
+
+    monkeypatch.setattr(pbpose_dataset, "iter_scenes", counts)
+    write_dataset(cfg, "local/pbpose", root, progress=False, shard_scenes=2)
+    assert scenes_seen == [2, 3]  # only the unfinished shard was generated again
+    assert not parts.exists()  # merged, the shards are removed
+    a, b = load_arrays(ref), load_arrays(root)
+    np.testing.assert_array_equal(a.episodes, b.episodes)
+    np.testing.assert_array_equal(a.images, b.images)
+    np.testing.assert_array_equal(a.keypoints, b.keypoints)
+    assert read_sidecar(root)["scene_counts"] == read_sidecar(ref)["scene_counts"]
+    with pytest.raises(FileExistsError, match="finished"):
+        write_dataset(cfg, "local/pbpose", root, progress=False, shard_scenes=2)

@@ -73,7 +73,10 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--steps", type=int, default=2400)
     ap.add_argument("--batch-size", type=int, default=16)
     ap.add_argument("--backbone", default="resnet10")
-    ap.add_argument("--input-size", type=_size, default=(96, 128), help="model input HEIGHTxWIDTH")
+    ap.add_argument("--input-size", type=_size, default=(128, 128), help="model input HEIGHTxWIDTH")
+    ap.add_argument(
+        "--whole-image", action="store_true", help="the whole image resized, not the bag's box (top-down)"
+    )
     ap.add_argument("--lr", type=float, default=2e-3)
     ap.add_argument("--no-augment", action="store_true")
     ap.add_argument("--eval-every", type=int, default=250, help="validation PCK every N steps")
@@ -149,11 +152,17 @@ def _to_tensor(images: np.ndarray):
     return torch.from_numpy(np.ascontiguousarray(images)).permute(0, 3, 1, 2).float().div_(255.0)
 
 
-def predict(policy: Any, images: np.ndarray, batch: int = 64) -> tuple[np.ndarray, np.ndarray]:
-    """(N, H, W, 3) uint8 -> keypoints (N, 19, 2) px and confidences (N, 19)."""
+def predict(
+    policy: Any, images: np.ndarray, boxes: np.ndarray | None = None, batch: int = 64
+) -> tuple[np.ndarray, np.ndarray]:
+    """(N, H, W, 3) uint8 -> keypoints (N, 19, 2) px and confidences (N, 19). ``boxes`` (N, 4) x, y, w, h:
+    the bag's boxes for a top-down detector (PBPose's own, as RLE is measured on given boxes)."""
+    import torch
+
     xs, cs = [], []
     for i in range(0, len(images), batch):
-        xy, conf = policy.predict_keypoints(_to_tensor(images[i : i + batch]))
+        box = None if boxes is None else torch.from_numpy(boxes[i : i + batch])
+        xy, conf = policy.predict_keypoints(_to_tensor(images[i : i + batch]), box)
         xs.append(xy.cpu().numpy())
         cs.append(conf.cpu().numpy())
     return np.concatenate(xs), np.concatenate(cs)
@@ -179,15 +188,20 @@ def train_detector(
     torch.manual_seed(seed)
     policy = IIMKeypointPolicy(config)
     kp_all = torch.from_numpy(train.keypoints)
+    box_all = torch.from_numpy(train.bbox)
     history: list[dict] = []
 
     def batch(idx: np.ndarray) -> dict[str, Any]:
-        return {"observation.image": _to_tensor(train.images[idx]), "observation.keypoints": kp_all[idx]}
+        return {
+            "observation.image": _to_tensor(train.images[idx]),
+            "observation.keypoints": kp_all[idx],
+            "observation.bbox": box_all[idx],
+        }
 
     def validate(step: int, loss: float, info: dict[str, Any], train_s: float) -> None:
         if val is None or not (step % eval_every == 0 or step == steps):
             return
-        xy, _ = predict(policy, val.images)
+        xy, _ = predict(policy, val.images, val.bbox)
         policy.train()
         lab = val.keypoints[..., 2] > 0
         pck = float(pck_hits(xy, val.keypoints, val.bbox)[lab].mean())
@@ -244,6 +258,7 @@ def make_config(args: argparse.Namespace, loss: str, image_size: tuple[int, int]
         device="cpu",
         backbone=args.backbone,
         input_size=tuple(args.input_size),
+        top_down=not getattr(args, "whole_image", False),
         loss=loss,
         lr=args.lr,
         augment=not args.no_augment,
@@ -347,7 +362,7 @@ def main(argv: list[str] | None = None) -> int:
     for split, data in tests.items():
         res = {}
         for name, pol in policies.items():
-            xy, conf = predict(pol, data.images)
+            xy, conf = predict(pol, data.images, data.bbox)
             res[name] = keypoint_metrics(xy, conf, data, has_conf=pol.config.loss == "rle")
         h, w = data.images.shape[1:3]
         xy = np.broadcast_to(mp * np.array([w, h]), data.keypoints[..., :2].shape)

@@ -2,7 +2,8 @@
 
 Example::
 
-    iim-make-pbpose --root data/pbpose --scenes-per-variant 40 --views 12 --workers 2
+    iim-make-pbpose --root data/pbpose                  # the paper's size: 43,200 images, a worker per core
+    iim-make-pbpose --root data/small --scenes-per-variant 40 --views 12 --image-size 120x160
     iim-make-pbpose --root data/pbpose --coco data/pbpose_coco          # plus COCO JSON of every split
     iim-make-pbpose --root data/pbpose --export-only --coco out --splits test grey
     iim-make-pbpose --root data/pbpose --export-only --push-to-hub --repo-id USER/pbpose   # an existing one
@@ -10,7 +11,8 @@ Example::
 Each scene (one LeRobot episode) is a new simulated bag state: variant, filler, placement (upright or
 dropped), optionally lifted on both grippers, table texture; each of its frames a random camera view
 under random light. Everything follows from ``--seed`` (see ``iim_lerobot.perception.pbpose`` and
-``datasets/pbpose.md``); the output does not depend on ``--workers``.
+``datasets/pbpose.md``); the output does not depend on ``--workers``. Interrupted, the same command
+resumes: the scenes are written in shards of 40 (``<root>.parts/``), the finished ones are kept.
 """
 
 from __future__ import annotations
@@ -38,7 +40,9 @@ def _size(text: str) -> tuple[int, int]:
 def build_parser() -> argparse.ArgumentParser:
     d = PBPoseConfig()
     ap = argparse.ArgumentParser(prog="iim-make-pbpose", description=__doc__.split("\n\n")[0])
-    ap.add_argument("--root", required=True, help="dataset folder to create (must not exist)")
+    ap.add_argument(
+        "--root", required=True, help="dataset folder to create (or to resume, after an interruption)"
+    )
     ap.add_argument(
         "--repo-id",
         default="local/pbpose",
@@ -47,7 +51,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--variants", nargs="+", default=list(d.variants), choices=list(VARIANT_NAMES))
     ap.add_argument("--scenes-per-variant", type=int, default=d.scenes_per_variant)
     ap.add_argument("--views", type=int, default=d.views_per_scene, help="camera views per scene")
-    ap.add_argument("--image-size", type=_size, default=d.image_size, help="HEIGHTxWIDTH (default 120x160)")
+    ap.add_argument(
+        "--image-size", type=_size, default=d.image_size, help="HEIGHTxWIDTH (default: the side views' size)"
+    )
     ap.add_argument("--seed", type=int, default=d.seed)
     ap.add_argument("--p-standing", type=float, default=d.p_standing)
     ap.add_argument("--p-in-air", type=float, default=d.p_in_air)
@@ -56,7 +62,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     ap.add_argument("--max-adjust-steps", type=int, default=d.max_adjust_steps)
     ap.add_argument("--fillers", nargs="+", default=list(d.fillers), choices=list(FILLER_NAMES))
-    ap.add_argument("--workers", type=int, default=1, help="render scenes in this many processes")
+    ap.add_argument(
+        "--workers", type=int, default=os.cpu_count() or 1, help="render scenes in this many processes"
+    )
     ap.add_argument("--coco", default=None, help="also export COCO keypoints JSON + PNGs into this folder")
     ap.add_argument("--splits", nargs="+", default=None, help="splits to export (default: all of them)")
     ap.add_argument("--export-only", action="store_true", help="only export an existing dataset to COCO")
@@ -83,8 +91,8 @@ def main(argv: list[str] | None = None) -> int:
 
         check_push_repo_id(args.repo_id)
     if not args.export_only:
-        if root.exists():
-            raise SystemExit(f"{root} exists: PBPose is generated into a new folder (or use --export-only)")
+        if (root / "meta" / "pbpose.json").exists():
+            raise SystemExit(f"{root} is a finished PBPose dataset: use a new folder (or --export-only)")
         cfg = PBPoseConfig(
             variants=tuple(args.variants),
             scenes_per_variant=args.scenes_per_variant,
@@ -98,7 +106,10 @@ def main(argv: list[str] | None = None) -> int:
             fillers=tuple(args.fillers),
         ).validate()
         t0 = time.perf_counter()
-        write_dataset(cfg, args.repo_id, root, workers=args.workers, progress=not args.quiet)
+        try:
+            write_dataset(cfg, args.repo_id, root, workers=args.workers, progress=not args.quiet)
+        except (FileExistsError, ValueError) as e:
+            raise SystemExit(str(e)) from e
         n = cfg.num_scenes * cfg.views_per_scene
         print(f"wrote {n} images of {cfg.num_scenes} scenes to {root} in {time.perf_counter() - t0:.0f}s")
     if args.coco:

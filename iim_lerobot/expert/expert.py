@@ -11,6 +11,8 @@ point, by both handles when both lie free. It gives the knot goals on the handle
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import cv2
 import numpy as np
 
@@ -371,11 +373,14 @@ def expert_action_from_state(state: np.ndarray) -> np.ndarray:
     return v
 
 
-def expert_adjust(world, max_grasps: int) -> tuple[int, MacroAction | None]:
+def expert_adjust(
+    world, max_grasps: int, on_step: Callable[[int], None] | None = None
+) -> tuple[int, MacroAction | None]:
     """The expert's adjusting loop on a ``BagWorld`` outside any env (the knot task's in-air reset, the
     PBPose generator): pick-and-place until the expert declares the end, at most ``max_grasps`` of them.
-    Returns the pick-and-places executed and the end action, which is None when the expert had not
-    declared the end after ``max_grasps`` or the world became unhealthy."""
+    ``on_step(k)`` runs after the k-th pick-and-place (the generator shows every state the bag passes
+    through). Returns the pick-and-places executed and the end action, which is None when the expert had
+    not declared the end after ``max_grasps`` or the world became unhealthy."""
     from iim_lerobot.sim.state import world_state
     from iim_lerobot.task.actions import decode
     from iim_lerobot.task.state import encode_state
@@ -389,4 +394,6 @@ def expert_adjust(world, max_grasps: int) -> tuple[int, MacroAction | None]:
         if k == max_grasps:
             break
         world.pick_and_place(a.grasps(), int(a.place))
+        if on_step is not None and world.health.ok:
+            on_step(k + 1)
     return max_grasps, None

@@ -33,7 +33,7 @@ def stage_keypoint(out: Path, size: Size, seed: int) -> Path:
         write_dataset(cfg, "local/pbpose", root)
     splits = read_sidecar(root)["splits"]
     train = load_arrays(root, episodes=splits["train_no_grey"] or None)
-    args = argparse.Namespace(backbone="resnet10", input_size=(96, 128), lr=2e-3, no_augment=False)
+    args = argparse.Namespace(backbone="resnet10", input_size=(128, 128), lr=2e-3, no_augment=False)
     config = make_config(args, "rle", tuple(train.images.shape[1:3]))
     policy, _ = train_detector(config, train, size.keypoint_steps, size.batch_size, seed, log=False)
     path = out / "parts" / "keypoint"

@@ -60,6 +60,7 @@ from iim_lerobot.perception.pbpose.dataset import (  # noqa: E402
     dataset_features,
     iter_scenes,
     load_arrays,
+    parts_folder,
     read_sidecar,
     write_dataset,
 )
@@ -70,7 +71,7 @@ from iim_lerobot.perception.pbpose.labels import (  # noqa: E402
     mirror_permutations,
     project_keypoints,
 )
-from iim_lerobot.perception.pbpose.scene import SceneGenerator, table_texture  # noqa: E402
+from iim_lerobot.perception.pbpose.scene import SceneGenerator, state_of_view, table_texture  # noqa: E402
 
 __all__ = [
     "BACKGROUNDS",
@@ -103,10 +104,12 @@ __all__ = [
     "load_arrays",
     "look_at_quat",
     "mirror_permutations",
+    "parts_folder",
     "project_keypoints",
     "read_sidecar",
     "scene_plans",
     "split_episodes",
+    "state_of_view",
     "table_texture",
     "write_dataset",
 ]

@@ -7,6 +7,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from iim_lerobot.sim.variants import Filler
+from iim_lerobot.task.cameras import SIDE_SIZE
 
 TASK = "Detect the 19 skeleton keypoints of the plastic bag"
 SIDECAR = "meta/pbpose.json"
@@ -46,12 +47,14 @@ MIN_KEYPOINTS_IN_VIEW = 15  # a random view is redrawn until this many keypoints
 
 @dataclass
 class PBPoseConfig:
-    """What to generate. The defaults make 4 x 40 x 12 = 1,920 images (about 6 minutes on one core).
+    """What to generate. The defaults are the paper's size: 4 x 360 x 30 = 43,200 images at the side
+    views' resolution (``iim_lerobot.task.cameras.SIDE_SIZE``).
 
     Args:
         variants: bag variants, names of ``iim_lerobot.sim.variants.VARIANTS``; scenes are balanced.
         scenes_per_variant: bag states (episodes) per variant.
-        views_per_scene: random camera views (frames) of each state.
+        views_per_scene: random camera views (frames) of each scene, spread over the states it passes
+            through (``scene.state_of_view``).
         image_size: (height, width) of the rendered images.
         seed: everything (physics, factors, views, splits) follows from it and the scene index.
         p_standing: probability that a scene is set down upright (else dropped from the air).
@@ -67,9 +70,9 @@ class PBPoseConfig:
     """
 
     variants: tuple[str, ...] = VARIANT_NAMES
-    scenes_per_variant: int = 40
-    views_per_scene: int = 12
-    image_size: tuple[int, int] = (120, 160)
+    scenes_per_variant: int = 360
+    views_per_scene: int = 30
+    image_size: tuple[int, int] = SIDE_SIZE
     seed: int = 0
     p_standing: float = 0.5
     p_in_air: float = 0.3
@@ -93,6 +96,7 @@ class PBPoseConfig:
                 f"PBPoseConfig: scenes_per_variant={self.scenes_per_variant} and "
                 f"views_per_scene={self.views_per_scene} must be >= 1"
             )
+        self.image_size = tuple(int(v) for v in self.image_size)
         h, w = self.image_size
         if not (16 <= h <= 480 and 16 <= w <= 640):
             raise ValueError(f"PBPoseConfig.image_size={self.image_size} must lie within 16x16 .. 480x640")

@@ -93,8 +93,57 @@ def iter_scenes(cfg: PBPoseConfig, plans: list[ScenePlan], workers: int = 1) -> 
 
     env = {"OMP_NUM_THREADS": "1", "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
     os.environ.update(env)  # inherited by the spawned workers
-    with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as ex:
+    ex = ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"))
+    try:
         yield from ex.map(_worker_scene, [(cfg.to_dict(), p) for p in plans])
+    finally:
+        ex.shutdown(wait=True, cancel_futures=True)  # stopped early: drop the scenes not started
+
+
+SHARD_SCENES = 40  # scenes per shard: the most an interruption costs (about 10 minutes of one core)
+SHARD_DONE = "shard.json"  # written into a shard once its dataset is finalized: the shard is complete
+
+
+def parts_folder(root: str | Path) -> Path:
+    """Where ``write_dataset`` keeps the finished shards of ``root`` while it runs: ``<root>.parts``."""
+    root = Path(root)
+    return root.with_name(root.name + ".parts")
+
+
+def _check_same_config(parts: Path, cfg: PBPoseConfig) -> None:
+    path = parts / "config.json"
+    want = json.loads(json.dumps(cfg.to_dict()))  # tuples as lists, as stored
+    if not path.is_file():
+        path.write_text(json.dumps(want, indent=1))
+        return
+    have = json.loads(path.read_text())
+    diff = sorted(k for k in set(want) | set(have) if want.get(k) != have.get(k))
+    if diff:
+        k = diff[0]
+        raise ValueError(
+            f"{parts} holds an interrupted PBPose run of another config ({k}={have.get(k)!r}, asked "
+            f"{want.get(k)!r}; differing: {diff}): resume it with its own settings or remove {parts}"
+        )
+
+
+def _count(counts: dict[str, dict[str, int]], frames: list[dict]) -> None:
+    """Scenes by the placement, knot state and filler of their last state (the one every scene shows)."""
+    last = frames[-1]
+    for key, names in (("placement", PLACEMENTS), ("knot_state", KNOT_STATES), ("filler", FILLER_NAMES)):
+        c = counts.setdefault(key, {})
+        name = names[int(last[f"label.{key}"][0])]
+        c[name] = c.get(name, 0) + 1
+    if last["label.adjust_steps"][0] > 0:
+        c = counts.setdefault("adjusted", {})
+        name = PLACEMENTS[int(last["label.placement"][0])]
+        c[name] = c.get(name, 0) + 1
+
+
+def _merge_counts(into: dict[str, dict[str, int]], more: dict[str, dict[str, int]]) -> None:
+    for key, c in more.items():
+        dst = into.setdefault(key, {})
+        for name, n in c.items():
+            dst[name] = dst.get(name, 0) + n
 
 
 def write_dataset(
@@ -103,56 +152,86 @@ def write_dataset(
     root: str | Path,
     workers: int = 1,
     progress: bool = True,
+    shard_scenes: int = SHARD_SCENES,
 ) -> Path:
-    """Generate PBPose into a new LeRobot dataset at ``root`` (which must not exist yet); returns root.
+    """Generate PBPose into a LeRobot dataset at ``root``; returns root. Resumable.
 
     One episode per scene, one frame per view, PNG images; ``meta/pbpose.json`` records the config, the
-    label vocabularies and the split episode lists (``split_episodes``)."""
+    label vocabularies and the split episode lists (``split_episodes``). Scenes are written in shards of
+    ``shard_scenes`` (each its own LeRobot dataset under ``parts_folder(root)``), merged into ``root`` by
+    LeRobot's ``aggregate_datasets`` once all are done. Run again after an interruption with the same
+    config, it keeps the finished shards, redoes the unfinished one and goes on; a finished dataset (its
+    sidecar written) is refused, as is an interrupted run of another config."""
+    import shutil
     import time
 
+    from lerobot.datasets.aggregate import aggregate_datasets
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     cfg.validate()
     root = Path(root)
+    if (root / SIDECAR).is_file():
+        raise FileExistsError(f"{root} is a finished PBPose dataset: generate into a new folder")
+    parts = parts_folder(root)
+    if root.exists():
+        if not parts.is_dir():
+            raise FileExistsError(f"{root} exists and is not an interrupted PBPose run: use a new folder")
+        shutil.rmtree(root)  # an interrupted merge: its shards are all there, merge them again
+    parts.mkdir(parents=True, exist_ok=True)
+    _check_same_config(parts, cfg)
     plans = scene_plans(cfg)
-    ds = LeRobotDataset.create(
-        repo_id,
-        fps=1,
-        features=dataset_features(cfg),
-        root=root,
-        robot_type=None,
-        use_videos=False,
-        image_writer_threads=2,
-    )
-    counts: dict[str, dict[str, int]] = {}
+    shards = [plans[i : i + shard_scenes] for i in range(0, len(plans), shard_scenes)]
+    dirs = [parts / f"shard_{k:04d}" for k in range(len(shards))]
+    todo = []
+    for d, shard in zip(dirs, shards, strict=True):
+        if not (d / SHARD_DONE).is_file():
+            if d.exists():
+                shutil.rmtree(d)  # interrupted mid-shard: its dataset was never finalized
+            todo.extend(shard)
+    first_of = {shard[0].index: k for k, shard in enumerate(shards)}
     t0 = time.perf_counter()
+    done_before = len(plans) - len(todo)
+    ds, counts, t_shard = None, {}, time.perf_counter()
     try:
-        for plan, frames in zip(plans, iter_scenes(cfg, plans, workers), strict=True):
+        for n_done, (plan, frames) in enumerate(zip(todo, iter_scenes(cfg, todo, workers), strict=True), 1):
+            k = plan.index // shard_scenes
+            if plan.index in first_of:
+                ds = LeRobotDataset.create(
+                    repo_id,
+                    fps=1,
+                    features=dataset_features(cfg),
+                    root=dirs[k],
+                    robot_type=None,
+                    use_videos=False,
+                    image_writer_threads=2,
+                )
+                counts, t_shard = {}, time.perf_counter()
             for f in frames:
                 ds.add_frame({**f, "task": TASK})
             ds.save_episode()
-            for key, names in (
-                ("placement", PLACEMENTS),
-                ("knot_state", KNOT_STATES),
-                ("filler", FILLER_NAMES),
-            ):
-                c = counts.setdefault(key, {})
-                name = names[int(frames[0][f"label.{key}"][0])]
-                c[name] = c.get(name, 0) + 1
-            if frames[0]["label.adjust_steps"][0] > 0:
-                c = counts.setdefault("adjusted", {})
-                name = PLACEMENTS[int(frames[0]["label.placement"][0])]
-                c[name] = c.get(name, 0) + 1
+            _count(counts, frames)
+            if plan.index == shards[k][-1].index:
+                ds.finalize()
+                ds = None
+                done = {"scenes": len(shards[k]), "counts": counts, "wall_s": time.perf_counter() - t_shard}
+                (dirs[k] / SHARD_DONE).write_text(json.dumps(done))
             if progress:
-                done = plan.index + 1
                 el = time.perf_counter() - t0
                 print(
-                    f"scene {done}/{len(plans)} ({plan.variant}, {plan.split}) {el:.0f}s elapsed, "
-                    f"~{el / done * (len(plans) - done):.0f}s left",
+                    f"scene {done_before + n_done}/{len(plans)} ({plan.variant}, {plan.split}) {el:.0f}s "
+                    f"elapsed, ~{el / n_done * (len(todo) - n_done):.0f}s left",
                     flush=True,
                 )
     finally:
-        ds.finalize()
+        if ds is not None:
+            ds.finalize()  # an unfinished shard: closed, but without its shard.json it is redone
+    infos = [json.loads((d / SHARD_DONE).read_text()) for d in dirs]
+    counts = {}
+    for info in infos:
+        _merge_counts(counts, info["counts"])
+    # One data file per shard (size limit 0): appending to a file makes LeRobot 0.4.4 concatenate pandas
+    # frames, which fails on the (19, 3) keypoint columns; a shard's file is 50-150 MB anyway.
+    aggregate_datasets([repo_id] * len(dirs), repo_id, roots=dirs, aggr_root=root, data_files_size_in_mb=0)
     meta = {
         "config": cfg.to_dict(),
         "task": TASK,
@@ -169,9 +248,12 @@ def write_dataset(
         },
         "scene_counts": counts,
         "splits": split_episodes(plans),
-        "generation_wall_s": round(time.perf_counter() - t0, 1),
+        # the shards' own wall times: a resumed run counts only the work, not the interruption
+        "generation_wall_s": round(sum(i["wall_s"] for i in infos), 1),
+        "workers": workers,
     }
     (root / SIDECAR).write_text(json.dumps(meta, indent=1))
+    shutil.rmtree(parts)
     return root
 
 

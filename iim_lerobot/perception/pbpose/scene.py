@@ -68,6 +68,12 @@ def table_texture(kind: str, size: tuple[int, int], rng: np.random.Generator) ->
     return np.clip(t, 0, 255).astype(np.uint8)
 
 
+def state_of_view(view: int, views: int, states: int) -> int:
+    """Which of a scene's ``states`` its ``view``-th of ``views`` frames shows: contiguous, even blocks in
+    order, the last state always shown (with fewer views than states, the earliest are left out)."""
+    return max(0, -(-(view + 1) * states // views) - 1)
+
+
 class SceneGenerator:
     """Renders the frames of one scene at a time; keeps one ``BagWorld`` per (variant, filler).
 
@@ -98,6 +104,11 @@ class SceneGenerator:
 
     # -------------------------------------------------------------- one scene
     def scene(self, plan: ScenePlan) -> list[dict[str, np.ndarray]]:
+        """The ``views_per_scene`` frames of one scene. A scene shows every bag state it passes through: the
+        drop, the state after each expert step of an adjusted scene (its last is the state the end step
+        sees), the lifted one; its views are spread evenly over them, the last state always seen
+        (``state_of_view``). Physics is nine tenths of the cost of a frame, so the intermediate states of
+        an adjusted scene are kept rather than simulated again as scenes of their own."""
         cfg = self.cfg
         rng = np.random.default_rng([cfg.seed, plan.index])
         filler = str(rng.choice(list(cfg.fillers)))
@@ -111,52 +122,63 @@ class SceneGenerator:
             adjust_steps = int(adj_rng.integers(1, cfg.max_adjust_steps + 1))
             want_air = bool(adj_rng.random() < cfg.p_in_air)
         perms = self._perms[(plan.variant, filler)]
-        knot, steps_run = self._make_state(w, rng, want_upright, want_air, adjust_steps)
-        placement = self._placement(w, knot)
+        states = self._make_states(w, rng, want_upright, want_air, adjust_steps)
         background = self._set_background(w, rng)
         const = {
             "label.variant": VARIANT_NAMES.index(plan.variant),
             "label.filler": FILLER_NAMES.index(filler),
-            "label.placement": placement,
-            "label.knot_state": knot,
             "label.background": background,
             "label.split": SPLITS.index(plan.split),
             "label.scene": plan.index,
-            "label.adjust_steps": steps_run,
         }
-        frames = []
-        for _ in range(cfg.views_per_scene):
+        frames: list[dict[str, np.ndarray]] = []
+        shown = -1
+        for view in range(cfg.views_per_scene):
+            j = state_of_view(view, cfg.views_per_scene, len(states))
+            snap, knot, steps = states[j]
+            if j != shown:
+                w.restore(snap)
+                per_state = {
+                    "label.placement": self._placement(w, knot),
+                    "label.knot_state": knot,
+                    "label.adjust_steps": steps,
+                }
+                shown = j
             frame = self._view(w, perms, rng)
-            for k, v in const.items():
+            for k, v in {**const, **per_state}.items():
                 frame[k] = np.array([v], dtype=np.int64)
             frames.append(frame)
         return frames
 
-    def _make_state(
+    def _make_states(
         self, w: Any, rng: np.random.Generator, upright: bool, air: bool, adjust_steps: int = 0
-    ) -> tuple[int, int]:
+    ) -> list[tuple[Any, int, int]]:
         """Reset (retrying seeds drawn from ``rng`` while the world reports a failure), optionally adjust
-        (at most ``adjust_steps`` expert steps), optionally lift. Returns the knot state and the number of
-        expert pick-and-place steps executed."""
+        (at most ``adjust_steps`` expert steps), optionally lift. Returns the states passed through, in
+        order, as (``WorldSnapshot``, knot state, expert pick-and-place steps run so far)."""
         from iim_lerobot.expert import expert_adjust
         from iim_lerobot.geometry.planes import ring_aim_point
         from iim_lerobot.sim.rings import ring_geometry
 
+        untied, lifted = KNOT_STATES.index("untied"), KNOT_STATES.index("initial_stage")
         for _ in range(8):
             physics_seed = int(rng.integers(2**31 - 1))
             w.reset(physics_seed, pose="upright" if upright else "drop")
             if not w.health.ok:
                 continue
+            states = [(w.snapshot(), untied, 0)]
             if adjust_steps:
-                done, end = expert_adjust(w, adjust_steps)
+                done, end = expert_adjust(
+                    w, adjust_steps, on_step=lambda k, states=states: states.append((w.snapshot(), untied, k))
+                )
                 if not w.health.ok:
                     continue
                 if air and end is not None:
                     info = w.insert_and_lift(end.rings())
                     if not (info["success"] and w.health.ok):
                         continue  # a failed lift leaves a half-moved bag: draw this scene's state again
-                    return KNOT_STATES.index("initial_stage"), done
-                return KNOT_STATES.index("untied"), done
+                    states.append((w.snapshot(), lifted, done))
+                return states
             if air and w.standing_pose()[0]:
                 v = w.vertices
                 rings = ring_geometry(v, w.mesh)
@@ -164,12 +186,8 @@ class SceneGenerator:
                 aims = {h: ring_aim_point(kp[list(RINGS[h])], rings[h])[0] for h in rings}
                 info = w.insert_and_lift({h: (aims[h], -rings[h]["normal"]) for h in rings})
                 if info["success"] and w.health.ok:
-                    return KNOT_STATES.index("initial_stage"), 0
-                # a failed lift leaves a half-moved bag: start this scene's state over, on the table
-                w.reset(physics_seed, pose="upright")
-                if not w.health.ok:
-                    continue
-            return KNOT_STATES.index("untied"), 0
+                    states.append((w.snapshot(), lifted, 0))
+            return states
         raise RuntimeError(
             f"bag world kept failing to reset ({w.health.notes[-3:]}); last seed {physics_seed}"
         )

@@ -104,10 +104,13 @@ def default_device() -> str:
 # Folder names under an ``iim-benchmark table1 --output-dir`` (``iim-quickstart``: ``outputs/quickstart``).
 _LAYOUT = ("demos", "demos_kp", "knot_demos", "pbpose", "parts")
 _PART_ROWS = {"vbe_s": "VBE-S", "vbe_t": "VBE-T"}
+PBPOSE_ROOT = Path("outputs/pbpose")  # the paper-size PBPose (configs/train_iim_keypoint_pbpose.json)
 
 
 def producer_command(path: str | Path) -> str:
     """The command that writes ``path`` when it lies in the layout ``iim-benchmark table1`` writes."""
+    if Path(path) == PBPOSE_ROOT:
+        return f"iim-make-pbpose --root {PBPOSE_ROOT}"
     parts = Path(path).parts
     for i, name in enumerate(parts):
         if name in _LAYOUT:

@@ -53,6 +53,7 @@ from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.utils.constants import OBS_IMAGES, OBS_STATE
 from torch import Tensor, nn
 
+from lerobot_policy_iim.checkpoint import check_checkpoint
 from lerobot_policy_iim.config_common import producer_command
 from lerobot_policy_iim.hub import IIMCardMixin
 from lerobot_policy_iim.iim.configuration_iim import PART_TYPES, IIMConfig
@@ -126,6 +127,10 @@ def load_part(name: str, path: str, want: str) -> PreTrainedPolicy:
         kind = json.loads(config.read_text()).get("type")
         if kind != want:
             raise ValueError(f"iim: --policy.{name}_path={path!r} is a {kind!r} checkpoint, not {want!r}")
+        try:
+            check_checkpoint(folder, want)
+        except (FileNotFoundError, ValueError) as e:
+            raise type(e)(f"iim: --policy.{name}_path: {e}") from e
         return cls.from_pretrained(str(folder))
     if not is_repo_id(path):
         # a part of the layout the experiments write names the command that writes it

@@ -16,6 +16,7 @@ LOSSES = ("rle", "l1")
 HEADS = ("integral", "fc")
 HEAD_STRIDES = (4, 8)
 KEYPOINTS_KEY = "observation.keypoints"
+BBOX_KEY = "observation.bbox"  # PBPose's COCO box (x, y, width, height) of the bag, in pixels
 
 
 @PreTrainedConfig.register_subclass("iim_keypoint")
@@ -29,12 +30,21 @@ class IIMKeypointConfig(SingleFrameAdamWPresets, PreTrainedConfig):
     image; only points inside the image are supervised). The targets are an ``observation.*`` feature
     because only those reach ``forward``; they are never an input of the network.
 
+    Top-down, as RLE is (a person detector's box first, then the keypoints inside it): the network sees
+    the bag's box cut out of the image at ``input_size``, not the whole image shrunk, so the bag fills its
+    input at every distance. Training reads the box from ``observation.bbox`` (PBPose carries it); at run
+    time it is the box of the side views' bag segmentation (``segment_side_views``), or one given.
+
     Args:
         backbone: torchvision ResNet trunk, always built with ``weights=None`` (nothing is downloaded).
             ``resnet10`` (default) is torchvision's ``ResNet(BasicBlock, [1, 1, 1, 1])``: about 0.6x the
             cost of ResNet-18, which is what one busy CPU core affords (``iim-eval-keypoints`` numbers).
-        input_size: (height, width) every image is resized to inside the model; outputs are pixels of
-            the image as given, so any input resolution with the same field of view works.
+        input_size: (height, width) of the network's input: the box crop (``top_down``) or the whole
+            image is resampled to it. Outputs are pixels of the image as given.
+        top_down: crop the bag's box before the network (RLE's top-down setting; default). False: the
+            whole image, resized.
+        box_margin: the box grows by this fraction of its size on each side, then widens to the input's
+            aspect ratio about its centre (a ring poking past a segmentation's box stays in view).
         loss: ``rle`` (residual log-likelihood with a RealNVP flow; confidences are meaningful) or ``l1``
             (plain L1 regression of the means, the baseline; its confidence is a constant 1).
         head: ``integral`` (mu = soft-argmax of one score map per keypoint on the stride-8 features, fed
@@ -45,14 +55,17 @@ class IIMKeypointConfig(SingleFrameAdamWPresets, PreTrainedConfig):
             features join the pyramid, one more lateral step, so the maps have four times the cells (24x32
             at the default input size): a ring of six keypoints spans one or two stride-8 cells there.
         flow_layers / flow_hidden: RealNVP coupling layers and MLP width (the RLE reference: 6 and 64).
-        augment: random zoom / shift and brightness / contrast during training (keypoints follow).
+        augment: random zoom / shift (of the box, when ``top_down``) and brightness / contrast during
+            training (keypoints follow).
         image_key: the image feature to read; None picks the only visual input feature.
         lr, weight_decay, warmup_steps, decay_steps, grad_clip_norm: AdamW and a cosine schedule
             (LeRobot shrinks the schedule to ``--steps`` when that is shorter than ``decay_steps``).
     """
 
     backbone: str = "resnet10"
-    input_size: tuple[int, int] = (96, 128)
+    input_size: tuple[int, int] = (128, 128)
+    top_down: bool = True
+    box_margin: float = 0.15
     loss: str = "rle"
     num_keypoints: int = NUM_KEYPOINTS
     head: str = "integral"
@@ -83,6 +96,8 @@ class IIMKeypointConfig(SingleFrameAdamWPresets, PreTrainedConfig):
             raise ValueError(f"iim_keypoint loss={self.loss!r} must be one of {LOSSES}")
         if len(self.input_size) != 2 or min(self.input_size) < 32:
             raise ValueError(f"iim_keypoint input_size={self.input_size} must be (height, width), each >= 32")
+        if not 0.0 <= self.box_margin <= 1.0:
+            raise ValueError(f"iim_keypoint box_margin={self.box_margin} must lie in [0, 1]")
         if self.num_keypoints != NUM_KEYPOINTS:
             raise ValueError(
                 f"iim_keypoint num_keypoints={self.num_keypoints}: the skeleton has {NUM_KEYPOINTS}"

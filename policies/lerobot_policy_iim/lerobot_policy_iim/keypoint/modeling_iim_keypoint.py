@@ -11,10 +11,16 @@ where Q is a fixed Laplace density (the base term of the residual formulation) a
 that learns how the true residual departs from Q. The flow is only needed for the loss: at inference the
 keypoint is mu and its confidence 1 - mean(sigma_x, sigma_y), as in RLE.
 
+Top-down (``top_down``, the default): the network sees the bag's box cut out of the image
+(``crop_windows`` then ``crop_images``, torchvision's ``roi_align``), and its outputs map back to the
+image's pixels (``from_window``). The box is PBPose's ``observation.bbox`` in training, the side views'
+segmentation at run time (``boxes_of_views``), or the caller's.
+
 What a LeRobot user calls::
 
     policy = IIMKeypointPolicy.from_pretrained("outputs/train/.../checkpoints/last/pretrained_model")
     xy, conf = policy.predict_keypoints(images)  # (B, 3, H, W) float [0, 1] / uint8 -> (B, 19, 2) px, (B, 19)
+    xy, conf = policy.predict_keypoints(images, boxes)  # with the bag's boxes (B, 4) x, y, w, h px
     out = policy.select_action({"observation.image": images})  # (B, 19, 3): x, y, confidence
     out = policy.select_action({"observation.images.side_00": ..., ...})  # 15 side views: (B, 15, 19, 3)
 """
@@ -23,19 +29,22 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 import torchvision
+from iim_lerobot.perception.segmentation import segment_side_views
 from iim_lerobot.task.skeleton import NUM_KEYPOINTS
 from lerobot.policies.pretrained import PreTrainedPolicy
 from torch import Tensor, nn
 
 from lerobot_policy_iim.hub import IIMCardMixin
-from lerobot_policy_iim.keypoint.configuration_iim_keypoint import KEYPOINTS_KEY, IIMKeypointConfig
+from lerobot_policy_iim.keypoint.configuration_iim_keypoint import BBOX_KEY, KEYPOINTS_KEY, IIMKeypointConfig
 
 LAPLACE_B = 1.0 / math.sqrt(2.0)  # unit-variance Laplace: Q(r) = exp(-|r| / b) / (2 b) per coordinate
 IMAGE_MEAN, IMAGE_STD = 0.45, 0.25  # fixed input scaling: the normalizer is identity (any dataset works)
 MIN_SIGMA = 1e-4
+MIN_WINDOW_PX = 8.0  # the smallest crop: an empty box (nothing segmented) still gives a finite window
 
 
 # ------------------------------------------------------------------------------------ RealNVP flow
@@ -183,6 +192,66 @@ class KeypointNet(nn.Module):
         return mu, sigma
 
 
+# ------------------------------------------------------------------------------------ top-down crop
+def crop_windows(boxes: Tensor, input_size: tuple[int, int], margin: float) -> Tensor:
+    """(B, 4) COCO boxes x, y, width, height -> (B, 4) crop windows x0, y0, x1, y1 in continuous pixels
+    (pixel i spans [i, i + 1)): the box grown by ``margin`` of its size on each side, then widened to the
+    input's aspect ratio about its centre, never below ``MIN_WINDOW_PX``."""
+    x, y, w, h = boxes.float().unbind(-1)
+    cx, cy = x + 0.5 * w, y + 0.5 * h
+    aspect = input_size[1] / input_size[0]
+    bw = (w * (1 + 2 * margin)).clamp_min(MIN_WINDOW_PX)
+    bh = (h * (1 + 2 * margin)).clamp_min(MIN_WINDOW_PX)
+    bw = torch.maximum(bw, bh * aspect)
+    bh = bw / aspect
+    return torch.stack([cx - 0.5 * bw, cy - 0.5 * bh, cx + 0.5 * bw, cy + 0.5 * bh], dim=-1)
+
+
+def crop_images(images: Tensor, windows: Tensor, size: tuple[int, int]) -> Tensor:
+    """Each image's window resampled to ``size`` (h, w) by ``roi_align`` (each output pixel the mean of
+    the input under it, so a large box is shrunk without aliasing; outside the image reads 0)."""
+    idx = torch.arange(images.shape[0], device=images.device, dtype=images.dtype)[:, None]
+    rois = torch.cat([idx, windows.to(images.dtype)], dim=1)
+    return torchvision.ops.roi_align(images, rois, size, spatial_scale=1.0, sampling_ratio=-1, aligned=True)
+
+
+def to_window(xy: Tensor, windows: Tensor) -> Tensor:
+    """(B, K, 2) image pixels -> window units ([-0.5, 0.5] across each window)."""
+    lo, hi = windows[:, None, :2], windows[:, None, 2:]
+    return (xy - lo) / (hi - lo) - 0.5
+
+
+def from_window(u: Tensor, windows: Tensor) -> Tensor:
+    """The inverse of ``to_window``: window units -> image pixels."""
+    lo, hi = windows[:, None, :2], windows[:, None, 2:]
+    return lo + (u + 0.5) * (hi - lo)
+
+
+def boxes_of_views(images: Tensor) -> Tensor:
+    """(V, 3, H, W) views of one scene -> (V, 4) bag boxes x, y, w, h from their segmentation together
+    (``segment_side_views``: one table colour for all views); a view with nothing segmented gets the whole
+    image."""
+    masks = segment_side_views(list(images))
+    h, w = images.shape[-2:]
+    out = []
+    for m in masks:
+        if m.any():
+            rows, cols = np.nonzero(m)
+            out.append([cols.min(), rows.min(), cols.max() + 1 - cols.min(), rows.max() + 1 - rows.min()])
+        else:
+            out.append([0, 0, w, h])
+    return torch.tensor(np.asarray(out, dtype=np.float32), device=images.device)
+
+
+def check_boxes(boxes: Tensor, batch: int, name: str = BBOX_KEY) -> Tensor:
+    if not isinstance(boxes, Tensor) or boxes.shape != (batch, 4):
+        shape = tuple(boxes.shape) if isinstance(boxes, Tensor) else type(boxes).__name__
+        raise ValueError(f"iim_keypoint: '{name}' must be a ({batch}, 4) tensor (x, y, w, h), got {shape}")
+    if not torch.isfinite(boxes).all():
+        raise ValueError(f"iim_keypoint: '{name}' contains NaN or infinite values")
+    return boxes.float()
+
+
 # -------------------------------------------------------------------------------------- validation
 def check_images(images: Tensor, name: str = "images") -> Tensor:
     """(3, H, W) or (B, 3, H, W), float in [0, 1] or uint8 -> finite float (B, 3, H, W)."""
@@ -244,11 +313,42 @@ class IIMKeypointPolicy(IIMCardMixin, PreTrainedPolicy):
         """A detector has no state between frames."""
 
     # -------------------------------------------------------------- shared image path
-    def _prepare(self, images: Tensor) -> Tensor:
-        x = F.interpolate(
-            images, size=tuple(self.config.input_size), mode="bilinear", align_corners=False, antialias=True
-        )
+    def _prepare(self, images: Tensor, windows: Tensor | None = None) -> Tensor:
+        size = tuple(self.config.input_size)
+        if windows is not None:
+            x = crop_images(images, windows, size)
+        else:
+            x = F.interpolate(images, size=size, mode="bilinear", align_corners=False, antialias=True)
         return (x - IMAGE_MEAN) / IMAGE_STD
+
+    def windows(self, images: Tensor, boxes: Tensor | None) -> Tensor | None:
+        """The crop windows of ``images`` (None when not ``top_down``): from ``boxes`` (B, 4) x, y, w, h,
+        or from the segmentation of the images as the views of one scene."""
+        if not self.config.top_down:
+            return None
+        if boxes is None:
+            boxes = boxes_of_views(images)
+        boxes = check_boxes(boxes, images.shape[0], "boxes").to(images.device)
+        return crop_windows(boxes, tuple(self.config.input_size), self.config.box_margin)
+
+    @staticmethod
+    def _jitter_windows(windows: Tensor) -> Tensor:
+        """Random zoom (0.85-1.15) and shift (8 % of the window) of each window: a segmentation's box is
+        never PBPose's."""
+        b = windows.shape[0]
+        s = torch.empty(b, 1, device=windows.device).uniform_(0.85, 1.15)
+        t = torch.empty(b, 2, device=windows.device).uniform_(-0.08, 0.08)
+        lo, hi = windows[:, :2], windows[:, 2:]
+        size = hi - lo
+        centre = 0.5 * (lo + hi) + t * size
+        return torch.cat([centre - 0.5 * s * size, centre + 0.5 * s * size], dim=1)
+
+    @staticmethod
+    def _photometric(x: Tensor) -> Tensor:
+        b = x.shape[0]
+        gain = torch.empty(b, 1, 1, 1, device=x.device).uniform_(0.7, 1.3)
+        bias = torch.empty(b, 1, 1, 1, device=x.device).uniform_(-0.3, 0.3)
+        return x * gain + bias
 
     def _augment(self, x: Tensor, target: Tensor, weight: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """Random zoom (0.85-1.15) and shift (8 % of the frame) by one affine resample per image, applied to
@@ -265,9 +365,7 @@ class IIMKeypointPolicy(IIMCardMixin, PreTrainedPolicy):
         # output point p samples input s * p + t, so an input keypoint q lands at (q - t) / s
         target = (target - t[:, None, :]) / s[:, None, None]
         weight = weight * (target.abs() <= 0.5).all(dim=-1).float()
-        gain = torch.empty(b, 1, 1, 1, device=dev).uniform_(0.7, 1.3)
-        bias = torch.empty(b, 1, 1, 1, device=dev).uniform_(-0.3, 0.3)
-        return x * gain + bias, target, weight
+        return self._photometric(x), target, weight
 
     # -------------------------------------------------------------- training
     def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict]:
@@ -278,13 +376,31 @@ class IIMKeypointPolicy(IIMCardMixin, PreTrainedPolicy):
                 f"iim_keypoint trains on '{KEYPOINTS_KEY}' (a PBPose dataset); batch has {sorted(batch)}"
             )
         kp = check_keypoints(batch[KEYPOINTS_KEY], images.shape[0])
-        h, w = images.shape[-2:]
-        size = torch.tensor([w, h], device=kp.device, dtype=torch.float32)
-        target = kp[..., :2] / size - 0.5
         weight = (kp[..., 2] > 0).float()  # COCO: points inside the image (seen or hidden) are labelled
-        x = self._prepare(images)
-        if self.training and self.config.augment:
-            x, target, weight = self._augment(x, target, weight)
+        augment = self.training and self.config.augment
+        if self.config.top_down:
+            if BBOX_KEY not in batch:
+                raise KeyError(
+                    f"iim_keypoint (top_down) crops the bag's box '{BBOX_KEY}' (PBPose has it); the batch "
+                    f"has {sorted(batch)}: add it, or train with --policy.top_down=false"
+                )
+            boxes = check_boxes(batch[BBOX_KEY], images.shape[0])
+            windows = crop_windows(boxes, tuple(self.config.input_size), self.config.box_margin)
+            if augment:
+                windows = self._jitter_windows(windows)
+            x = self._prepare(images, windows)
+            target = to_window(kp[..., :2], windows)
+            weight = weight * (target.abs() <= 0.5).all(dim=-1).float()  # outside the crop: not seen
+            size = (windows[:, 2:] - windows[:, :2])[:, None, :]  # px per window unit
+            if augment:
+                x = self._photometric(x)
+        else:
+            h, w = images.shape[-2:]
+            size = torch.tensor([w, h], device=kp.device, dtype=torch.float32)
+            target = kp[..., :2] / size - 0.5
+            x = self._prepare(images)
+            if augment:
+                x, target, weight = self._augment(x, target, weight)
         mu, sigma = self.model(x)
         n = weight.sum().clamp_min(1.0)
         err_px = ((mu - target).abs() * size).sum(-1)
@@ -301,21 +417,26 @@ class IIMKeypointPolicy(IIMCardMixin, PreTrainedPolicy):
 
     # -------------------------------------------------------------- inference
     @torch.no_grad()
-    def predict_keypoints(self, images: Tensor) -> tuple[Tensor, Tensor]:
+    def predict_keypoints(self, images: Tensor, boxes: Tensor | None = None) -> tuple[Tensor, Tensor]:
         """(3, H, W) or (B, 3, H, W) images (float [0, 1] or uint8) -> pixel keypoints (B, 19, 2) of the
         images as given and a confidence (B, 19) in (0, 1]: 1 - mean sigma for RLE, 1 for the L1 head.
-        Runs in eval mode whatever the module's mode, and on the images' device."""
+        ``boxes`` (B, 4) x, y, w, h: the bag's box in each image (``top_down``); None segments the images
+        as the views of one scene. Runs in eval mode whatever the module's mode, on the images' device."""
         images = check_images(images)
         was_training = self.training
         self.eval()
         try:
             dev = next(self.parameters()).device
             images = images.to(dev)
-            mu, sigma = self.model(self._prepare(images))
+            windows = self.windows(images, boxes)
+            mu, sigma = self.model(self._prepare(images, windows))
         finally:
             self.train(was_training)
-        h, w = images.shape[-2:]
-        xy = (mu + 0.5) * torch.tensor([w, h], device=dev, dtype=mu.dtype)
+        if windows is not None:
+            xy = from_window(mu, windows)
+        else:
+            h, w = images.shape[-2:]
+            xy = (mu + 0.5) * torch.tensor([w, h], device=dev, dtype=mu.dtype)
         conf = 1.0 - sigma.mean(-1) if self.config.loss == "rle" else torch.ones_like(mu[..., 0])
         return xy, conf.clamp(0.0, 1.0)
 
@@ -341,9 +462,11 @@ class IIMKeypointPolicy(IIMCardMixin, PreTrainedPolicy):
             cams = sorted(k for k in batch if k.startswith("observation.images."))
             if len(cams) > 1:
                 views = torch.stack([check_images(batch[c], c) for c in cams], dim=1)  # (B, V, 3, H, W)
-                b, v = views.shape[:2]
-                xy, conf = self.predict_keypoints(views.flatten(0, 1))
-                return torch.cat([xy, conf[..., None]], dim=-1).view(b, v, -1, 3)
+                out = []
+                for one in views:  # one scene's views are segmented together (one table colour)
+                    xy, conf = self.predict_keypoints(one)
+                    out.append(torch.cat([xy, conf[..., None]], dim=-1))
+                return torch.stack(out)
         key = self._image_key(batch)
         xy, conf = self.predict_keypoints(check_images(batch[key], key))
         return torch.cat([xy, conf[..., None]], dim=-1)

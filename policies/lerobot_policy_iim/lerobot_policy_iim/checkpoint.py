@@ -1,0 +1,38 @@
+"""What a part's checkpoint folder must hold, checked before ``from_pretrained`` reads it, so that a missing
+or broken file is an error naming the folder and the file, not a stack trace from deep inside a loader."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+WEIGHTS = "model.safetensors"
+CONFIG = "config.json"
+
+
+def check_checkpoint(path: str | Path, want: str | None = None) -> dict:
+    """The config (``config.json`` as a dict) of the checkpoint folder ``path``, after checking that the
+    config and the weights are there and readable, and (``want``) that it is a checkpoint of that policy
+    type. Raises FileNotFoundError for a missing folder or file, ValueError for a broken or foreign one."""
+    from safetensors import safe_open
+
+    path = Path(path)
+    if not path.is_dir():
+        raise FileNotFoundError(f"checkpoint {path}: no such folder")
+    missing = [f for f in (CONFIG, WEIGHTS) if not (path / f).is_file()]
+    if missing:
+        raise FileNotFoundError(f"checkpoint {path}: missing {', '.join(missing)}")
+    try:
+        config = json.loads((path / CONFIG).read_text())
+    except json.JSONDecodeError as e:
+        raise ValueError(f"checkpoint {path}: {CONFIG} is not JSON ({e})") from e
+    if want is not None and config.get("type") != want:
+        raise ValueError(f"checkpoint {path}: a {config.get('type')!r} checkpoint, not {want!r}")
+    try:
+        with safe_open(str(path / WEIGHTS), framework="pt") as f:
+            n = len(list(f.keys()))
+    except Exception as e:  # safetensors raises its own error type on a truncated or foreign file
+        raise ValueError(f"checkpoint {path}: {WEIGHTS} is unreadable ({type(e).__name__}: {e})") from e
+    if n == 0:
+        raise ValueError(f"checkpoint {path}: {WEIGHTS} holds no tensors")
+    return config

@@ -1,0 +1,102 @@
+"""``iim-release-part``: a part's checkpoint as shipped (fp16 weights, its files, a model card), loaded
+back through LeRobot and the ``iim`` bundle; a missing or broken checkpoint is an error naming both."""
+
+from __future__ import annotations
+
+import os
+import shutil
+from pathlib import Path
+
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+
+import pytest
+import torch
+from iim_experiments.release import main as release_main
+from iim_experiments.release import release_part
+from iim_experiments.training import save_policy
+from lerobot.configs.types import FeatureType, PolicyFeature
+from lerobot_policy_iim.iim.modeling_iim import load_part
+from lerobot_policy_iim.keypoint.configuration_iim_keypoint import IIMKeypointConfig
+from lerobot_policy_iim.keypoint.modeling_iim_keypoint import IIMKeypointPolicy
+from safetensors import safe_open
+
+torch.set_num_threads(1)
+INFO = {"command": "lerobot-train --config_path=x.json", "data": "PBPose test", "seed": 3, "cpu_hours": 0.01}
+
+
+@pytest.fixture()
+def checkpoint(tmp_path: Path) -> tuple[Path, IIMKeypointPolicy]:
+    torch.manual_seed(0)
+    cfg = IIMKeypointConfig(
+        device="cpu",
+        input_size=(48, 64),
+        push_to_hub=False,
+        input_features={
+            "observation.image": PolicyFeature(FeatureType.VISUAL, (3, 60, 80)),
+            "observation.keypoints": PolicyFeature(FeatureType.STATE, (19, 3)),
+        },
+        output_features={},
+    )
+    policy = IIMKeypointPolicy(cfg)
+    with torch.no_grad():  # weights away from their initial values, as a trained model's are
+        for p in policy.parameters():
+            p.add_(0.01 * torch.randn_like(p))
+    path = tmp_path / "pretrained_model"
+    save_policy(policy, path)
+    return path, policy.eval()
+
+
+def test_release_halves_the_weights_and_loads_back_to_the_same_predictions(checkpoint, tmp_path) -> None:
+    src, policy = checkpoint
+    out = release_part("keypoint", src, {**INFO, "steps": 7}, root=tmp_path / "checkpoints")
+    assert out == tmp_path / "checkpoints" / "keypoint"
+    with safe_open(str(out / "model.safetensors"), framework="pt") as f:
+        dtypes = {f.get_tensor(k).dtype for k in f.keys() if f.get_tensor(k).is_floating_point()}
+    assert dtypes == {torch.float16}
+    ratio = (out / "model.safetensors").stat().st_size / (src / "model.safetensors").stat().st_size
+    assert 0.45 < ratio < 0.55
+    for f in src.iterdir():
+        if f.name not in ("model.safetensors",):
+            assert (out / f.name).is_file(), f.name  # config and processor files travel with it
+    card = (out / "README.md").read_text()
+    wanted = ("lerobot-train --config_path=x.json", "PBPose test", "| seed | 3 |", "| steps | 7 |", "fp16")
+    for text in wanted:
+        assert text in card, text
+
+    back = load_part("keypoint", str(out), "iim_keypoint")
+    assert next(back.parameters()).dtype == torch.float32
+    images = torch.rand(4, 3, 60, 80)
+    boxes = torch.tensor([[10.0, 5.0, 50.0, 40.0]]).repeat(4, 1)
+    want, _ = policy.predict_keypoints(images, boxes)
+    got, _ = back.predict_keypoints(images, boxes)
+    assert float((got - want).abs().max()) < 0.5  # px: fp16 weights change a prediction by a fraction of one
+
+    # released again: replaced, not added to
+    (out / "stale.txt").write_text("x")
+    release_main(
+        ["--part", "keypoint", "--checkpoint", str(src), "--command", "c", "--data", "d", "--seed", "1",
+         "--cpu-hours", "2", "--root", str(tmp_path / "checkpoints")]
+    )  # fmt: skip
+    assert sorted(p.name for p in (tmp_path / "checkpoints").iterdir()) == ["keypoint"]
+    assert not (out / "stale.txt").exists() and "| seed | 1 |" in (out / "README.md").read_text()
+
+
+def test_missing_or_broken_checkpoint_names_the_path_and_file(checkpoint, tmp_path: Path) -> None:
+    src, _ = checkpoint
+    with pytest.raises(ValueError, match="cpu_hours"):
+        release_part("keypoint", src, {k: v for k, v in INFO.items() if k != "cpu_hours"}, root=tmp_path)
+    with pytest.raises(ValueError, match="'iim_gcn'"):
+        release_part("gcn", src, INFO, root=tmp_path)
+    broken = tmp_path / "broken"
+    shutil.copytree(src, broken)
+    (broken / "model.safetensors").write_bytes(b"not a safetensors file")
+    with pytest.raises(ValueError, match=rf"keypoint_path.*{broken}.*model\.safetensors is unreadable"):
+        load_part("keypoint", str(broken), "iim_keypoint")
+    (broken / "model.safetensors").unlink()
+    with pytest.raises(FileNotFoundError, match=rf"keypoint_path.*{broken}.*missing model\.safetensors"):
+        load_part("keypoint", str(broken), "iim_keypoint")
+    with pytest.raises(SystemExit, match="missing model.safetensors"):
+        release_main(
+            ["--part", "keypoint", "--checkpoint", str(broken), "--command", "c", "--data", "d",
+             "--seed", "1", "--cpu-hours", "2", "--root", str(tmp_path / "rel")]
+        )  # fmt: skip
