@@ -322,6 +322,32 @@ def test_lerobot_train_makes_a_checkpoint_that_loads_and_predicts(small_root: Pa
     assert sorted(p.name for p in (out / "checkpoints").iterdir()) == ["000002", "000004", "last"]
     state = json.loads((out / "checkpoints" / "last" / "training_state" / "training_step.json").read_text())
     assert state["step"] == 4
+
+    # the learning curve of the resumed run, one row per checkpoint, its PCK that of the saved weights
+    from iim_experiments import eval_keypoints
+
+    curve = tmp_path / "curve.json"
+    args = ["--root", str(small_root), "--repo-id", "local/pbpose_small", "--curve", str(out)]
+    args += [
+        "--train-split",
+        "train",
+        "--val-split",
+        "test",
+        "--output",
+        str(curve),
+        "--plot",
+        str(tmp_path / "c.png"),
+    ]
+    assert eval_keypoints.main(args) == 0
+    rows = json.loads(curve.read_text())["curve"]
+    assert [r["step"] for r in rows] == [2, 4] and (tmp_path / "c.png").stat().st_size > 5000
+    test = load_arrays(small_root, read_sidecar(small_root)["splits"]["test"], "local/pbpose_small")
+    last = IIMKeypointPolicy.from_pretrained(out / "checkpoints" / "000004" / "pretrained_model")
+    xy, conf = predict(last, test.images, test.bbox)
+    assert rows[-1]["val_PCK"] == pytest.approx(
+        keypoint_metrics(xy, conf, test, has_conf=True)["PCK"], abs=1e-3
+    )
+    assert all(np.isfinite(r["train_loss"]) and np.isfinite(r["val_loss"]) for r in rows)
     ckpt = out / "checkpoints" / "last" / "pretrained_model"
     policy = IIMKeypointPolicy.from_pretrained(ckpt)
     assert policy.config.backbone == "resnet10" and tuple(policy.config.input_size) == SIZE

@@ -69,6 +69,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="heads to train with identical settings",
     )
     ap.add_argument("--policy-path", default=None, help="measure this checkpoint instead of training")
+    ap.add_argument(
+        "--curve",
+        default=None,
+        help="a lerobot-train output_dir: the learning curve of its checkpoints (loss on a fixed training "
+        "subset and on --val-split, held-out PCK) instead of training",
+    )
+    ap.add_argument("--plot", default=None, help="with --curve: draw the learning curve into this PNG")
     ap.add_argument("--baseline-path", default=None, help="with --policy-path: an L1 checkpoint to compare")
     ap.add_argument("--steps", type=int, default=2400)
     ap.add_argument("--batch-size", type=int, default=16)
@@ -137,9 +144,10 @@ def keypoint_metrics(pred_xy: np.ndarray, conf: np.ndarray, data: PBPoseArrays, 
     return out
 
 
-def mean_pose(train: PBPoseArrays) -> np.ndarray:
-    """(19, 2) mean keypoint of the labelled training points, in image units (x / width, y / height)."""
-    h, w = train.images.shape[1:3]
+def mean_pose(train: PBPoseArrays, image_size: tuple[int, int] | None = None) -> np.ndarray:
+    """(19, 2) mean keypoint of the labelled training points, in image units (x / width, y / height);
+    ``image_size`` (h, w) when ``train`` was loaded without its images."""
+    h, w = image_size or train.images.shape[1:3]
     norm = train.keypoints[..., :2] / np.array([w, h], dtype=np.float32)
     lab = train.keypoints[..., 2:] > 0
     return (norm * lab).sum(0) / np.maximum(lab.sum(0), 1)
@@ -249,6 +257,75 @@ def inference_ms(policy: Any, size: tuple[int, int], views: int = 15, repeats: i
     return round(1000 * float(np.median(times)), 1)
 
 
+def mean_loss(policy: Any, data: PBPoseArrays, batch: int = 64) -> float:
+    """The policy's training loss (``forward``, eval mode: no augmentation) averaged over ``data``."""
+    import torch
+
+    policy.eval()
+    total = 0.0
+    with torch.no_grad():
+        for i in range(0, len(data), batch):
+            b = {
+                "observation.image": _to_tensor(data.images[i : i + batch]),
+                "observation.keypoints": torch.from_numpy(data.keypoints[i : i + batch]),
+                "observation.bbox": torch.from_numpy(data.bbox[i : i + batch]),
+            }
+            loss, _ = policy.forward(b)
+            total += float(loss) * len(b["observation.bbox"])
+    return total / max(len(data), 1)
+
+
+def learning_curve(run_dir: Path, train: PBPoseArrays, val: PBPoseArrays) -> list[dict]:
+    """One row per checkpoint of a lerobot-train run (``run_dir/checkpoints/NNNNNN``), in step order: the
+    loss on ``train`` (a fixed subset of the training split) and on ``val``, and ``val``'s PCK@0.05 and
+    mean error. Measured on the saved weights, so a resumed run's curve is one curve."""
+    from lerobot_policy_iim.keypoint.modeling_iim_keypoint import IIMKeypointPolicy
+
+    ckpts = sorted(d for d in (Path(run_dir) / "checkpoints").glob("[0-9]*") if d.is_dir())
+    if not ckpts:
+        raise SystemExit(f"{run_dir}/checkpoints holds no NNNNNN checkpoint folders of lerobot-train")
+    rows = []
+    lab = val.keypoints[..., 2] > 0
+    for d in ckpts:
+        policy = IIMKeypointPolicy.from_pretrained(d / "pretrained_model")
+        xy, _ = predict(policy, val.images, val.bbox)
+        err = np.linalg.norm(xy - val.keypoints[..., :2], axis=-1)
+        rows.append(
+            {
+                "step": int(d.name),
+                "train_loss": round(mean_loss(policy, train), 3),
+                "val_loss": round(mean_loss(policy, val), 3),
+                "val_PCK": round(float(pck_hits(xy, val.keypoints, val.bbox)[lab].mean()), 4),
+                "val_mean_error_px": round(float(err[lab].mean()), 2),
+            }
+        )
+        print(rows[-1], flush=True)
+    return rows
+
+
+def plot_curve(rows: list[dict], path: Path, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    steps = [r["step"] for r in rows]
+    fig, (a, b) = plt.subplots(1, 2, figsize=(9, 3.4))
+    a.plot(steps, [r["train_loss"] for r in rows], "o-", label="training subset")
+    a.plot(steps, [r["val_loss"] for r in rows], "s-", label="held out (val)")
+    a.set_xlabel("step")
+    a.set_ylabel("RLE loss per image")
+    a.legend()
+    b.plot(steps, [r["val_PCK"] for r in rows], "o-")
+    b.set_xlabel("step")
+    b.set_ylabel("held-out PCK@0.05")
+    b.set_ylim(0, 1)
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
 def make_config(args: argparse.Namespace, loss: str, image_size: tuple[int, int]) -> Any:
     from lerobot.configs.types import FeatureType, PolicyFeature
     from lerobot_policy_iim.keypoint.configuration_iim_keypoint import IIMKeypointConfig
@@ -306,6 +383,21 @@ def main(argv: list[str] | None = None) -> int:
 
     side = read_sidecar(args.root)
     splits = side["splits"]
+    if args.curve is not None:
+        for s in (args.train_split, args.val_split):
+            if not splits.get(s):
+                raise SystemExit(f"split {s!r} of {args.root} is missing or empty")
+        rng = np.random.default_rng(args.seed)
+        train = load_arrays(args.root, sorted(rng.permutation(splits[args.train_split])[:14]), args.repo_id)
+        val = load_arrays(args.root, splits[args.val_split], args.repo_id)
+        val = val.subset(rng.permutation(len(val))[: args.val_limit])
+        rows = learning_curve(Path(args.curve), train, val)
+        if args.output:
+            report = {"run": str(args.curve), "dataset": str(args.root), "val_split": args.val_split}
+            Path(args.output).write_text(json.dumps({**report, "curve": rows}, indent=1))
+        if args.plot:
+            plot_curve(rows, Path(args.plot), f"f learning curve ({Path(args.curve).name})")
+        return 0
     wanted = ([args.train_split, args.val_split] if args.policy_path is None else []) + args.test_splits
     for s in wanted:
         if s not in splits:
@@ -313,14 +405,15 @@ def main(argv: list[str] | None = None) -> int:
         if not splits[s]:
             raise SystemExit(f"split {s!r} of {args.root} is empty: generate more scenes per variant")
     t0 = time.perf_counter()
-    train = load_arrays(args.root, splits[args.train_split], args.repo_id)
+    # measuring a checkpoint needs only the training split's labels (the mean pose), not its images
+    train = load_arrays(args.root, splits[args.train_split], args.repo_id, images=args.policy_path is None)
     tests = {s: load_arrays(args.root, splits[s], args.repo_id) for s in args.test_splits}
     print(
         f"loaded {len(train)} training and {sum(map(len, tests.values()))} test images "
         f"in {time.perf_counter() - t0:.0f}s",
         flush=True,
     )
-    image_size = train.images.shape[1:3]
+    image_size = tuple(side["config"]["image_size"])
     report: dict[str, Any] = {
         "dataset": str(args.root),
         "train_split": args.train_split,
@@ -358,7 +451,7 @@ def main(argv: list[str] | None = None) -> int:
             f"{image_size[0]}x{image_size[1]}": inference_ms(pol, tuple(image_size)),
             "240x320": inference_ms(pol, (240, 320)),
         }
-    mp = mean_pose(train)
+    mp = mean_pose(train, image_size)
     for split, data in tests.items():
         res = {}
         for name, pol in policies.items():

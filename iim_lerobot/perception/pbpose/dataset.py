@@ -288,21 +288,29 @@ class PBPoseArrays:
 
 
 def load_arrays(
-    root: str | Path, episodes: list[int] | None = None, repo_id: str = "local/pbpose"
+    root: str | Path, episodes: list[int] | None = None, repo_id: str = "local/pbpose", images: bool = True
 ) -> PBPoseArrays:
-    """Every frame of the given episodes (all when None) as numpy arrays, images decoded once."""
+    """Every frame of the given episodes (all when None) as numpy arrays, images decoded once. With
+    ``images=False`` the images are left out (an (N, 0, 0, 3) array): the labels of a split whose images
+    would not fit in memory (the paper-size ``train_no_grey`` is 6 GB decoded)."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     ds = LeRobotDataset(repo_id, root=Path(root), episodes=episodes)
     hf = ds.hf_dataset.with_format(None)  # raw columns: PIL images, lists
-    images = np.stack([np.asarray(im.convert("RGB"), dtype=np.uint8) for im in hf["observation.image"]])
-    kp = np.asarray(hf["observation.keypoints"], dtype=np.float32).reshape(len(images), NUM_KEYPOINTS, 3)
-    bbox = np.asarray(hf["observation.bbox"], dtype=np.float32).reshape(len(images), 4)
+    if not images:
+        hf = hf.remove_columns(["observation.image"])
+    n = len(hf)
+    if images:
+        ims = np.stack([np.asarray(im.convert("RGB"), dtype=np.uint8) for im in hf["observation.image"]])
+    else:
+        ims = np.zeros((n, 0, 0, 3), dtype=np.uint8)
+    kp = np.asarray(hf["observation.keypoints"], dtype=np.float32).reshape(n, NUM_KEYPOINTS, 3)
+    bbox = np.asarray(hf["observation.bbox"], dtype=np.float32).reshape(n, 4)
     labels = {}
     for k in hf.column_names:
         if k.startswith("label."):
             a = np.asarray(hf[k])
-            labels[k] = a.reshape(len(images), -1) if a.ndim > 1 and a.shape[1:] != (1,) else a.reshape(-1)
-    labels["label.keypoints_mesh"] = labels["label.keypoints_mesh"].reshape(len(images), NUM_KEYPOINTS, 3)
+            labels[k] = a.reshape(n, -1) if a.ndim > 1 and a.shape[1:] != (1,) else a.reshape(-1)
+    labels["label.keypoints_mesh"] = labels["label.keypoints_mesh"].reshape(n, NUM_KEYPOINTS, 3)
     ep = np.asarray(hf["episode_index"], dtype=np.int64).reshape(-1)
-    return PBPoseArrays(images, kp, bbox, labels, ep)
+    return PBPoseArrays(ims, kp, bbox, labels, ep)
