@@ -153,8 +153,8 @@ class SceneGenerator:
     def _make_states(
         self, w: Any, rng: np.random.Generator, upright: bool, air: bool, adjust_steps: int = 0
     ) -> list[tuple[Any, int, int]]:
-        """Reset (retrying seeds drawn from ``rng`` while the world reports a failure), optionally adjust
-        (at most ``adjust_steps`` expert steps), optionally lift. Returns the states passed through, in
+        """Reset (retrying seeds drawn from ``rng`` while the drop itself fails), optionally adjust (at most
+        ``adjust_steps`` expert steps), optionally lift. Returns the healthy states passed through, in
         order, as (``WorldSnapshot``, knot state, expert pick-and-place steps run so far)."""
         from iim_lerobot.expert import expert_adjust
         from iim_lerobot.geometry.planes import ring_aim_point
@@ -168,16 +168,16 @@ class SceneGenerator:
                 continue
             states = [(w.snapshot(), untied, 0)]
             if adjust_steps:
+                # Only healthy states are kept (on_step runs after a healthy step): a step that tips the
+                # filler out or blows up ends the scene at the state before it, and a failed lift leaves
+                # the standing state the last one, rather than simulating the whole scene again.
                 done, end = expert_adjust(
                     w, adjust_steps, on_step=lambda k, states=states: states.append((w.snapshot(), untied, k))
                 )
-                if not w.health.ok:
-                    continue
-                if air and end is not None:
+                if air and end is not None and w.health.ok:
                     info = w.insert_and_lift(end.rings())
-                    if not (info["success"] and w.health.ok):
-                        continue  # a failed lift leaves a half-moved bag: draw this scene's state again
-                    states.append((w.snapshot(), lifted, done))
+                    if info["success"] and w.health.ok:
+                        states.append((w.snapshot(), lifted, done))
                 return states
             if air and w.standing_pose()[0]:
                 v = w.vertices
