@@ -237,6 +237,8 @@ def test_lerobot_eval_bad_task_is_one_line() -> None:
 
 def test_dataset_and_part_paths_are_named(tmp_path: Path, monkeypatch) -> None:
     monkeypatch.setattr(sys, "argv", ["lerobot-eval"])
+    (tmp_path / "cwd").mkdir()
+    monkeypatch.chdir(tmp_path / "cwd")  # no outputs/ here, even after iim-quickstart ran in the checkout
     with pytest.raises(IIMConfigError, match=r"dataset root .*/nowhere does not exist"):
         check_dataset_root(tmp_path / "nowhere")
     with pytest.raises(IIMConfigError, match="has no meta/info.json"):
