@@ -93,9 +93,9 @@ def test_missing_or_broken_checkpoint_names_the_path_and_file(checkpoint, tmp_pa
     with pytest.raises(ValueError, match=rf"keypoint_path.*{broken}.*model\.safetensors is unreadable"):
         load_part("keypoint", str(broken), "iim_keypoint")
     (broken / "model.safetensors").unlink()
-    with pytest.raises(FileNotFoundError, match=rf"keypoint_path.*{broken}.*missing model\.safetensors"):
+    with pytest.raises(FileNotFoundError, match=rf"keypoint_path.*{broken}.*holds no model\.safetensors"):
         load_part("keypoint", str(broken), "iim_keypoint")
-    with pytest.raises(SystemExit, match="missing model.safetensors"):
+    with pytest.raises(SystemExit, match="holds no model.safetensors"):
         release_main(
             ["--part", "keypoint", "--checkpoint", str(broken), "--command", "c", "--data", "d",
              "--seed", "1", "--cpu-hours", "2", "--root", str(tmp_path / "rel")]

@@ -160,6 +160,17 @@ def _to_tensor(images: np.ndarray):
     return torch.from_numpy(np.ascontiguousarray(images)).permute(0, 3, 1, 2).float().div_(255.0)
 
 
+def pbpose_batch(data: PBPoseArrays, idx: Any) -> dict[str, Any]:
+    """The rows ``idx`` of a split as the batch ``iim_keypoint.forward`` reads (image, keypoints, box)."""
+    import torch
+
+    return {
+        "observation.image": _to_tensor(data.images[idx]),
+        "observation.keypoints": torch.from_numpy(data.keypoints[idx]),
+        "observation.bbox": torch.from_numpy(data.bbox[idx]),
+    }
+
+
 def predict(
     policy: Any, images: np.ndarray, boxes: np.ndarray | None = None, batch: int = 64
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -195,16 +206,10 @@ def train_detector(
 
     torch.manual_seed(seed)
     policy = IIMKeypointPolicy(config)
-    kp_all = torch.from_numpy(train.keypoints)
-    box_all = torch.from_numpy(train.bbox)
     history: list[dict] = []
 
     def batch(idx: np.ndarray) -> dict[str, Any]:
-        return {
-            "observation.image": _to_tensor(train.images[idx]),
-            "observation.keypoints": kp_all[idx],
-            "observation.bbox": box_all[idx],
-        }
+        return pbpose_batch(train, idx)
 
     def validate(step: int, loss: float, info: dict[str, Any], train_s: float) -> None:
         if val is None or not (step % eval_every == 0 or step == steps):
@@ -265,13 +270,9 @@ def mean_loss(policy: Any, data: PBPoseArrays, batch: int = 64) -> float:
     total = 0.0
     with torch.no_grad():
         for i in range(0, len(data), batch):
-            b = {
-                "observation.image": _to_tensor(data.images[i : i + batch]),
-                "observation.keypoints": torch.from_numpy(data.keypoints[i : i + batch]),
-                "observation.bbox": torch.from_numpy(data.bbox[i : i + batch]),
-            }
-            loss, _ = policy.forward(b)
-            total += float(loss) * len(b["observation.bbox"])
+            idx = slice(i, i + batch)
+            loss, _ = policy.forward(pbpose_batch(data, idx))
+            total += float(loss) * len(data.bbox[idx])
     return total / max(len(data), 1)
 
 

@@ -26,9 +26,9 @@ from pathlib import Path
 from typing import Any
 
 from lerobot_policy_iim.checkpoint import WEIGHTS, check_checkpoint
+from lerobot_policy_iim.iim.configuration_iim import PART_TYPES as PARTS
 
 RELEASE_ROOT = Path("checkpoints")
-PARTS = {"keypoint": "iim_keypoint", "gcn": "iim_gcn", "sam": "iim_sam", "primitive": "iim_primitive"}
 
 
 def _card(part: str, policy_type: str, info: dict[str, Any], size_mb: float) -> str:

@@ -19,15 +19,16 @@ def check_checkpoint(path: str | Path, want: str | None = None) -> dict:
     path = Path(path)
     if not path.is_dir():
         raise FileNotFoundError(f"checkpoint {path}: no such folder")
-    missing = [f for f in (CONFIG, WEIGHTS) if not (path / f).is_file()]
-    if missing:
-        raise FileNotFoundError(f"checkpoint {path}: missing {', '.join(missing)}")
+    if not (path / CONFIG).is_file():
+        raise FileNotFoundError(f"checkpoint {path} holds no {CONFIG} (a pretrained_model folder has one)")
     try:
         config = json.loads((path / CONFIG).read_text())
     except json.JSONDecodeError as e:
         raise ValueError(f"checkpoint {path}: {CONFIG} is not JSON ({e})") from e
     if want is not None and config.get("type") != want:
-        raise ValueError(f"checkpoint {path}: a {config.get('type')!r} checkpoint, not {want!r}")
+        raise ValueError(f"checkpoint {path} is a {config.get('type')!r} checkpoint, not {want!r}")
+    if not (path / WEIGHTS).is_file():
+        raise FileNotFoundError(f"checkpoint {path} holds no {WEIGHTS}")
     try:
         with safe_open(str(path / WEIGHTS), framework="pt") as f:
             n = len(list(f.keys()))

@@ -32,7 +32,6 @@ benchmark reads it).
 
 from __future__ import annotations
 
-import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -121,16 +120,10 @@ def load_part(name: str, path: str, want: str) -> PreTrainedPolicy:
     folder = Path(path).expanduser()
     cls = get_policy_class(want)
     if folder.is_dir():
-        config = folder / "config.json"
-        if not config.is_file():
-            raise FileNotFoundError(f"iim: --policy.{name}_path={path!r} holds no config.json of a {want}")
-        kind = json.loads(config.read_text()).get("type")
-        if kind != want:
-            raise ValueError(f"iim: --policy.{name}_path={path!r} is a {kind!r} checkpoint, not {want!r}")
         try:
             check_checkpoint(folder, want)
         except (FileNotFoundError, ValueError) as e:
-            raise type(e)(f"iim: --policy.{name}_path: {e}") from e
+            raise type(e)(f"iim: --policy.{name}_path={path!r}: {e}") from e
         return cls.from_pretrained(str(folder))
     if not is_repo_id(path):
         # a part of the layout the experiments write names the command that writes it

@@ -33,6 +33,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 import torchvision
+from iim_lerobot.perception.pbpose.labels import bbox_from
 from iim_lerobot.perception.segmentation import segment_side_views
 from iim_lerobot.task.skeleton import NUM_KEYPOINTS
 from lerobot.policies.pretrained import PreTrainedPolicy
@@ -231,15 +232,9 @@ def boxes_of_views(images: Tensor) -> Tensor:
     """(V, 3, H, W) views of one scene -> (V, 4) bag boxes x, y, w, h from their segmentation together
     (``segment_side_views``: one table colour for all views); a view with nothing segmented gets the whole
     image."""
-    masks = segment_side_views(list(images))
     h, w = images.shape[-2:]
-    out = []
-    for m in masks:
-        if m.any():
-            rows, cols = np.nonzero(m)
-            out.append([cols.min(), rows.min(), cols.max() + 1 - cols.min(), rows.max() + 1 - rows.min()])
-        else:
-            out.append([0, 0, w, h])
+    no_points = np.zeros((0, 3), dtype=np.float32)
+    out = [bbox_from(no_points, m) if m.any() else [0, 0, w, h] for m in segment_side_views(list(images))]
     return torch.tensor(np.asarray(out, dtype=np.float32), device=images.device)
 
 
