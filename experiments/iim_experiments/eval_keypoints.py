@@ -385,9 +385,17 @@ def main(argv: list[str] | None = None) -> int:
     side = read_sidecar(args.root)
     splits = side["splits"]
     if args.curve is not None:
-        for s in (args.train_split, args.val_split):
-            if not splits.get(s):
-                raise SystemExit(f"split {s!r} of {args.root} is missing or empty")
+        wanted = [args.train_split, args.val_split]
+    elif args.policy_path is not None:
+        wanted = list(args.test_splits)
+    else:
+        wanted = [args.train_split, args.val_split, *args.test_splits]
+    for s in wanted:
+        if s not in splits:
+            raise SystemExit(f"unknown split {s!r}; {args.root} has {sorted(splits)}")
+        if not splits[s]:
+            raise SystemExit(f"split {s!r} of {args.root} is empty: generate more scenes per variant")
+    if args.curve is not None:
         rng = np.random.default_rng(args.seed)
         train = load_arrays(args.root, sorted(rng.permutation(splits[args.train_split])[:14]), args.repo_id)
         val = load_arrays(args.root, splits[args.val_split], args.repo_id)
@@ -399,12 +407,6 @@ def main(argv: list[str] | None = None) -> int:
         if args.plot:
             plot_curve(rows, Path(args.plot), f"f learning curve ({Path(args.curve).name})")
         return 0
-    wanted = ([args.train_split, args.val_split] if args.policy_path is None else []) + args.test_splits
-    for s in wanted:
-        if s not in splits:
-            raise SystemExit(f"unknown split {s!r}; {args.root} has {sorted(splits)}")
-        if not splits[s]:
-            raise SystemExit(f"split {s!r} of {args.root} is empty: generate more scenes per variant")
     t0 = time.perf_counter()
     # measuring a checkpoint needs only the training split's labels (the mean pose), not its images
     train = load_arrays(args.root, splits[args.train_split], args.repo_id, images=args.policy_path is None)

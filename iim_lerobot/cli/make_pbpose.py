@@ -91,8 +91,6 @@ def main(argv: list[str] | None = None) -> int:
 
         check_push_repo_id(args.repo_id)
     if not args.export_only:
-        if (root / "meta" / "pbpose.json").exists():
-            raise SystemExit(f"{root} is a finished PBPose dataset: use a new folder (or --export-only)")
         cfg = PBPoseConfig(
             variants=tuple(args.variants),
             scenes_per_variant=args.scenes_per_variant,

@@ -316,14 +316,14 @@ class IIMKeypointPolicy(IIMCardMixin, PreTrainedPolicy):
             x = F.interpolate(images, size=size, mode="bilinear", align_corners=False, antialias=True)
         return (x - IMAGE_MEAN) / IMAGE_STD
 
-    def windows(self, images: Tensor, boxes: Tensor | None) -> Tensor | None:
-        """The crop windows of ``images`` (None when not ``top_down``): from ``boxes`` (B, 4) x, y, w, h,
-        or from the segmentation of the images as the views of one scene."""
+    def windows(self, images: Tensor, boxes: Tensor | None, name: str = "boxes") -> Tensor | None:
+        """The crop windows of ``images`` (None when not ``top_down``): from ``boxes`` (B, 4) x, y, w, h
+        (errors name them ``name``), or from the segmentation of the images as the views of one scene."""
         if not self.config.top_down:
             return None
         if boxes is None:
             boxes = boxes_of_views(images)
-        boxes = check_boxes(boxes, images.shape[0], "boxes").to(images.device)
+        boxes = check_boxes(boxes, images.shape[0], name).to(images.device)
         return crop_windows(boxes, tuple(self.config.input_size), self.config.box_margin)
 
     @staticmethod
@@ -379,8 +379,7 @@ class IIMKeypointPolicy(IIMCardMixin, PreTrainedPolicy):
                     f"iim_keypoint (top_down) crops the bag's box '{BBOX_KEY}' (PBPose has it); the batch "
                     f"has {sorted(batch)}: add it, or train with --policy.top_down=false"
                 )
-            boxes = check_boxes(batch[BBOX_KEY], images.shape[0])
-            windows = crop_windows(boxes, tuple(self.config.input_size), self.config.box_margin)
+            windows = self.windows(images, batch[BBOX_KEY], BBOX_KEY)
             if augment:
                 windows = self._jitter_windows(windows)
             x = self._prepare(images, windows)
