@@ -366,6 +366,59 @@ def test_lerobot_train_makes_a_checkpoint_that_loads_and_predicts(small_root: Pa
     kp = post(policy.select_action(batch))
     assert kp.shape == (1, 19, 3)
 
+    # a fresh machine goes on from the release: lerobot-train --policy.path=<release> starts from its
+    # weights and enters the schedule at the release's 4 steps (a near-zero rate keeps the weights in view)
+    from iim_experiments.release import release_part, trained_steps
+    from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig
+    from safetensors.torch import load_file
+
+    info = {"command": "c", "data": "d", "seed": 0, "cpu_hours": 0.0}
+    release = release_part("keypoint", ckpt, info, root=tmp_path / "release")
+    warm = tmp_path / "warm"
+    peak = 1e-12
+    # as configs/README.md says it: the run's config file, the release as --policy.path
+    run_config = tmp_path / "run.json"
+    run_config.write_text(
+        json.dumps(
+            {
+                "dataset": {"repo_id": "local/pbpose_small", "root": str(small_root)},
+                "policy": {"type": "iim_keypoint", "device": "cpu", "push_to_hub": False},
+                "steps": 2,
+                "batch_size": 4,
+                "num_workers": 0,
+                "save_freq": 2,
+                "log_freq": 1,
+                "eval_freq": 0,
+                "wandb": {"enable": False},
+                "output_dir": str(warm),
+            }  # fmt: skip
+        )
+    )
+    cont = [cmd[0], f"--config_path={run_config}", f"--policy.path={release}", f"--policy.lr={peak}"]
+    proc = subprocess.run(cont, env=_env(), capture_output=True, text=True, timeout=600, cwd=tmp_path)
+    assert proc.returncode == 0, (proc.stdout[-3000:], proc.stderr[-6000:])
+    last = warm / "checkpoints" / "last"
+    train_config = json.loads((last / "pretrained_model" / "train_config.json").read_text())
+    assert train_config["policy"]["schedule_start_step"] == 4
+    assert train_config["scheduler"]["type"] == "cosine_decay_with_warmup_from"
+    whole = CosineDecayWithWarmupSchedulerConfig(
+        num_warmup_steps=50, num_decay_steps=20_000, peak_lr=peak, decay_lr=peak * 0.01
+    ).build(torch.optim.SGD([torch.nn.Parameter(torch.zeros(1))], lr=peak), 4 + 2)
+    scheduler = json.loads((last / "training_state" / "scheduler_state.json").read_text())
+    assert scheduler["_last_lr"][0] == pytest.approx(peak * whole.lr_lambdas[0](4 + 2), rel=1e-6)
+    start = load_file(str(release / "model.safetensors"))
+    after = load_file(str(last / "pretrained_model" / "model.safetensors"))
+    learned = [k for k in start if not k.endswith(("running_mean", "running_var", "num_batches_tracked"))]
+    assert len(learned) > 20  # batch norm's statistics move in training whatever the rate; weights do not
+    assert max(float((after[k] - start[k].float()).abs().max()) for k in learned) < 1e-6
+    assert trained_steps(last / "pretrained_model") == 6
+    # its learning curve continues the first run's: steps 2 and 4 logged, the warm run's checkpoint is 6
+    log = tmp_path / "curve.jsonl"
+    log.write_text("".join(json.dumps(r) + "\n" for r in rows))
+    assert eval_keypoints.main([*args[:5], str(warm), *args[6:], "--curve-log", str(log)]) == 0
+    assert [json.loads(line)["step"] for line in log.read_text().splitlines()] == [2, 4, 6]
+    assert [r["step"] for r in json.loads(curve.read_text())["curve"]] == [2, 4, 6]
+
 
 def test_eval_command_reports_both_heads(small_root: Path, tmp_path: Path) -> None:
     from iim_experiments import eval_keypoints

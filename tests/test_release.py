@@ -3,6 +3,7 @@ back through LeRobot and the ``iim`` bundle; a missing or broken checkpoint is a
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 from pathlib import Path
@@ -12,7 +13,7 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 import pytest
 import torch
 from iim_experiments.release import main as release_main
-from iim_experiments.release import release_part
+from iim_experiments.release import release_part, trained_steps
 from iim_experiments.training import save_policy
 from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot_policy_iim.iim.modeling_iim import load_part
@@ -59,9 +60,11 @@ def test_release_halves_the_weights_and_loads_back_to_the_same_predictions(check
         if f.name not in ("model.safetensors",):
             assert (out / f.name).is_file(), f.name  # config and processor files travel with it
     card = (out / "README.md").read_text()
-    wanted = ("lerobot-train --config_path=x.json", "PBPose test", "| seed | 3 |", "| steps | 7 |", "fp16")
+    wanted = ("lerobot-train --config_path=x.json", "PBPose test", "| seed | 3 |", "| steps | 7 ", "fp16")
     for text in wanted:
         assert text in card, text
+    # a warm start from the release goes on along the schedule from the steps it already had
+    assert json.loads((out / "config.json").read_text())["schedule_start_step"] == 7
 
     back = load_part("keypoint", str(out), "iim_keypoint")
     assert next(back.parameters()).dtype == torch.float32
@@ -75,7 +78,7 @@ def test_release_halves_the_weights_and_loads_back_to_the_same_predictions(check
     (out / "stale.txt").write_text("x")
     release_main(
         ["--part", "keypoint", "--checkpoint", str(src), "--command", "c", "--data", "d", "--seed", "1",
-         "--cpu-hours", "2", "--root", str(tmp_path / "checkpoints")]
+         "--cpu-hours", "2", "--steps", "3", "--root", str(tmp_path / "checkpoints")]
     )  # fmt: skip
     assert sorted(p.name for p in (tmp_path / "checkpoints").iterdir()) == ["keypoint"]
     assert not (out / "stale.txt").exists() and "| seed | 1 |" in (out / "README.md").read_text()
@@ -100,3 +103,21 @@ def test_missing_or_broken_checkpoint_names_the_path_and_file(checkpoint, tmp_pa
             ["--part", "keypoint", "--checkpoint", str(broken), "--command", "c", "--data", "d",
              "--seed", "1", "--cpu-hours", "2", "--root", str(tmp_path / "rel")]
         )  # fmt: skip
+
+
+def test_steps_of_a_continued_run_add_to_the_steps_it_started_from(checkpoint, tmp_path: Path) -> None:
+    src, _ = checkpoint
+    # lerobot-train's layout: checkpoints/NNNNNN/{pretrained_model, training_state/training_step.json}
+    ckpt = tmp_path / "run" / "checkpoints" / "000005"
+    shutil.copytree(src, ckpt / "pretrained_model")
+    config = json.loads((src / "config.json").read_text())
+    (ckpt / "pretrained_model" / "config.json").write_text(json.dumps({**config, "schedule_start_step": 100}))
+    (ckpt / "training_state").mkdir()
+    (ckpt / "training_state" / "training_step.json").write_text(json.dumps({"step": 5}))
+    assert trained_steps(ckpt / "pretrained_model") == 105
+    assert trained_steps(src) is None  # not inside a lerobot-train checkpoint
+    out = release_part("keypoint", ckpt / "pretrained_model", INFO, root=tmp_path / "checkpoints")
+    assert json.loads((out / "config.json").read_text())["schedule_start_step"] == 105
+    assert "| steps | 105 " in (out / "README.md").read_text()
+    with pytest.raises(ValueError, match=r"needs \['steps'\].*--steps"):
+        release_part("keypoint", src, INFO, root=tmp_path / "other")

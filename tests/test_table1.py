@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 import torch
 from iim_experiments import table1
+from iim_experiments.table1.report import rate_text
 
 torch.set_num_threads(1)
 ROWS = ("DI", "IIM", "oracle")
@@ -77,7 +78,7 @@ def test_table_counts_are_the_episode_logs(quick_run: Path) -> None:
     No single episode's outcome is asserted: a chaotic rollout differs across processors."""
     table = json.loads((quick_run / "table1.json").read_text())["sim"]
     md = (quick_run / "table1.md").read_text()
-    labels = {"trained": "red, black, white", "grey": "grey (unlearned)"}
+    labels = {"trained": "white", "grey": "none ran (unlearned)"}  # the bags the episodes really ran
     for row in ROWS:
         eps = _episodes(quick_run, row)
         assert {e["row"] for e in eps} == {row} and {e["bag"] for e in eps} <= set(BAGS)
@@ -102,7 +103,7 @@ def test_table_counts_are_the_episode_logs(quick_run: Path) -> None:
                 assert cell["grasps"] is None
             for metric in ("ASR", "KSR", "FSR"):  # the Markdown rates are the logged counts
                 k, n = cell[metric]
-                rate = "-" if n == 0 else f"{100 * k / n:.1f}% ({k}/{n})"
+                rate = "-" if n == 0 else rate_text(k, n)  # its interval: test_table1_report.py
                 assert _md_cells(md, metric, labels[group])[row] == rate
         for e in full:
             assert 0 <= e["grasps"] <= 10

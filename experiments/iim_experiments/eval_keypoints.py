@@ -76,6 +76,12 @@ def build_parser() -> argparse.ArgumentParser:
         "subset and on --val-split, held-out PCK) instead of training",
     )
     ap.add_argument("--plot", default=None, help="with --curve: draw the learning curve into this PNG")
+    ap.add_argument(
+        "--curve-log",
+        default=None,
+        help="with --curve: merge its rows into these JSON lines (the curve of runs that continue one "
+        "another) and report and plot the whole",
+    )
     ap.add_argument("--baseline-path", default=None, help="with --policy-path: an L1 checkpoint to compare")
     ap.add_argument("--steps", type=int, default=2400)
     ap.add_argument("--batch-size", type=int, default=16)
@@ -279,7 +285,8 @@ def mean_loss(policy: Any, data: PBPoseArrays, batch: int = 64) -> float:
 def learning_curve(run_dir: Path, train: PBPoseArrays, val: PBPoseArrays) -> list[dict]:
     """One row per checkpoint of a lerobot-train run (``run_dir/checkpoints/NNNNNN``), in step order: the
     loss on ``train`` (a fixed subset of the training split) and on ``val``, and ``val``'s PCK@0.05 and
-    mean error. Measured on the saved weights, so a resumed run's curve is one curve."""
+    mean error. Measured on the saved weights, so a resumed run's curve is one curve; steps count the
+    whole schedule (a run warm-started from a release at step k numbers its checkpoints from k)."""
     from lerobot_policy_iim.keypoint.modeling_iim_keypoint import IIMKeypointPolicy
 
     ckpts = sorted(d for d in (Path(run_dir) / "checkpoints").glob("[0-9]*") if d.is_dir())
@@ -289,11 +296,12 @@ def learning_curve(run_dir: Path, train: PBPoseArrays, val: PBPoseArrays) -> lis
     lab = val.keypoints[..., 2] > 0
     for d in ckpts:
         policy = IIMKeypointPolicy.from_pretrained(d / "pretrained_model")
+        start = policy.config.schedule_start_step  # a warm-started run's steps go on from its release's
         xy, _ = predict(policy, val.images, val.bbox)
         err = np.linalg.norm(xy - val.keypoints[..., :2], axis=-1)
         rows.append(
             {
-                "step": int(d.name),
+                "step": start + int(d.name),
                 "train_loss": round(mean_loss(policy, train), 3),
                 "val_loss": round(mean_loss(policy, val), 3),
                 "val_PCK": round(float(pck_hits(xy, val.keypoints, val.bbox)[lab].mean()), 4),
@@ -302,6 +310,19 @@ def learning_curve(run_dir: Path, train: PBPoseArrays, val: PBPoseArrays) -> lis
         )
         print(rows[-1], flush=True)
     return rows
+
+
+def merge_curve_log(path: Path, rows: list[dict]) -> list[dict]:
+    """The learning curve over runs that continue one another (one per sitting, each warm-started from the
+    last release): ``rows`` merged into the JSON lines at ``path`` (a row of the same step replaced), written
+    back in step order and returned whole."""
+    by_step = {}
+    if path.is_file():
+        by_step = {r["step"]: r for r in map(json.loads, path.read_text().splitlines()) if r}
+    by_step.update({r["step"]: r for r in rows})
+    merged = [by_step[k] for k in sorted(by_step)]
+    path.write_text("".join(json.dumps(r) + "\n" for r in merged))
+    return merged
 
 
 def plot_curve(rows: list[dict], path: Path, title: str) -> None:
@@ -401,6 +422,8 @@ def main(argv: list[str] | None = None) -> int:
         val = load_arrays(args.root, splits[args.val_split], args.repo_id)
         val = val.subset(rng.permutation(len(val))[: args.val_limit])
         rows = learning_curve(Path(args.curve), train, val)
+        if args.curve_log:
+            rows = merge_curve_log(Path(args.curve_log), rows)
         if args.output:
             report = {"run": str(args.curve), "dataset": str(args.root), "val_split": args.val_split}
             Path(args.output).write_text(json.dumps({**report, "curve": rows}, indent=1))

@@ -59,7 +59,7 @@ or as a part of the `iim` bundle: `--policy.{part}_path=checkpoints/{part}`.
 | training command | `{info["command"]}` |
 | data | {info["data"]} |
 | seed | {info["seed"]} |
-| steps | {info.get("steps", "see the command")} |
+| steps | {info["steps"]} (the config's `schedule_start_step`: a warm start goes on from there) |
 | CPU-hours | {info["cpu_hours"]} |
 | weights | fp16 `model.safetensors`, {size_mb:.1f} MB (trained in fp32; loaded back as fp32) |
 | commit of the code | {info.get("commit", "unknown")} |
@@ -70,19 +70,37 @@ or as a part of the `iim` bundle: `--policy.{part}_path=checkpoints/{part}`.
 """
 
 
+def trained_steps(checkpoint: Path) -> int | None:
+    """The schedule steps a ``pretrained_model`` folder's weights went through: the steps its weights
+    started from (``schedule_start_step`` of its config, 0 from scratch) plus its run's
+    ``training_state/training_step.json``; None where the folder is not inside a lerobot-train checkpoint."""
+    state = Path(checkpoint).parent / "training_state" / "training_step.json"
+    if not state.is_file():
+        return None
+    start = json.loads((Path(checkpoint) / "config.json").read_text()).get("schedule_start_step", 0)
+    return int(start) + int(json.loads(state.read_text())["step"])
+
+
 def release_part(part: str, checkpoint: Path, info: dict[str, Any], root: Path = RELEASE_ROOT) -> Path:
     """Write ``checkpoint`` (a ``pretrained_model`` folder of ``part``) as the release ``root/part``,
-    replacing what was there. ``info``: command, data, seed, cpu_hours, and optionally steps, commit,
-    figures. Returns the folder."""
+    replacing what was there. ``info``: command, data, seed, cpu_hours, and optionally steps (default: the
+    run's, ``trained_steps``), commit, figures. The release's config says its total steps as
+    ``schedule_start_step``, so ``lerobot-train --policy.path=<release>`` goes on along the same schedule.
+    Returns the folder."""
     from safetensors.torch import load_file, save_file
 
     if part not in PARTS:
         raise ValueError(f"iim-release-part: --part {part!r} must be one of {sorted(PARTS)}")
     checkpoint = Path(checkpoint)
     check_checkpoint(checkpoint, PARTS[part])
-    missing = [k for k in ("command", "data", "seed", "cpu_hours") if info.get(k) in (None, "")]
+    if info.get("steps") is None:
+        info = {**info, "steps": trained_steps(checkpoint)}
+    missing = [k for k in ("command", "data", "seed", "cpu_hours", "steps") if info.get(k) in (None, "")]
     if missing:
-        raise ValueError(f"iim-release-part: the model card needs {missing}")
+        raise ValueError(
+            f"iim-release-part: the model card needs {missing} (steps: give --steps where {checkpoint} "
+            "is not a pretrained_model folder inside a lerobot-train checkpoint)"
+        )
     out = Path(root) / part
     tmp = out.with_name(out.name + ".tmp")
     if tmp.exists():
@@ -91,6 +109,9 @@ def release_part(part: str, checkpoint: Path, info: dict[str, Any], root: Path =
     for f in checkpoint.iterdir():
         if f.is_file() and f.name not in (WEIGHTS, "README.md", "train_config.json"):
             shutil.copy2(f, tmp / f.name)
+    config = json.loads((checkpoint / "config.json").read_text())
+    config["schedule_start_step"] = int(info["steps"])
+    (tmp / "config.json").write_text(json.dumps(config, indent=4))
     state = load_file(str(checkpoint / WEIGHTS))
     half = {k: v.half() if v.is_floating_point() else v for k, v in state.items()}
     save_file({k: v.contiguous() for k, v in half.items()}, str(tmp / WEIGHTS))
@@ -110,7 +131,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--data", required=True, help="what it was trained on")
     ap.add_argument("--seed", required=True, type=int)
     ap.add_argument("--cpu-hours", required=True, type=float)
-    ap.add_argument("--steps", type=int, default=None)
+    ap.add_argument(
+        "--steps", type=int, default=None, help="schedule steps trained in all (default: its run's)"
+    )
     ap.add_argument("--commit", default=None, help="the commit of the code it was trained with")
     ap.add_argument("--figures", default=None, help="a JSON report of its held-out figures")
     ap.add_argument("--root", default=str(RELEASE_ROOT), help="the release folder (default checkpoints/)")

@@ -21,13 +21,34 @@ PAPER = {
 }  # fmt: skip
 
 
-def _pct(k: int, n: int) -> str:
-    return "-" if n == 0 else f"{100 * k / n:.1f}% ({k}/{n})"
+def wilson_interval(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """The Wilson score interval of a rate of ``k`` successes in ``n`` trials (95 % at z = 1.96): unlike
+    k/n +- z*se it stays inside [0, 1] and is not empty at 0/n or n/n, which small rows hit."""
+    if n <= 0:
+        raise ValueError(f"wilson_interval needs n > 0 trials, got n={n}")
+    p = k / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return float(max(0.0, centre - half)), float(min(1.0, centre + half))
+
+
+def rate_text(k: int, n: int) -> str:
+    """A Table 1 cell: the rate, the counts and the Wilson 95 % interval in percent, '-' without trials."""
+    if n == 0:
+        return "-"
+    lo, hi = wilson_interval(k, n)
+    return f"{100 * k / n:.1f}% ({k}/{n}) [{100 * lo:.0f}-{100 * hi:.0f}]"
+
+
+def group_label(bags_ran: list[str], group: str) -> str:
+    """A bag group's name in the table: the bags its episodes really ran, not the group's whole list."""
+    ran = ", ".join(bags_ran) if bags_ran else "none ran"
+    return f"{ran} (unlearned)" if group == "grey" else ran
 
 
 def summarize(out: Path, rows: tuple[str, ...]) -> dict:
-    """Per row and bag group (``trained``, ``grey``): (successes, episodes) of ASR, KSR and FSR and the
-    mean grasps of the whole-task episodes, counted from ``eval/<row>.jsonl``."""
+    """Per row and bag group (``trained``, ``grey``): the bags its episodes ran, (successes, episodes) of
+    ASR, KSR and FSR and the mean grasps of the whole-task episodes, counted from ``eval/<row>.jsonl``."""
     table: dict[str, dict] = {}
     for row in rows:
         path = out / "eval" / f"{row}.jsonl"
@@ -37,6 +58,7 @@ def summarize(out: Path, rows: tuple[str, ...]) -> dict:
             full = [e for e in eps if e["task"] == "full" and e["bag"] in bags]
             knot = [e for e in eps if e["task"] == "knot" and e["bag"] in bags]
             cell[group] = {
+                "bags": sorted({e["bag"] for e in full + knot}),
                 "ASR": (sum(e["adjusted"] for e in full), len(full)),
                 "KSR": (sum(e["success"] for e in knot), len(knot)),
                 "FSR": (sum(e["success"] for e in full), len(full)),
@@ -50,13 +72,17 @@ def write_report(out: Path, rows: tuple[str, ...], stages: Stages) -> str:
     """Write ``table1.md``, ``table1.json`` and ``fig7_progress.png``; returns the Markdown table."""
     table = summarize(out, rows)
     lines = ["| metric | bags | " + " | ".join(rows) + " |", "|---|---|" + "---|" * len(rows)]
+    paper_labels = {"trained": ", ".join(TRAINED_BAGS), "grey": f"{HELD_OUT_BAG} (unlearned)"}
     for metric in ("ASR", "KSR", "FSR"):
-        for group, label in (("trained", "red, black, white"), ("grey", "grey (unlearned)")):
-            cells = [_pct(*table[r][group][metric]) for r in rows]
-            lines.append(f"| {metric} (sim) | {label} | " + " | ".join(cells) + " |")
+        for group in ("trained", "grey"):
+            ran = sorted({b for r in rows for b in table[r][group]["bags"]})
+            cells = [rate_text(*table[r][group][metric]) for r in rows]
+            lines.append(f"| {metric} (sim) | {group_label(ran, group)} | " + " | ".join(cells) + " |")
             j = 0 if group == "trained" else 1
-            paper = [_pct(*PAPER[metric][r][j]) if r in PAPER[metric] else "-" for r in rows]
-            lines.append(f"| {metric} (paper, real) | {label} | " + " | ".join(paper) + " |")
+            paper = [rate_text(*PAPER[metric][r][j]) if r in PAPER[metric] else "-" for r in rows]
+            lines.append(f"| {metric} (paper, real) | {paper_labels[group]} | " + " | ".join(paper) + " |")
+    lines.append("")
+    lines.append("Each rate: (successes/episodes) [Wilson 95 % interval, in percent].")
     text = "\n".join(lines)
     (out / "table1.md").write_text(text + "\n")
     (out / "table1.json").write_text(
@@ -97,6 +123,7 @@ def fig7(out: Path) -> None:
     ax.set_ylabel("task progress P(p2)/2 + P(end)")
     ax.set_ylim(-0.05, 1.05)
     ax.legend(loc="lower right")
+    ax.set_title(f"Fig. 7: G's task progress over IIM's whole-task episodes (n={len(series)})", fontsize=9)
     fig.tight_layout()
     fig.savefig(out / "fig7_progress.png", dpi=120)
     plt.close(fig)

@@ -16,6 +16,7 @@ import inspect
 import json
 import logging
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 from types import FrameType, TracebackType
 from typing import Any
@@ -23,6 +24,8 @@ from typing import Any
 from lerobot.configs.types import NormalizationMode
 from lerobot.optim.optimizers import AdamConfig, AdamWConfig, OptimizerConfig
 from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig, LRSchedulerConfig
+from torch.optim import Optimizer
+from torch.optim.lr_scheduler import LambdaLR
 
 
 def identity_normalization() -> dict[str, NormalizationMode]:
@@ -256,9 +259,28 @@ if not any(isinstance(f, _NoOwnWeights) for f in _eval_logger.filters):
     _eval_logger.addFilter(_NoOwnWeights())
 
 
+@LRSchedulerConfig.register_subclass("cosine_decay_with_warmup_from")
+@dataclass
+class CosineDecayFromStepSchedulerConfig(CosineDecayWithWarmupSchedulerConfig):
+    """LeRobot's cosine schedule entered at ``start_step``: a run warm-started from weights that already
+    went through ``start_step`` steps of the schedule (a released part, on a machine without the first
+    run's optimizer state) goes on at the rate the first run would have had there, not with a fresh
+    warm-up at the peak rate. ``num_training_steps`` is what this run adds; LeRobot's shrinking of a short
+    schedule applies to ``start_step + num_training_steps``."""
+
+    start_step: int = 0
+
+    def build(self, optimizer: Optimizer, num_training_steps: int) -> LambdaLR:
+        whole = super().build(optimizer, self.start_step + num_training_steps).lr_lambdas[0]
+        return LambdaLR(optimizer, lambda step: whole(step + self.start_step), -1)
+
+
 class SingleFrameAdamWPresets(SingleFrameConfig):
     """``SingleFrameConfig`` of a trained part, with fields ``lr``, ``weight_decay``, ``grad_clip_norm``,
-    ``warmup_steps`` and ``decay_steps``: AdamW, a linear warm-up and a cosine decay to 1 % of the peak rate.
+    ``warmup_steps``, ``decay_steps`` and ``schedule_start_step``: AdamW, a linear warm-up and a cosine
+    decay to 1 % of the peak rate, entered at ``schedule_start_step`` (the schedule steps the starting
+    weights already went through: 0 from scratch; ``iim-release-part`` writes a release's total, so a run
+    warm-started with ``--policy.path=checkpoints/<part>`` continues its schedule).
     ``lerobot-train``'s ``validate`` (which asks for the optimizer preset before it loads the dataset) checks
     that a local ``dataset.root`` holds a dataset, in one line naming the path and the command that writes
     it."""
@@ -275,10 +297,17 @@ class SingleFrameAdamWPresets(SingleFrameConfig):
             check_dataset_root(pipeline.dataset.root, _cli_source("dataset.root"))
         return AdamWConfig(lr=self.lr, weight_decay=self.weight_decay, grad_clip_norm=self.grad_clip_norm)
 
+    schedule_start_step: int
+
     def get_scheduler_preset(self) -> LRSchedulerConfig | None:
-        return CosineDecayWithWarmupSchedulerConfig(
-            num_warmup_steps=self.warmup_steps,
-            num_decay_steps=self.decay_steps,
-            peak_lr=self.lr,
-            decay_lr=self.lr * 0.01,
-        )
+        if self.schedule_start_step < 0:
+            raise IIMConfigError(f"schedule_start_step={self.schedule_start_step} must be >= 0")
+        schedule = {
+            "num_warmup_steps": self.warmup_steps,
+            "num_decay_steps": self.decay_steps,
+            "peak_lr": self.lr,
+            "decay_lr": self.lr * 0.01,
+        }
+        if self.schedule_start_step == 0:
+            return CosineDecayWithWarmupSchedulerConfig(**schedule)
+        return CosineDecayFromStepSchedulerConfig(**schedule, start_step=self.schedule_start_step)

@@ -33,7 +33,8 @@ class IIMGcnConfig(SingleFrameAdamWPresets, PreTrainedConfig):
             simulator's side size.
         hidden_dim / num_layers: width and depth of the GCN (plain normalised-adjacency layers).
         dropout: dropout on node features between layers (the demonstrations are a few hundred steps).
-        lr, weight_decay, warmup_steps, decay_steps, grad_clip_norm: AdamW and a cosine schedule.
+        lr, weight_decay, warmup_steps, decay_steps, grad_clip_norm, schedule_start_step: AdamW and a
+            cosine schedule (entered at ``schedule_start_step``, see ``SingleFrameAdamWPresets``).
     """
 
     num_views: int = NUM_SIDE_VIEWS
@@ -45,6 +46,7 @@ class IIMGcnConfig(SingleFrameAdamWPresets, PreTrainedConfig):
     weight_decay: float = 1e-4
     warmup_steps: int = 20
     decay_steps: int = 5_000
+    schedule_start_step: int = 0
     grad_clip_norm: float = 5.0
 
     normalization_mapping: dict[str, NormalizationMode] = field(default_factory=identity_normalization)

@@ -58,8 +58,9 @@ class IIMKeypointConfig(SingleFrameAdamWPresets, PreTrainedConfig):
         augment: random zoom / shift (of the box, when ``top_down``) and brightness / contrast during
             training (keypoints follow).
         image_key: the image feature to read; None picks the only visual input feature.
-        lr, weight_decay, warmup_steps, decay_steps, grad_clip_norm: AdamW and a cosine schedule
-            (LeRobot shrinks the schedule to ``--steps`` when that is shorter than ``decay_steps``).
+        lr, weight_decay, warmup_steps, decay_steps, grad_clip_norm, schedule_start_step: AdamW and a
+            cosine schedule, entered at ``schedule_start_step`` (see ``SingleFrameAdamWPresets``); LeRobot
+            shrinks the schedule to ``--steps`` when that is shorter than ``decay_steps``.
     """
 
     backbone: str = "resnet10"
@@ -79,6 +80,7 @@ class IIMKeypointConfig(SingleFrameAdamWPresets, PreTrainedConfig):
     weight_decay: float = 1e-4
     warmup_steps: int = 50
     decay_steps: int = 20_000
+    schedule_start_step: int = 0
     grad_clip_norm: float = 5.0
 
     normalization_mapping: dict[str, NormalizationMode] = field(default_factory=identity_normalization)

@@ -55,7 +55,8 @@ class IIMPrimitiveConfig(SingleFrameAdamWPresets, PreTrainedConfig):
             With 0.3, trained on 168 in-air starts and tested on 42 others (with the layers' mid keypoints
             as goals), knot action 1's goal falls within 25 mm in 33 % of them (without: 14 %), action 2's
             in 29 % (14 %).
-        lr, weight_decay, warmup_steps, decay_steps, grad_clip_norm: AdamW and a cosine schedule.
+        lr, weight_decay, warmup_steps, decay_steps, grad_clip_norm, schedule_start_step: AdamW and a
+            cosine schedule (entered at ``schedule_start_step``, see ``SingleFrameAdamWPresets``).
     """
 
     right_key: str = WRIST_RIGHT_KEY
@@ -71,6 +72,7 @@ class IIMPrimitiveConfig(SingleFrameAdamWPresets, PreTrainedConfig):
     weight_decay: float = 1e-4
     warmup_steps: int = 20
     decay_steps: int = 5_000
+    schedule_start_step: int = 0
     grad_clip_norm: float = 5.0
 
     normalization_mapping: dict[str, NormalizationMode] = field(default_factory=identity_normalization)

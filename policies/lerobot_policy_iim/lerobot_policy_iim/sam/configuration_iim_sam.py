@@ -45,7 +45,8 @@ class IIMSamConfig(SingleFrameAdamWPresets, PreTrainedConfig):
             checkpoint>`` runs as it is; None makes a missing depth source an error. In the IIM loop the
             depth comes from the SfM cloud of the side views and this value is not used.
         segment_threshold: Lab distance of ``perception.segmentation.segment_bag``.
-        lr, weight_decay, warmup_steps, decay_steps, grad_clip_norm: AdamW and a cosine schedule.
+        lr, weight_decay, warmup_steps, decay_steps, grad_clip_norm, schedule_start_step: AdamW and a
+            cosine schedule (entered at ``schedule_start_step``, see ``SingleFrameAdamWPresets``).
     """
 
     image_key: str = TOP_IMAGE_KEY
@@ -64,6 +65,7 @@ class IIMSamConfig(SingleFrameAdamWPresets, PreTrainedConfig):
     weight_decay: float = 1e-4
     warmup_steps: int = 50
     decay_steps: int = 20_000
+    schedule_start_step: int = 0
     grad_clip_norm: float = 10.0
 
     normalization_mapping: dict[str, NormalizationMode] = field(default_factory=identity_normalization)

@@ -47,7 +47,8 @@ class IIMVbeConfig(SingleFrameAdamWPresets, PreTrainedConfig):
             bilinear). None: ``SIDE_RESIZE`` (60, 80) for VBE-S, the top image's own size for VBE-T.
         channels: output widths of the convolution blocks (3x3, stride 2, GroupNorm, ReLU).
         dropout: dropout before the linear classifier (the demonstrations are a few hundred steps).
-        lr, weight_decay, warmup_steps, decay_steps, grad_clip_norm: AdamW and a cosine schedule.
+        lr, weight_decay, warmup_steps, decay_steps, grad_clip_norm, schedule_start_step: AdamW and a
+            cosine schedule (entered at ``schedule_start_step``, see ``SingleFrameAdamWPresets``).
     """
 
     view: str = "side"
@@ -60,6 +61,7 @@ class IIMVbeConfig(SingleFrameAdamWPresets, PreTrainedConfig):
     weight_decay: float = 1e-4
     warmup_steps: int = 20
     decay_steps: int = 5_000
+    schedule_start_step: int = 0
     grad_clip_norm: float = 5.0
 
     normalization_mapping: dict[str, NormalizationMode] = field(default_factory=identity_normalization)
