@@ -414,7 +414,10 @@ def test_lerobot_train_makes_a_checkpoint_that_loads_and_predicts(small_root: Pa
     assert trained_steps(last / "pretrained_model") == 6
     # its learning curve continues the first run's: steps 2 and 4 logged, the warm run's checkpoint is 6
     log = tmp_path / "curve.jsonl"
-    log.write_text("".join(json.dumps(r) + "\n" for r in rows))
+    marked = [{**rows[0], "val_PCK": 9.9}, *rows[1:]]  # a value no measurement gives
+    log.write_text("".join(json.dumps(r) + "\n" for r in marked))
+    assert eval_keypoints.main([*args, "--curve-log", str(log)]) == 0  # steps 2 and 4 logged: not redone
+    assert json.loads(log.read_text().splitlines()[0])["val_PCK"] == 9.9
     assert eval_keypoints.main([*args[:5], str(warm), *args[6:], "--curve-log", str(log)]) == 0
     assert [json.loads(line)["step"] for line in log.read_text().splitlines()] == [2, 4, 6]
     assert [r["step"] for r in json.loads(curve.read_text())["curve"]] == [2, 4, 6]

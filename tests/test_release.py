@@ -63,6 +63,7 @@ def test_release_halves_the_weights_and_loads_back_to_the_same_predictions(check
     wanted = ("lerobot-train --config_path=x.json", "PBPose test", "| seed | 3 |", "| steps | 7 ", "fp16")
     for text in wanted:
         assert text in card, text
+    assert json.loads((out / "release.json").read_text())["seed"] == 3  # the card's fields, for code
     # a warm start from the release goes on along the schedule from the steps it already had
     assert json.loads((out / "config.json").read_text())["schedule_start_step"] == 7
 
@@ -121,3 +122,34 @@ def test_steps_of_a_continued_run_add_to_the_steps_it_started_from(checkpoint, t
     assert "| steps | 105 " in (out / "README.md").read_text()
     with pytest.raises(ValueError, match=r"needs \['steps'\].*--steps"):
         release_part("keypoint", src, INFO, root=tmp_path / "other")
+
+
+def test_the_shipped_f_predicts_within_its_cards_held_out_error() -> None:
+    """``checkpoints/keypoint`` (the released f) loads through LeRobot's ``from_pretrained`` and, on a few
+    held-out PBPose frames shipped with the tests (``fixtures/make_pbpose_heldout.py``), is as far off as its
+    model card says it is on the whole held-out splits, and far nearer than a guess at the box centre."""
+    import cv2
+    import numpy as np
+    from iim_experiments.eval_keypoints import predict
+    from lerobot.policies.factory import get_policy_class
+
+    shipped = Path(__file__).resolve().parents[1] / "checkpoints" / "keypoint"
+    fixture = Path(__file__).resolve().parent / "fixtures" / "pbpose_heldout"
+    card = json.loads((shipped / "release.json").read_text())
+    policy = get_policy_class("iim_keypoint").from_pretrained(shipped).eval()
+    frames = json.loads((fixture / "labels.json").read_text())["frames"]
+    for split in ("test_no_grey", "grey"):
+        sel = [f for f in frames if f["split"] == split]
+        assert len(sel) >= 4, split
+        images = np.stack([cv2.imread(str(fixture / f["image"]))[..., ::-1] for f in sel])
+        gt = np.array([f["keypoints"] for f in sel], dtype=np.float32)
+        boxes = np.array([f["bbox"] for f in sel], dtype=np.float32)
+        xy, _ = predict(policy, images, boxes)
+        lab = gt[..., 2] > 0
+        err = float(np.linalg.norm(xy - gt[..., :2], axis=-1)[lab].mean())
+        centre = boxes[:, None, :2] + boxes[:, None, 2:] / 2
+        guess = float(np.linalg.norm(centre - gt[..., :2], axis=-1)[lab].mean())
+        held_out = card["figures"]["results"][split]["model"]["mean_error_px"]
+        # a dozen frames scatter about the split's mean: half again plus 2 px of slack
+        assert err <= 1.5 * held_out + 2.0, (split, err, held_out)
+        assert err < 0.5 * guess, (split, err, guess)

@@ -125,7 +125,12 @@ def build_parser() -> argparse.ArgumentParser:
 
     ap = argparse.ArgumentParser(prog="iim-benchmark end-step", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
-    ap.add_argument("--keypoint-path", type=Path, required=True, help="a trained iim_keypoint checkpoint (f)")
+    ap.add_argument(
+        "--keypoint-path",
+        type=Path,
+        default=None,
+        help="a trained iim_keypoint checkpoint (f); default: the released checkpoints/keypoint",
+    )
     ap.add_argument("--variants", nargs="+", default=["white", "black"])
     ap.add_argument("--states", type=int, default=12, help="seeds 0..N-1 per bag (the expert's end states)")
     ap.add_argument("--normals", nargs="+", default=["tls"], choices=INSERT_NORMALS)
@@ -141,6 +146,13 @@ def main(argv: list[str] | None = None) -> int:
 
     args = build_parser().parse_args(argv)
     torch.set_num_threads(int(os.environ.get("IIM_THREADS", "1")))
+    if args.keypoint_path is None:
+        from iim_experiments.release import SHIPPED_ROOT, shipped_part
+
+        args.keypoint_path = shipped_part("keypoint")
+        if args.keypoint_path is None:
+            raise SystemExit(f"iim-benchmark end-step: no --keypoint-path and no release in {SHIPPED_ROOT}")
+    print(f"f: {args.keypoint_path}", flush=True)
     detector = IIMKeypointPolicy.from_pretrained(args.keypoint_path)
     normals = tuple(args.normals)
     records = []

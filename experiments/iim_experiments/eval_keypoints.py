@@ -80,7 +80,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--curve-log",
         default=None,
         help="with --curve: merge its rows into these JSON lines (the curve of runs that continue one "
-        "another) and report and plot the whole",
+        "another; steps already there are not measured again) and report and plot the whole",
     )
     ap.add_argument("--baseline-path", default=None, help="with --policy-path: an L1 checkpoint to compare")
     ap.add_argument("--steps", type=int, default=2400)
@@ -282,11 +282,14 @@ def mean_loss(policy: Any, data: PBPoseArrays, batch: int = 64) -> float:
     return total / max(len(data), 1)
 
 
-def learning_curve(run_dir: Path, train: PBPoseArrays, val: PBPoseArrays) -> list[dict]:
+def learning_curve(
+    run_dir: Path, train: PBPoseArrays, val: PBPoseArrays, skip_steps: frozenset[int] = frozenset()
+) -> list[dict]:
     """One row per checkpoint of a lerobot-train run (``run_dir/checkpoints/NNNNNN``), in step order: the
     loss on ``train`` (a fixed subset of the training split) and on ``val``, and ``val``'s PCK@0.05 and
     mean error. Measured on the saved weights, so a resumed run's curve is one curve; steps count the
-    whole schedule (a run warm-started from a release at step k numbers its checkpoints from k)."""
+    whole schedule (a run warm-started from a release at step k numbers its checkpoints from k). Checkpoints
+    at ``skip_steps`` (a curve log's rows) are not measured again."""
     from lerobot_policy_iim.keypoint.modeling_iim_keypoint import IIMKeypointPolicy
 
     ckpts = sorted(d for d in (Path(run_dir) / "checkpoints").glob("[0-9]*") if d.is_dir())
@@ -295,8 +298,11 @@ def learning_curve(run_dir: Path, train: PBPoseArrays, val: PBPoseArrays) -> lis
     rows = []
     lab = val.keypoints[..., 2] > 0
     for d in ckpts:
+        config = json.loads((d / "pretrained_model" / "config.json").read_text())
+        start = config.get("schedule_start_step", 0)  # a warm-started run's steps go on from its release's
+        if start + int(d.name) in skip_steps:
+            continue
         policy = IIMKeypointPolicy.from_pretrained(d / "pretrained_model")
-        start = policy.config.schedule_start_step  # a warm-started run's steps go on from its release's
         xy, _ = predict(policy, val.images, val.bbox)
         err = np.linalg.norm(xy - val.keypoints[..., :2], axis=-1)
         rows.append(
@@ -312,13 +318,16 @@ def learning_curve(run_dir: Path, train: PBPoseArrays, val: PBPoseArrays) -> lis
     return rows
 
 
+def read_curve_log(path: Path) -> list[dict]:
+    """The rows of a curve log (JSON lines; none where the file is not there yet)."""
+    return [json.loads(line) for line in path.read_text().splitlines() if line] if path.is_file() else []
+
+
 def merge_curve_log(path: Path, rows: list[dict]) -> list[dict]:
     """The learning curve over runs that continue one another (one per sitting, each warm-started from the
     last release): ``rows`` merged into the JSON lines at ``path`` (a row of the same step replaced), written
     back in step order and returned whole."""
-    by_step = {}
-    if path.is_file():
-        by_step = {r["step"]: r for r in map(json.loads, path.read_text().splitlines()) if r}
+    by_step = {r["step"]: r for r in read_curve_log(path)}
     by_step.update({r["step"]: r for r in rows})
     merged = [by_step[k] for k in sorted(by_step)]
     path.write_text("".join(json.dumps(r) + "\n" for r in merged))
@@ -421,14 +430,16 @@ def main(argv: list[str] | None = None) -> int:
         train = load_arrays(args.root, sorted(rng.permutation(splits[args.train_split])[:14]), args.repo_id)
         val = load_arrays(args.root, splits[args.val_split], args.repo_id)
         val = val.subset(rng.permutation(len(val))[: args.val_limit])
-        rows = learning_curve(Path(args.curve), train, val)
+        logged = read_curve_log(Path(args.curve_log)) if args.curve_log else []
+        rows = learning_curve(Path(args.curve), train, val, frozenset(r["step"] for r in logged))
         if args.curve_log:
             rows = merge_curve_log(Path(args.curve_log), rows)
         if args.output:
             report = {"run": str(args.curve), "dataset": str(args.root), "val_split": args.val_split}
             Path(args.output).write_text(json.dumps({**report, "curve": rows}, indent=1))
         if args.plot:
-            plot_curve(rows, Path(args.plot), f"f learning curve ({Path(args.curve).name})")
+            name = Path(args.curve_log).stem if args.curve_log else Path(args.curve).name
+            plot_curve(rows, Path(args.plot), f"f learning curve ({name}, held out: val)")
         return 0
     t0 = time.perf_counter()
     # measuring a checkpoint needs only the training split's labels (the mean pose), not its images

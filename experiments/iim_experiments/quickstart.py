@@ -1,12 +1,13 @@
 """``iim-quickstart``: the README's main job, the whole IIM loop at a small size next to the oracle.
 
 It runs ``iim-benchmark table1 --quick`` with the rows ``IIM`` and ``oracle`` in ``--output-dir``
-(default ``outputs/quickstart``): a small PBPose set and a briefly trained keypoint detector f, one expert
-demonstration per trained bag (white, red, black), keypoint annotation, brief training of G, φ and the
-knot primitives (the parts these rows run), then whole-task episodes on a trained and the held-out bag and
-knot-task episodes for both rows, the Table 1 layout, Fig. 7 and a strip of one IIM episode. At this size
-the learned rows are a smoke run of the pipeline, not a result: ``iim-benchmark table1`` is the
-experiment.
+(default ``outputs/quickstart``): the keypoint detector f released in ``checkpoints/keypoint`` (trained on
+the paper-size PBPose; where a checkout has no release, a small PBPose set and a briefly trained f), one
+expert demonstration per trained bag (white, red, black), keypoint annotation, brief training from scratch
+of G, φ and the knot primitives (the parts these rows run), then whole-task episodes on a trained and the
+held-out bag and knot-task episodes for both rows, the Table 1 layout, Fig. 7 and a strip of one IIM
+episode. At this size the learned rows are a smoke run of the pipeline, not a result: ``iim-benchmark
+table1`` is the experiment.
 
 ``iim-quickstart --expert``: the expert alone on a few seeded episodes of every bag variant (``--episodes``
 whole-task and ``--knot-episodes`` knot-task ones per variant), an ASR / KSR / FSR table and a PNG strip of
@@ -109,14 +110,19 @@ def main(argv: list[str] | None = None) -> int:
         return expert_quickstart(args)
     print(
         f"iim-quickstart: the whole IIM loop at a small size next to the oracle, in {args.output_dir}/ "
-        "(a PBPose set and f, one demonstration per trained bag, G, φ and the knot primitives, then "
+        "(f, one demonstration per trained bag, G, φ and the knot primitives trained briefly, then "
         f"episodes on {', '.join(args.eval_bags)}); about 11 minutes on 2 cores, and a rerun skips what "
         "is done",
         flush=True,
     )
+    from iim_experiments.release import shipped_part
     from iim_experiments.table1 import main as table1
 
     argv = ["--quick", "--output-dir", str(args.output_dir), "--rows", "IIM", "oracle"]
+    released_f = shipped_part("keypoint")
+    if released_f is not None:  # the shipped f, trained at the paper's size, instead of a brief one
+        print(f"f: the released {released_f}", flush=True)
+        argv += ["--keypoint-path", str(released_f)]
     return table1([*argv, "--eval-bags", *args.eval_bags])
 
 

@@ -12,7 +12,8 @@ What it writes (and replaces: the folder holds one release, never two): the weig
 ``model.safetensors`` (a checkpoint's fp32 weights halve; ``from_pretrained`` casts them back to the
 model's fp32 on load), the policy's ``config.json`` and processor files as lerobot-train saved them, and
 ``README.md``, the model card: what the part is, the training command, the data, the seed, the steps, the
-CPU-hours and the held-out figures (``--figures``: a JSON report, e.g. ``iim-eval-keypoints --output``).
+CPU-hours and the held-out figures (``--figures``: a JSON report, e.g. ``iim-eval-keypoints --output``), and
+the same fields as ``release.json``.
 Nothing is trained or measured here: the card states what the caller measured.
 """
 
@@ -29,6 +30,8 @@ from lerobot_policy_iim.checkpoint import WEIGHTS, check_checkpoint
 from lerobot_policy_iim.iim.configuration_iim import PART_TYPES as PARTS
 
 RELEASE_ROOT = Path("checkpoints")
+SHIPPED_ROOT = Path(__file__).resolve().parents[2] / "checkpoints"  # the checkout's released parts
+CARD_DATA = "release.json"  # the card's fields as JSON, for code (tests check a release against its figures)
 
 
 def _card(part: str, policy_type: str, info: dict[str, Any], size_mb: float) -> str:
@@ -68,6 +71,12 @@ or as a part of the `iim` bundle: `--policy.{part}_path=checkpoints/{part}`.
 
 {fig_text}
 """
+
+
+def shipped_part(part: str) -> Path | None:
+    """The released checkpoint of ``part`` in this checkout (``checkpoints/<part>``), or None."""
+    path = SHIPPED_ROOT / part
+    return path if (path / WEIGHTS).is_file() else None
 
 
 def trained_steps(checkpoint: Path) -> int | None:
@@ -117,6 +126,7 @@ def release_part(part: str, checkpoint: Path, info: dict[str, Any], root: Path =
     save_file({k: v.contiguous() for k, v in half.items()}, str(tmp / WEIGHTS))
     size_mb = (tmp / WEIGHTS).stat().st_size / 2**20
     (tmp / "README.md").write_text(_card(part, PARTS[part], info, size_mb))
+    (tmp / CARD_DATA).write_text(json.dumps({"part": part, **info}, indent=1) + "\n")
     if out.exists():
         shutil.rmtree(out)
     tmp.rename(out)
