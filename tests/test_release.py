@@ -13,7 +13,7 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 import pytest
 import torch
 from iim_experiments.release import main as release_main
-from iim_experiments.release import release_part, trained_steps
+from iim_experiments.release import release_part, shipped_part, trained_steps
 from iim_experiments.training import save_policy
 from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot_policy_iim.iim.modeling_iim import load_part
@@ -133,7 +133,8 @@ def test_the_shipped_f_predicts_within_its_cards_held_out_error() -> None:
     from iim_experiments.eval_keypoints import predict
     from lerobot.policies.factory import get_policy_class
 
-    shipped = Path(__file__).resolve().parents[1] / "checkpoints" / "keypoint"
+    shipped = shipped_part("keypoint")
+    assert shipped is not None, "checkpoints/keypoint (the released f) is missing"
     fixture = Path(__file__).resolve().parent / "fixtures" / "pbpose_heldout"
     card = json.loads((shipped / "release.json").read_text())
     policy = get_policy_class("iim_keypoint").from_pretrained(shipped).eval()
