@@ -111,7 +111,7 @@ def main(argv: list[str] | None = None) -> int:
     print(
         f"iim-quickstart: the whole IIM loop at a small size next to the oracle, in {args.output_dir}/ "
         "(f, one demonstration per trained bag, G, φ and the knot primitives trained briefly, then "
-        f"episodes on {', '.join(args.eval_bags)}); about 11 minutes on 2 cores, and a rerun skips what "
+        f"episodes on {', '.join(args.eval_bags)}); about 8 minutes on 2 cores, and a rerun skips what "
         "is done",
         flush=True,
     )
