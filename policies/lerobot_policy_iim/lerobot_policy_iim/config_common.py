@@ -290,14 +290,13 @@ class SingleFrameAdamWPresets(SingleFrameConfig):
     grad_clip_norm: float
     warmup_steps: int
     decay_steps: int
+    schedule_start_step: int
 
     def get_optimizer_preset(self) -> OptimizerConfig:
         pipeline = _training_pipeline(inspect.currentframe())
         if pipeline is not None and getattr(pipeline.dataset, "root", None) is not None:
             check_dataset_root(pipeline.dataset.root, _cli_source("dataset.root"))
         return AdamWConfig(lr=self.lr, weight_decay=self.weight_decay, grad_clip_norm=self.grad_clip_norm)
-
-    schedule_start_step: int
 
     def get_scheduler_preset(self) -> LRSchedulerConfig | None:
         if self.schedule_start_step < 0:
