@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 import torch
 from iim_experiments import table1
+from iim_experiments.rollout import FAILURE_STAGES
 from iim_experiments.table1.report import rate_text
 
 torch.set_num_threads(1)
@@ -29,7 +30,7 @@ REPO = Path(__file__).resolve().parents[1]
 @pytest.fixture(scope="module")
 def quick_run(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("table1")
-    argv = ["--quick", "--output-dir", str(out), "--rows", *ROWS, "--eval-bags", *BAGS]
+    argv = ["--quick", "--output-dir", str(out), "--rows", *ROWS, "--eval-bags", *BAGS, "--workers", "2"]
     assert table1.main(argv) == 0
     return out
 
@@ -41,7 +42,10 @@ def _episodes(out: Path, row: str) -> list[dict]:
 def test_every_stage_ran_and_the_parts_were_trained(quick_run: Path) -> None:
     stages = json.loads((quick_run / "stages.json").read_text())
     assert set(stages) == {"keypoint", "record", "annotate", "train", "evaluate"}
-    assert all(s["wall_s"] >= 0 for s in stages.values())
+    assert all(s["wall_s"] >= 0 and s["cpu_s"] >= 0 for s in stages.values())
+    # the episodes ran in the pool's processes: the stage's CPU time counts them, the waiting parent is idle
+    assert stages["evaluate"]["workers"] == 2
+    assert stages["evaluate"]["cpu_s"] >= 0.5 * stages["evaluate"]["wall_s"]
     assert table1.parts_for(ROWS) == {"keypoint", "gcn", "sam", "primitive"}  # DI, IIM: no VBE classifier
     for part in ("keypoint", "gcn", "sam", "primitive"):
         assert (quick_run / "parts" / part / "model.safetensors").stat().st_size > 0, part
@@ -105,8 +109,13 @@ def test_table_counts_are_the_episode_logs(quick_run: Path) -> None:
                 k, n = cell[metric]
                 rate = "-" if n == 0 else rate_text(k, n)  # its interval: test_table1_report.py
                 assert _md_cells(md, metric, labels[group])[row] == rate
+        for e in eps:  # a failure names the stage of FAILURE_STAGES it happened in, a success none
+            assert (e["failure"] == "") == e["success"]
+            assert e["success"] or e["failure"].split(":", 1)[0] in FAILURE_STAGES
         for e in full:
             assert 0 <= e["grasps"] <= 10
+            if e["adjusted"] and not e["success"]:  # lifted: it failed in the knot or the world broke
+                assert e["failure"].split(":", 1)[0] in ("knot 1", "knot 2", "health", "invalid action")
             assert isinstance(e["success"], bool) and isinstance(e["adjusted"], bool)
             assert len(e["steps"]) >= 1 and len(e["decision_ms"]) <= len(e["steps"])
     for e in _episodes(quick_run, "DI"):
@@ -131,6 +140,17 @@ def test_a_rerun_resumes_without_redoing_a_stage(quick_run: Path, capsys) -> Non
     for stage in ("keypoint", "record", "annotate", "train"):
         assert f"[{stage}] done before" in printed
     assert (quick_run / "eval" / "IIM.jsonl").read_text() == before  # no episode evaluated twice
+
+
+def test_report_only_rebuilds_the_table_from_the_episode_lines_alone(quick_run: Path, tmp_path: Path) -> None:
+    shutil.copytree(quick_run / "eval", tmp_path / "eval")
+    assert table1.main(["--report-only", "--output-dir", str(tmp_path), "--rows", *ROWS]) == 0
+    rebuilt = json.loads((tmp_path / "table1.json").read_text())["sim"]
+    ran = json.loads((quick_run / "table1.json").read_text())["sim"]
+    assert {row: rebuilt[row] for row in ROWS} == {row: ran[row] for row in ROWS}
+    assert not (tmp_path / "parts").exists() and not (tmp_path / "demos").exists()  # nothing ran
+    with pytest.raises(SystemExit, match="eval"):
+        table1.main(["--report-only", "--output-dir", str(tmp_path / "empty"), "--rows", *ROWS])
 
 
 def test_a_rerun_with_another_row_trains_only_the_part_it_adds(quick_run: Path, capsys) -> None:

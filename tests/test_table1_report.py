@@ -7,13 +7,21 @@ import json
 from pathlib import Path
 
 import pytest
+from iim_experiments.rollout import failure_reason
 from iim_experiments.table1.report import rate_text, summarize, wilson_interval, write_report
 from iim_experiments.table1.stages import Stages
 
 
-def _episode(row: str, task: str, bag: str, seed: int, success: bool, adjusted: bool, grasps: int) -> dict:
+def _episode(
+    row: str, task: str, bag: str, seed: int, success: bool, adjusted: bool, grasps: int,
+    stood: bool | None = None, failure: str | None = None,
+) -> dict:  # fmt: skip
+    stood = adjusted if stood is None else stood
+    if failure is None:
+        failure = "" if success else "knot 1: goal 40 mm from the back layer" if adjusted else "lift: missed"
     return {"row": row, "task": task, "bag": bag, "seed": seed, "success": success, "adjusted": adjusted,
-            "grasps": grasps, "steps": ["END"], "decision_ms": [], "progress": []}  # fmt: skip
+            "grasps": grasps, "steps": ["END"], "decision_ms": [], "progress": [], "stood": stood,
+            "failure": failure}  # fmt: skip
 
 
 def test_wilson_interval_matches_the_textbook_values() -> None:
@@ -56,3 +64,60 @@ def test_the_table_is_rebuilt_from_episode_lines(tmp_path: Path) -> None:
     assert "| FSR (sim) | grey (unlearned) | - | 50.0% (1/2) [9-91] |" in lines
     assert "| KSR (sim) | black, red, white | - | 75.0% (3/4) [30-95] |" in lines
     assert (tmp_path / "fig7_progress.png").exists() is False  # no IIM step logged progress
+
+
+def test_the_stage_decomposition_and_failures_are_counted(tmp_path: Path) -> None:
+    (tmp_path / "eval").mkdir()
+    # 10 whole-task episodes on white: 2 never stand, 1 stands but never ends, 7 stand and try the lift;
+    # of those 2 miss the lift and 5 are lifted; of the lifted, 1 misses knot 2, 4 knot.
+    eps = [_episode("IIM", "full", "white", s, False, False, 10, False, "never stood: 10") for s in range(2)]
+    eps += [_episode("IIM", "full", "white", 2, False, False, 10, True, "no end: 10 grasps")]
+    eps += [_episode("IIM", "full", "white", 3 + s, False, False, 4, True, "lift: misses") for s in range(2)]
+    eps += [_episode("IIM", "full", "white", 5, False, True, 3, True, "knot 2: bag fell")]
+    eps += [_episode("IIM", "full", "white", 6 + s, True, True, 2, True) for s in range(4)]
+    # a lift from a pose that never passed the standing check counts as lifted, not as stood
+    eps += [_episode("IIM", "full", "grey", 20, True, True, 1, False)]
+    eps += [_episode("IIM", "knot", "red", 30 + s, s < 2, False, 0, False, None if s < 2 else "knot 1: far")
+            for s in range(3)]  # fmt: skip
+    (tmp_path / "eval" / "IIM.jsonl").write_text("".join(json.dumps(e) + "\n" for e in eps))
+
+    table = summarize(tmp_path, ("IIM",))
+    c = table["IIM"]["trained"]
+    assert c["stood"] == (8, 10) and c["lifted|stood"] == (5, 8) and c["knotted|lifted"] == (4, 5)
+    assert c["ASR"] == (5, 10) and c["FSR"] == (4, 10) and c["KSR"] == (2, 3)
+    assert c["failures"] == {"invalid action": 0, "health": 0, "never stood": 2, "no end": 1, "lift": 2,
+                             "knot 1": 0, "knot 2": 1}  # fmt: skip
+    assert c["knot_failures"]["knot 1"] == 1 and sum(c["knot_failures"].values()) == 1
+    g = table["IIM"]["grey"]
+    assert g["stood"] == (0, 1) and g["lifted|stood"] == (0, 0) and g["knotted|lifted"] == (1, 1)
+
+    lines = write_report(tmp_path, ("IIM",), Stages(tmp_path)).splitlines()
+    assert ("| IIM | red, white | 80.0% (8/10) [49-94] | 62.5% (5/8) [31-86] | 80.0% (4/5) [38-96] | "
+            "never stood 2/0, no end 1/0, lift 2/0, knot 1 0/1, knot 2 1/0 |") in lines  # fmt: skip
+    assert "| IIM | grey (unlearned) | 0.0% (0/1) [0-79] | - | 100.0% (1/1) [21-100] | none |" in lines
+
+    (tmp_path / "eval" / "IIM.jsonl").write_text(json.dumps({**eps[0], "failure": "timeout: 3"}) + "\n")
+    with pytest.raises(ValueError, match="'timeout'"):
+        summarize(tmp_path, ("IIM",))
+
+
+def test_failure_reasons_name_the_stage_from_the_envs_info() -> None:
+    base = {"unstable": False, "filler_out": False, "off_table": False, "health_notes": [], "grasps": 10,
+            "standing_reason": "mouth 3 cm above the bottom (needs 8 cm)", "primitive": "P1"}  # fmt: skip
+    assert failure_reason(base, stood=False) == (
+        "never stood: 10 grasps used, last check: mouth 3 cm above the bottom (needs 8 cm)"
+    )
+    assert failure_reason(base, stood=True).startswith("no end: 10 grasps used")
+    lift = {**base, "primitive": "END", "grasps": 3,
+            "insert_and_lift": {"success": False, "reason": "left gripper misses the ring"}}  # fmt: skip
+    assert failure_reason(lift, stood=True) == "lift: left gripper misses the ring"
+    knot1 = {**base, "primitive": "KNOT1", "knot": {"success": False, "goal_distance": 0.0412}}
+    assert failure_reason(knot1, stood=True) == "knot 1: goal 41 mm from the back layer of the left handle"
+    knot2 = {**base, "primitive": "KNOT2", "knot": {"success": False, "goal_distance": 0.01}}
+    assert failure_reason(knot2, stood=True) == "knot 2: goal 10 mm from the front layer of the right handle"
+    knot2["knot"]["bag_min_z"] = 0.002
+    assert failure_reason(knot2, stood=True) == "knot 2: the bag fell to 0.002 m after the pull"
+    broken = {**lift, "unstable": True, "health_notes": ["solver diverged"]}
+    assert failure_reason(broken, stood=True) == "health: solver diverged"
+    refused = {**base, "primitive": "KNOT1", "invalid_action": "action kind KNOT1 is not allowed here"}
+    assert failure_reason(refused, stood=False).startswith("invalid action: action kind KNOT1")

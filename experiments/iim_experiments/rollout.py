@@ -31,6 +31,8 @@ class Episode:
     filler_outside: float = 0.0  # m, the farthest the filler poked out through the film (``Health``)
     progress: list[list[float]] = field(default_factory=list)  # the policy's task progress per decision
     decision_ms: list[dict[str, float]] = field(default_factory=list)  # the policy's time per part
+    stood: bool = False  # the bag was in the standing pose at some point of the adjusting stage
+    failure: str = ""  # why the episode failed, "<stage>: <detail>" (``failure_reason``); "" on success
 
     def log(self) -> dict[str, Any]:
         """The episode's record in ``eval/<row>.jsonl`` (without frames)."""
@@ -43,6 +45,8 @@ class Episode:
             "success": self.success,
             "grasps": self.grasps,
             "health": self.health,
+            "stood": self.stood,
+            "failure": self.failure,
         }
 
 
@@ -108,6 +112,7 @@ def run_episode(
     ep = Episode(variant, seed)
     obs, info = env.reset(seed=seed)
     actor.reset()
+    ep.stood = bool(info["standing"]) and env.unwrapped.task != "knot"
     if snapshot is not None:
         ep.frames.append(snapshot(env, obs))
     done = False
@@ -120,6 +125,8 @@ def run_episode(
         obs, _, term, trunc, info = env.step(a)
         done = term or trunc
         ep.steps.append(info["primitive"] + ("!" if info.get("invalid_action") else ""))
+        if info["primitive"] in ("P1", "P2") and not info.get("invalid_action"):
+            ep.stood |= bool(info["standing"])
         if "insert_and_lift" in info:
             ep.adjusted = bool(info["insert_and_lift"]["success"])
         if snapshot is not None:
@@ -130,7 +137,35 @@ def run_episode(
         ep.adjusted = ep.success
     ep.health = info["health_notes"]
     ep.filler_outside = float(info.get("filler_outside_m", 0.0))
+    ep.failure = "" if ep.success else failure_reason(info, ep.stood)
     return ep
+
+
+FAILURE_STAGES = ("invalid action", "health", "never stood", "no end", "lift", "knot 1", "knot 2")
+
+
+def failure_reason(info: dict[str, Any], stood: bool) -> str:
+    """Why an episode failed, from the env's info of its last step: ``"<stage>: <detail>"`` with the stage
+    one of ``FAILURE_STAGES`` (the failure breakdown counts stages; the detail says what went wrong there).
+    ``never stood`` and ``no end``: the grasp budget ran out with the bag never standing, or standing at
+    some point but no insert-and-lift called."""
+    if info.get("invalid_action"):
+        return f"invalid action: {info['invalid_action']}"
+    if info["unstable"] or info["filler_out"] or info["off_table"]:
+        return "health: " + ("; ".join(info["health_notes"]) or "unhealthy world")
+    if "insert_and_lift" in info:
+        return f"lift: {info['insert_and_lift']['reason'] or 'not lifted'}"
+    if "knot" in info:
+        res = info["knot"]
+        mm = f"{1000 * res['goal_distance']:.0f} mm"
+        if info["primitive"] == "KNOT1":
+            return f"knot 1: goal {mm} from the back layer of the left handle"
+        if "bag_min_z" not in res:  # action 2 missed its layer; the pull never ran
+            return f"knot 2: goal {mm} from the front layer of the right handle"
+        return f"knot 2: the bag fell to {res['bag_min_z']:.3f} m after the pull"
+    if stood:
+        return f"no end: {info['grasps']} grasps used, the bag stood at some point but no lift was tried"
+    return f"never stood: {info['grasps']} grasps used, last check: {info['standing_reason']}"
 
 
 def run_expert_episode(env: Any, variant: str, seed: int, record: bool = False) -> Episode:

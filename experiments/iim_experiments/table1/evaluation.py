@@ -1,9 +1,11 @@
-"""Table 1's stage 5: every row on seeded whole-task and knot-task episodes, logged to ``eval/<row>.jsonl``
-as they finish (a rerun continues where a run stopped)."""
+"""Table 1's stage 5: every row on seeded whole-task and knot-task episodes, run on worker processes and
+logged to ``eval/<row>.jsonl`` as they finish (a rerun continues where a run stopped)."""
 
 from __future__ import annotations
 
 import json
+import multiprocessing
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 from typing import Any
 
@@ -53,12 +55,59 @@ def eval_jobs(size: Size, rows: tuple[str, ...], bags: tuple[str, ...]) -> list[
     return jobs
 
 
-def stage_evaluate(out: Path, size: Size, rows: tuple[str, ...], bags: tuple[str, ...]) -> None:
-    """Run the episodes ``eval/`` lacks; the first whole-task IIM episode also writes ``iim_episode.png``."""
-    import gymnasium as gym
+class _EpisodeRunner:
+    """One process's policies and envs, made on first use and kept for the episodes that follow."""
 
-    import iim_lerobot.envs  # noqa: F401  (registers the gym ids)
+    def __init__(self, out: Path) -> None:
+        import iim_lerobot.envs  # noqa: F401  (registers the gym ids)
 
+        self.out = out
+        self.actors: dict[str, PolicyActor] = {}
+        self.envs: dict[tuple[str, str], Any] = {}
+
+    def __call__(self, row: str, task: str, bag: str, seed: int, strip: Path | None) -> dict:
+        import gymnasium as gym
+
+        if row not in self.actors:
+            self.actors[row] = PolicyActor(make_row_policy(row, self.out))
+        if (task, bag) not in self.envs:
+            env_id = "iim/PlasticBag-v0" if task == "full" else "iim/PlasticBagKnot-v0"
+            self.envs[task, bag] = gym.make(env_id, bag=bag)
+        env, actor = self.envs[task, bag], self.actors[row]
+        ep = run_episode(env, actor, seed, bag, snapshot=observation_snapshot if strip is not None else None)
+        if strip is not None:
+            write_strip(strip, ep)
+        return {**ep.log(), "row": row, "task": task, "bag": bag}
+
+    def close(self) -> None:
+        for e in self.envs.values():
+            e.close()
+
+
+_RUNNER: _EpisodeRunner | None = None
+
+
+def _init_worker(out: Path) -> None:
+    import torch
+
+    global _RUNNER
+    torch.set_num_threads(1)  # one core per worker: more threads than cores made torch several times slower
+    _RUNNER = _EpisodeRunner(out)
+
+
+def _run_in_worker(job: tuple[str, str, str, int], strip: Path | None) -> dict:
+    assert _RUNNER is not None, "_init_worker did not run in this process"
+    return _RUNNER(*job, strip)
+
+
+def stage_evaluate(
+    out: Path, size: Size, rows: tuple[str, ...], bags: tuple[str, ...], workers: int = 1
+) -> None:
+    """Run the episodes ``eval/`` lacks, on ``workers`` processes (a ``ProcessPoolExecutor``; 1 runs them
+    here). Each episode's line is appended as it finishes, in whatever order they finish; the first
+    whole-task IIM episode also writes ``iim_episode.png``."""
+    if workers < 1:
+        raise ValueError(f"stage_evaluate needs workers >= 1, got workers={workers}")
     (out / "eval").mkdir(parents=True, exist_ok=True)
     done = set()
     for row in rows:
@@ -68,20 +117,29 @@ def stage_evaluate(out: Path, size: Size, rows: tuple[str, ...], bags: tuple[str
                 e = json.loads(line)
                 done.add((row, e["task"], e["bag"], e["seed"]))
     todo = [j for j in eval_jobs(size, rows, bags) if j not in done]
-    actors: dict[str, PolicyActor] = {}
-    envs: dict[tuple[str, str], Any] = {}
     strip_path = out / "iim_episode.png"
-    for row, task, bag, seed in tqdm(todo, desc="evaluate", unit="ep"):
-        if row not in actors:
-            actors[row] = PolicyActor(make_row_policy(row, out))
-        key = (task, bag)
-        if key not in envs:
-            envs[key] = gym.make("iim/PlasticBag-v0" if task == "full" else "iim/PlasticBagKnot-v0", bag=bag)
-        record = row == "IIM" and task == "full" and not strip_path.exists()
-        ep = run_episode(envs[key], actors[row], seed, bag, snapshot=observation_snapshot if record else None)
-        if record:
-            write_strip(strip_path, ep)
-        with open(out / "eval" / f"{row}.jsonl", "a") as f:
-            f.write(json.dumps({**ep.log(), "row": row, "task": task, "bag": bag}) + "\n")
-    for e in envs.values():
-        e.close()
+    first_iim = next((j for j in todo if j[0] == "IIM" and j[1] == "full"), None)
+
+    def strip_for(job: tuple[str, str, str, int]) -> Path | None:
+        return strip_path if job == first_iim and not strip_path.exists() else None
+
+    def log(e: dict) -> None:
+        with open(out / "eval" / f"{e['row']}.jsonl", "a") as f:
+            f.write(json.dumps(e) + "\n")
+
+    progress = tqdm(total=len(todo), desc="evaluate", unit="ep")
+    if workers == 1 or len(todo) <= 1:
+        runner = _EpisodeRunner(out)
+        for job in todo:
+            log(runner(*job, strip_for(job)))
+            progress.update()
+        runner.close()
+    else:
+        # spawn, not fork: a forked child would share the parent's MuJoCo GL context and torch threads
+        ctx = multiprocessing.get_context("spawn")
+        with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker, initargs=(out,)) as pool:
+            futures = [pool.submit(_run_in_worker, job, strip_for(job)) for job in todo]
+            for fut in as_completed(futures):
+                log(fut.result())
+                progress.update()
+    progress.close()

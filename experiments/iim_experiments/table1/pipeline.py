@@ -20,10 +20,13 @@ parts they add, one with more demonstrations records them; delete a part's or a 
 5. ``evaluate``: every row (DI, RP, VBE-S, VBE-T, HKT, IIM, and ``iim_oracle`` as the upper bound) on
    ``--episodes`` whole-task episodes per trained bag and ``--grey-episodes`` on ``grey`` (ASR, FSR), and
    knot-task episodes from the in-air stage for the rows whose knot differs (HKT, IIM, oracle: KSR).
-   Episodes go to ``eval/<row>.jsonl`` as they finish; a rerun continues where it stopped.
+   Episodes run on ``--workers`` processes and go to ``eval/<row>.jsonl`` as they finish, each with its
+   outcome, whether the bag stood, and the stage it failed in; a rerun continues where it stopped.
 6. ``report``: ``table1.md`` / ``table1.json`` in Table 1's layout beside the paper's real-robot numbers,
    ``fig7_progress.png`` (G's task progress over the grasp steps of IIM episodes, mean and spread) and
    ``iim_episode.png`` (a strip of one IIM episode).
+
+``--report-only`` runs nothing and rebuilds stage 6 from the episode lines alone.
 
 ``--quick`` sizes everything down to CI time; the default size is the paper's (100 demonstrations per bag,
 60 + 20 evaluated whole-task episodes per row, 60 + 20 knot-task ones for KSR) and takes hours on one core.
@@ -52,6 +55,7 @@ from iim_experiments.table1.stages import (  # noqa: E402
     TRAINED_BAGS,
     Size,
     Stages,
+    cpu_seconds,
     needs_recording,
     recorded_episodes,
 )
@@ -74,6 +78,17 @@ def build_parser() -> argparse.ArgumentParser:
         help="bags the rows are evaluated on",
     )
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument(
+        "--report-only",
+        action="store_true",
+        help="run nothing: rebuild table1.md/json and Fig. 7 from --output-dir's eval/<row>.jsonl",
+    )
+    ap.add_argument(
+        "--workers",
+        type=int,
+        default=min(2, os.cpu_count() or 1),
+        help="processes the evaluated episodes run on (default: 2, or 1 on a one-core machine)",
+    )
     for f in Size.__dataclass_fields__:
         ap.add_argument(f"--{f.replace('_', '-')}", type=int, default=None, help=f"override the size's {f}")
     return ap
@@ -89,17 +104,24 @@ def main(argv: list[str] | None = None) -> int:
         **{k: (getattr(args, k) if getattr(args, k) is not None else v) for k, v in asdict(size).items()}
     )
     out = args.output_dir
+    rows = tuple(args.rows)
+    if args.report_only:
+        if not (out / "eval").is_dir():
+            raise SystemExit(f"--report-only: {out / 'eval'} does not exist (no episode lines to build from)")
+        print(write_report(out, rows, Stages(out)))
+        print(f"written: {out / 'table1.md'}, {out / 'table1.json'}, {out / 'fig7_progress.png'}")
+        return 0
     out.mkdir(parents=True, exist_ok=True)
     stages = Stages(out)
-    rows = tuple(args.rows)
 
     def run(name: str, fn: Any, covers: dict[str, Any] | None = None) -> None:
         if stages.done(name, covers):
             print(f"[{name}] done before ({stages.data[name]['wall_s']} s), skipped")
             return
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), cpu_seconds()
         result = fn()
-        stages.mark(name, time.perf_counter() - t0, covers, **(result if isinstance(result, dict) else {}))
+        wall, cpu = time.perf_counter() - t0, cpu_seconds() - c0
+        stages.mark(name, wall, covers, cpu_s=cpu, **(result if isinstance(result, dict) else {}))
         print(f"[{name}] {stages.data[name]['wall_s']} s")
 
     kp_path = out / "parts" / "keypoint"
@@ -142,14 +164,15 @@ def main(argv: list[str] | None = None) -> int:
 
     run("annotate", annotate, {"demos": size.demos})
     run("train", lambda: stage_train(out, size, args.seed, rows), {"parts": sorted(parts_for(rows))})
-    t0 = time.perf_counter()
-    stage_evaluate(out, size, rows, tuple(args.eval_bags))
-    stages.mark("evaluate", time.perf_counter() - t0)
+    t0, c0 = time.perf_counter(), cpu_seconds()
+    stage_evaluate(out, size, rows, tuple(args.eval_bags), args.workers)
+    stages.mark("evaluate", time.perf_counter() - t0, cpu_s=cpu_seconds() - c0, workers=args.workers)
     text = write_report(out, rows, stages)
     print(
         "\nTable 1 in simulation (rows as in the paper; 'paper, real' are the paper's real-robot numbers)\n"
     )
     print(text)
-    print("\nstage wall times (s): " + ", ".join(f"{k} {v['wall_s']}" for k, v in stages.data.items()))
+    times = ", ".join(f"{k} {v['wall_s']} / {v.get('cpu_s', 0.0)}" for k, v in stages.data.items())
+    print(f"\nstage wall / CPU times (s): {times}")
     print(f"written: {out / 'table1.md'}, {out / 'fig7_progress.png'}, {out / 'iim_episode.png'}")
     return 0

@@ -9,6 +9,7 @@ from typing import Any
 
 import numpy as np
 
+from iim_experiments.rollout import FAILURE_STAGES
 from iim_experiments.table1.stages import HELD_OUT_BAG, TRAINED_BAGS, Stages
 
 # Table 1 of the paper (real robot): (successes, attempts) on the three trained bags and on grey.
@@ -46,9 +47,25 @@ def group_label(bags_ran: list[str], group: str) -> str:
     return f"{ran} (unlearned)" if group == "grey" else ran
 
 
+def failure_counts(episodes: list[dict]) -> dict[str, int]:
+    """Failed episodes per stage of ``FAILURE_STAGES`` (the part of an episode's ``failure`` before ':')."""
+    counts = dict.fromkeys(FAILURE_STAGES, 0)
+    for e in episodes:
+        if not e["success"]:
+            stage = e["failure"].split(":", 1)[0]
+            if stage not in counts:
+                raise ValueError(f"episode seed={e['seed']} bag={e['bag']}: failure stage {stage!r} is not "
+                                 f"one of {FAILURE_STAGES}")  # fmt: skip
+            counts[stage] += 1
+    return counts
+
+
 def summarize(out: Path, rows: tuple[str, ...]) -> dict:
-    """Per row and bag group (``trained``, ``grey``): the bags its episodes ran, (successes, episodes) of
-    ASR, KSR and FSR and the mean grasps of the whole-task episodes, counted from ``eval/<row>.jsonl``."""
+    """Per row and bag group (``trained``, ``grey``), counted from ``eval/<row>.jsonl``: the bags its
+    episodes ran; (successes, episodes) of ASR, KSR and FSR; the whole task decomposed into its stages
+    (``stood``: the bag stood within the grasp budget; ``lifted|stood``: lifted among those that stood;
+    ``knotted|lifted``: knotted among the lifted ones); the failed episodes per stage (``failures``, of the
+    whole task; ``knot_failures`` of the knot task) and the mean grasps of the whole-task episodes."""
     table: dict[str, dict] = {}
     for row in rows:
         path = out / "eval" / f"{row}.jsonl"
@@ -57,11 +74,18 @@ def summarize(out: Path, rows: tuple[str, ...]) -> dict:
         for group, bags in (("trained", TRAINED_BAGS), ("grey", (HELD_OUT_BAG,))):
             full = [e for e in eps if e["task"] == "full" and e["bag"] in bags]
             knot = [e for e in eps if e["task"] == "knot" and e["bag"] in bags]
+            stood = [e for e in full if e["stood"]]
+            lifted = [e for e in full if e["adjusted"]]
             cell[group] = {
                 "bags": sorted({e["bag"] for e in full + knot}),
                 "ASR": (sum(e["adjusted"] for e in full), len(full)),
                 "KSR": (sum(e["success"] for e in knot), len(knot)),
                 "FSR": (sum(e["success"] for e in full), len(full)),
+                "stood": (len(stood), len(full)),
+                "lifted|stood": (sum(e["adjusted"] for e in stood), len(stood)),
+                "knotted|lifted": (sum(e["success"] for e in lifted), len(lifted)),
+                "failures": failure_counts(full),
+                "knot_failures": failure_counts(knot),
                 "grasps": float(np.mean([e["grasps"] for e in full])) if full else None,
             }
         table[row] = cell
@@ -83,6 +107,7 @@ def write_report(out: Path, rows: tuple[str, ...], stages: Stages) -> str:
             lines.append(f"| {metric} (paper, real) | {paper_labels[group]} | " + " | ".join(paper) + " |")
     lines.append("")
     lines.append("Each rate: (successes/episodes) [Wilson 95 % interval, in percent].")
+    lines += ["", *stage_table(table, rows)]
     text = "\n".join(lines)
     (out / "table1.md").write_text(text + "\n")
     (out / "table1.json").write_text(
@@ -90,6 +115,28 @@ def write_report(out: Path, rows: tuple[str, ...], stages: Stages) -> str:
     )
     fig7(out)
     return text
+
+
+def stage_table(table: dict, rows: tuple[str, ...]) -> list[str]:
+    """The whole task decomposed per row and group (Markdown lines): each stage's rate given the one
+    before, and the failed episodes counted by the stage they failed in."""
+    lines = [
+        "Whole task by stage, and where episodes failed (whole task; knot task after '/'):",
+        "",
+        "| row | bags | stood | lifted given stood | knotted given lifted | failures |",
+        "|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        for group in ("trained", "grey"):
+            c = table[r][group]
+            if not c["FSR"][1] and not c["KSR"][1]:
+                continue
+            fails = [f"{k} {c['failures'][k]}" + (f"/{c['knot_failures'][k]}" if c["KSR"][1] else "")
+                     for k in FAILURE_STAGES if c["failures"][k] or c["knot_failures"][k]]  # fmt: skip
+            stages = [rate_text(*c[k]) for k in ("stood", "lifted|stood", "knotted|lifted")]
+            lines.append(f"| {r} | {group_label(c['bags'], group)} | " + " | ".join(stages)
+                         + f" | {', '.join(fails) or 'none'} |")  # fmt: skip
+    return lines
 
 
 def fig7(out: Path) -> None:

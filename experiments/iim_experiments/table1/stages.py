@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import shutil
 from dataclasses import dataclass
 from pathlib import Path
@@ -75,15 +76,30 @@ class Stages:
                 return False
         return True
 
-    def mark(self, name: str, wall_s: float, covers: dict[str, Any] | None = None, **extra: Any) -> None:
+    def mark(
+        self, name: str, wall_s: float, covers: dict[str, Any] | None = None, cpu_s: float = 0.0, **extra: Any
+    ) -> None:
         """Record a stage's run. When it ran before, the earlier record's entries are kept under the new
-        ones and the wall times add up (the time spent in the stage over all runs)."""
+        ones and the wall and CPU times add up (the time spent in the stage over all runs; ``cpu_s`` counts
+        the worker processes too, see ``cpu_seconds``)."""
         old = self.data.get(name, {})
-        rec = {**old, **extra, "wall_s": round(old.get("wall_s", 0.0) + wall_s, 1)}
+        rec = {
+            **old,
+            **extra,
+            "wall_s": round(old.get("wall_s", 0.0) + wall_s, 1),
+            "cpu_s": round(old.get("cpu_s", 0.0) + cpu_s, 1),
+        }
         if covers is not None:
             rec["covers"] = covers
         self.data[name] = rec
         self.path.write_text(json.dumps(self.data, indent=2))
+
+
+def cpu_seconds() -> float:
+    """CPU time of this process and of its finished child processes (user + system): a stage's difference
+    of it is the stage's CPU cost, its worker pool's included once the pool has shut down."""
+    t = os.times()
+    return t.user + t.system + t.children_user + t.children_system
 
 
 def recorded_episodes(root: Path) -> int:
