@@ -373,3 +373,27 @@ def test_end_step_skeleton_error_ignores_mirror_labellings() -> None:
     shifted[:10] = np.nan  # an untriangulated keypoint is left out, not counted as 0 or inf
     assert skeleton_error_mm(shifted, truth) == pytest.approx(5.0)
     assert skeleton_error_mm(np.full((19, 3), np.nan), truth) == np.inf
+
+
+def test_end_step_ring_errors_are_distances_and_angles_under_the_best_pairing() -> None:
+    from iim_experiments.end_step import ring_errors, ring_point_error_mm
+
+    from iim_lerobot.task.skeleton import LEFT_RING, RIGHT_RING, SYMMETRY_PERMUTATIONS
+
+    truth = np.random.default_rng(1).normal(0.0, 0.1, (19, 3))
+    points = truth[list(SYMMETRY_PERMUTATIONS["both"])].copy()
+    points[list(LEFT_RING)] += [0.0, 0.0, 0.012]  # labelled as the mirror, left ring points 12 mm high
+    points[list(RIGHT_RING[:3])] += [0.0, 0.02, 0.0]  # and three right ring points 20 mm off
+    assert ring_point_error_mm(points, truth) == pytest.approx(12.0)  # median of 6 x 12, 3 x 20, 3 x 0
+    points[list(RIGHT_RING)] = (
+        np.nan
+    )  # a lost ring counts as far, not as absent: the median is then 12 or worse
+    assert ring_point_error_mm(points, truth) >= 12.0
+
+    tilt = np.radians(20.0)
+    exact = {"left": (np.array([0.0, 0.1, 0.3]), np.array([1.0, 0.0, 0.0])),
+             "right": (np.array([0.0, -0.1, 0.3]), np.array([-1.0, 0.0, 0.0]))}  # fmt: skip
+    plan = {"left": (exact["right"][0] + [0.0, 0.0, 0.008], 2.0 * exact["right"][1]),  # arms swapped
+            "right": (exact["left"][0] + [0.003, 0.004, 0.0], [np.cos(tilt), np.sin(tilt), 0.0])}  # fmt: skip
+    mm, deg = ring_errors(plan, exact)
+    assert mm == pytest.approx(8.0) and deg == pytest.approx(20.0)

@@ -121,3 +121,17 @@ def test_failure_reasons_name_the_stage_from_the_envs_info() -> None:
     assert failure_reason(broken, stood=True) == "health: solver diverged"
     refused = {**base, "primitive": "KNOT1", "invalid_action": "action kind KNOT1 is not allowed here"}
     assert failure_reason(refused, stood=False).startswith("invalid action: action kind KNOT1")
+
+
+def test_an_episode_prints_its_outcome_or_the_stage_it_failed_in() -> None:
+    from iim_experiments.table1.evaluation import episode_line
+
+    lift = _episode(
+        "IIM", "full", "grey", 100003, False, False, 4, True, "lift: left gripper misses the ring"
+    )
+    assert (
+        episode_line(lift)
+        == "    IIM full grey  seed 100003: failed at lift: left gripper misses the ring, 4 grasps"
+    )
+    knot = _episode("oracle", "knot", "white", 100000, True, False, 0)
+    assert episode_line(knot) == " oracle knot white seed 100000: knotted"

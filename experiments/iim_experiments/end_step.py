@@ -34,18 +34,54 @@ import numpy as np  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
 
-def skeleton_error_mm(points: np.ndarray, truth: np.ndarray) -> float:
-    """Mean distance (mm) of a (19, 3) skeleton to the true one under the best of the four mirror labellings;
-    keypoints the triangulation left non-finite are skipped (inf when none is finite)."""
+def labelled_distances(points: np.ndarray, truth: np.ndarray) -> np.ndarray:
+    """Per-keypoint distances (m) of a (19, 3) skeleton to the true one under the best of the four mirror
+    labellings (the one with the smallest mean over the finite points; a front/back or left/right swap is
+    not an error the end step cares about). Points the triangulation left non-finite stay inf."""
     from iim_lerobot.task.skeleton import SYMMETRY_NAMES, SYMMETRY_PERMUTATIONS
 
-    best = np.inf
+    best, best_mean = np.full(len(points), np.inf), np.inf
     for name in SYMMETRY_NAMES:
         d = np.linalg.norm(points - truth[list(SYMMETRY_PERMUTATIONS[name])], axis=1)
-        d = d[np.isfinite(d)]
-        if d.size:
-            best = min(best, float(d.mean()) * 1000.0)
+        finite = d[np.isfinite(d)]
+        if finite.size and finite.mean() < best_mean:
+            best, best_mean = np.where(np.isfinite(d), d, np.inf), float(finite.mean())
     return best
+
+
+def skeleton_error_mm(points: np.ndarray, truth: np.ndarray) -> float:
+    """Mean distance (mm) of a (19, 3) skeleton to the true one under the best mirror labelling; keypoints
+    the triangulation left non-finite are skipped (inf when none is finite)."""
+    d = labelled_distances(points, truth)
+    d = d[np.isfinite(d)]
+    return float(d.mean()) * 1000.0 if d.size else np.inf
+
+
+def ring_point_error_mm(points: np.ndarray, truth: np.ndarray) -> float:
+    """Median distance (mm) of the 12 ring points to the true ones, in the skeleton's best mirror labelling
+    (a ring point the triangulation lost counts as infinitely far)."""
+    from iim_lerobot.task.skeleton import LEFT_RING, RIGHT_RING
+
+    return float(np.median(labelled_distances(points, truth)[[*LEFT_RING, *RIGHT_RING]])) * 1000.0
+
+
+def ring_errors(plan: dict, exact: dict) -> tuple[float, float]:
+    """A plan's rings against the plan from the exact keypoints: (the farther ring centre's distance in mm,
+    the larger angle between insertion directions in degrees), the rings paired by whichever of the two arm
+    assignments has the nearer centres (which arm takes which ring is a labelling, not an error)."""
+    arms = sorted(plan)
+    best = (np.inf, np.inf, np.inf)
+    for pairing in (arms, arms[::-1]):
+        pairs = list(zip(arms, pairing, strict=True))
+        d = [float(np.linalg.norm(plan[a][0] - exact[b][0])) for a, b in pairs]
+        unit = [
+            (plan[a][1] / np.linalg.norm(plan[a][1]), exact[b][1] / np.linalg.norm(exact[b][1]))
+            for a, b in pairs
+        ]
+        angle = [float(np.degrees(np.arccos(np.clip(np.dot(u, v), -1.0, 1.0)))) for u, v in unit]
+        if sum(d) < best[0]:
+            best = (sum(d), 1000.0 * max(d), max(angle))
+    return best[1], best[2]
 
 
 def sim_robot(variant: str) -> Any:
@@ -103,9 +139,12 @@ def measure(
         cams = side_calibrations(tuple(images.shape[1:3]), len(names))
         cals = [cams[n] for n in names]
         rec: dict[str, Any] = {"bag": variant, "seed": seed}
+        plans: dict[str, np.ndarray | None] = {}
         for h in normals:
             vec, info = plan_end_step(keypoints, cals, h, images=images)
+            plans[h] = vec
             rec.setdefault("skeleton_error_mm", round(skeleton_error_mm(info["points"], truth), 1))
+            rec.setdefault("ring_point_error_mm", round(ring_point_error_mm(info["points"], truth), 1))
             w.restore(snap)
             rec[f"lifted_{h}"] = bool(vec is not None and w.insert_and_lift(decode(vec).rings())["success"])
             rec[f"reason_{h}"] = info["end_reason"]
@@ -116,8 +155,20 @@ def measure(
         act, _ = end_action_from_skeleton(truth, normal=exact)
         w.restore(snap)
         rec["lifted_exact"] = bool(act is not None and w.insert_and_lift(act.rings())["success"])
+        for h in normals:  # each plan's rings against the exact keypoints' plan by the same rule
+            ref = (
+                end_action_from_skeleton(truth, normal=h)[0] if h in SKELETON_NORMALS and h != exact else act
+            )
+            if plans[h] is not None and ref is not None:
+                mm, deg = ring_errors(decode(plans[h]).rings(), ref.rings())
+                rec[f"ring_centre_error_mm_{h}"], rec[f"normal_error_deg_{h}"] = round(mm, 1), round(deg, 1)
         records.append(rec)
     return records
+
+
+def median_text(values: list[float], unit: str) -> str:
+    """'median X unit' of the values, or 'none' without any."""
+    return f"median {np.median(values):.0f} {unit}" if values else "none"
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -169,8 +220,14 @@ def main(argv: list[str] | None = None) -> int:
         print(
             f"{v:6s}: {n} end states; lifted from f's skeleton: {lifts}; from the exact keypoints "
             f"{sum(r['lifted_exact'] for r in recs)}/{n}; skeleton error median "
-            f"{np.median(err) if err else float('nan'):.0f} mm (best mirror labelling)"
+            f"{np.median(err) if err else float('nan'):.0f} mm (best mirror labelling); ring points "
+            f"{median_text([r['ring_point_error_mm'] for r in recs], 'mm')}"
         )
+        for h in normals:  # medians over the states that had a plan; the farther ring and the larger angle
+            c = [r[f"ring_centre_error_mm_{h}"] for r in recs if f"ring_centre_error_mm_{h}" in r]
+            a = [r[f"normal_error_deg_{h}"] for r in recs if f"normal_error_deg_{h}" in r]
+            print(f"        {h} plan against the exact keypoints' ({len(c)}/{n} planned): ring centre "
+                  f"{median_text(c, 'mm')}, insertion direction {median_text(a, 'deg')}")  # fmt: skip
         if robot is not None:
             for h in normals:
                 how = [r[f"robot_{h}"] for r in recs]

@@ -55,6 +55,13 @@ def eval_jobs(size: Size, rows: tuple[str, ...], bags: tuple[str, ...]) -> list[
     return jobs
 
 
+def episode_line(e: dict) -> str:
+    """One finished episode as the run prints it: row, task, bag, seed, and its outcome or failure."""
+    what = "knotted" if e["success"] else f"failed at {e['failure']}"
+    grasps = f", {e['grasps']} grasps" if e["task"] == "full" else ""
+    return f"{e['row']:>7s} {e['task']:4s} {e['bag']:5s} seed {e['seed']}: {what}{grasps}"
+
+
 class _EpisodeRunner:
     """One process's policies and envs, made on first use and kept for the episodes that follow."""
 
@@ -126,6 +133,7 @@ def stage_evaluate(
     def log(e: dict) -> None:
         with open(out / "eval" / f"{e['row']}.jsonl", "a") as f:
             f.write(json.dumps(e) + "\n")
+        progress.write(episode_line(e))
 
     progress = tqdm(total=len(todo), desc="evaluate", unit="ep")
     if workers == 1 or len(todo) <= 1:
