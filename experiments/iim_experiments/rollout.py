@@ -31,6 +31,7 @@ class Episode:
     filler_outside: float = 0.0  # m, the farthest the filler poked out through the film (``Health``)
     progress: list[list[float]] = field(default_factory=list)  # the policy's task progress per decision
     decision_ms: list[dict[str, float]] = field(default_factory=list)  # the policy's time per part
+    keypoints: list[np.ndarray | None] = field(default_factory=list)  # per decision: side_00 (19, 3) or None
     stood: bool = False  # the bag was in the standing pose at some point of the adjusting stage
     failure: str = ""  # why the episode failed, "<stage>: <detail>" (``failure_reason``); "" on success
 
@@ -120,6 +121,8 @@ def run_episode(
         a, decision = actor.act(obs)
         if decision.get("progress") is not None:
             ep.progress.append([float(p) for p in decision["progress"]])
+        kp = decision.get("keypoints")
+        ep.keypoints.append(None if kp is None else np.asarray(kp)[0])
         if "ms" in decision:
             ep.decision_ms.append({k: round(v, 1) for k, v in decision["ms"].items()})
         obs, _, term, trunc, info = env.step(a)
@@ -200,24 +203,42 @@ def keypoint_snapshot(env: Any, obs: dict[str, Any] | None = None, side: str = "
 
 
 def observation_snapshot(env: Any, obs: dict[str, Any]) -> np.ndarray:
-    """Top view (scaled to the side view's height) beside ``side_00``, both as the policy observed them."""
+    """Top view (scaled to the side view's height) beside ``side_00``, both as the policy observed them
+    (``side_00`` last: ``write_strip`` draws the policy's keypoints on its right-most part)."""
     top = obs["pixels"]["top"]
     side = obs["pixels"]["side_00"].copy()
     top = cv2.resize(top, (side.shape[0] * top.shape[1] // top.shape[0], side.shape[0]))
     return np.concatenate([top, side], axis=1)
 
 
-def strip(frames: list[np.ndarray], labels: list[str]) -> np.ndarray:
-    """The frames stacked top to bottom, each with its label."""
+def strip(frames: list[np.ndarray], labels: list[str], title: str = "") -> np.ndarray:
+    """The frames stacked top to bottom, each with its label, under a ``title`` bar when one is given."""
     tiles = []
     for f, lab in zip(frames, labels, strict=True):
         f = f.copy()
         cv2.putText(f, lab, (4, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1, cv2.LINE_AA)
         tiles.append(f)
+    if title:
+        bar = np.zeros((22, tiles[0].shape[1], 3), np.uint8)
+        cv2.putText(bar, title, (4, 15), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1, cv2.LINE_AA)
+        tiles.insert(0, bar)
     return np.concatenate(tiles, axis=0)
 
 
-def write_strip(path: Any, ep: Episode) -> None:
-    """``ep``'s frames as one PNG strip labelled ``drop``, ``1: <primitive>``, ..."""
+def outcome_text(ep: Episode, row: str = "") -> str:
+    """An episode's outcome in words: knotted, or the stage it failed in (its ``failure``)."""
+    what = "knotted" if ep.success else f"failed at {ep.failure}"
+    return f"{row + ', ' if row else ''}{ep.variant}, seed {ep.seed}: {what} ({ep.grasps} grasps)"
+
+
+def write_strip(path: Any, ep: Episode, title: str = "", side_width: int | None = None) -> None:
+    """``ep``'s frames as one PNG strip labelled ``drop``, ``1: <primitive>``, ... under ``title``. With
+    ``side_width`` (the width of the frames' right-most side view, as ``observation_snapshot`` puts it) the
+    keypoints the policy detected in that view for each decision are drawn on the frame it decided on."""
+    frames = [f.copy() for f in ep.frames]
+    if side_width is not None:
+        for k, kp in enumerate(ep.keypoints[: len(frames)]):
+            if kp is not None:
+                frames[k][:, -side_width:] = draw_keypoints(frames[k][:, -side_width:], kp)
     labels = ["drop"] + [f"{k + 1}: {s}" for k, s in enumerate(ep.steps)]
-    cv2.imwrite(str(path), cv2.cvtColor(strip(ep.frames, labels), cv2.COLOR_RGB2BGR))
+    cv2.imwrite(str(path), cv2.cvtColor(strip(frames, labels, title), cv2.COLOR_RGB2BGR))

@@ -11,7 +11,13 @@ from typing import Any
 
 from tqdm import tqdm
 
-from iim_experiments.rollout import PolicyActor, observation_snapshot, run_episode, write_strip
+from iim_experiments.rollout import (
+    PolicyActor,
+    observation_snapshot,
+    outcome_text,
+    run_episode,
+    write_strip,
+)
 from iim_experiments.table1.stages import EVAL_SEED, HELD_OUT_BAG, KNOT_ROWS, ROW_BASELINE, Size
 
 
@@ -83,7 +89,8 @@ class _EpisodeRunner:
         env, actor = self.envs[task, bag], self.actors[row]
         ep = run_episode(env, actor, seed, bag, snapshot=observation_snapshot if strip is not None else None)
         if strip is not None:
-            write_strip(strip, ep)
+            side_width = env.unwrapped.world.render("side_00").shape[1]
+            write_strip(strip, ep, outcome_text(ep, row), side_width)
         return {**ep.log(), "row": row, "task": task, "bag": bag}
 
     def close(self) -> None:

@@ -334,6 +334,7 @@ class IIMPolicy(IIMCardMixin, PreTrainedPolicy):
             category = 0
             info["note"] = "the last end step lifted nothing (refused or missed): adjust first"
         info["progress"] = None if proba is None else proba.cpu().numpy()
+        info["keypoints"] = keypoints.numpy()  # f's (h, 19, 3): for pictures of the loop
         info["category"] = CATEGORY_TO_PRIMITIVE[category].name
 
         if category == END:
