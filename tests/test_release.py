@@ -13,9 +13,10 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 import pytest
 import torch
 from iim_experiments.release import main as release_main
-from iim_experiments.release import release_part, shipped_part, trained_steps
+from iim_experiments.release import release_part, trained_steps
 from iim_experiments.training import save_policy
 from lerobot.configs.types import FeatureType, PolicyFeature
+from lerobot_policy_iim.checkpoint import shipped_part
 from lerobot_policy_iim.iim.modeling_iim import load_part
 from lerobot_policy_iim.keypoint.configuration_iim_keypoint import IIMKeypointConfig
 from lerobot_policy_iim.keypoint.modeling_iim_keypoint import IIMKeypointPolicy
@@ -154,3 +155,25 @@ def test_the_shipped_f_predicts_within_its_cards_held_out_error() -> None:
         # a dozen frames scatter about the split's mean: half again plus 2 px of slack
         assert err <= 1.5 * held_out + 2.0, (split, err, held_out)
         assert err < 0.5 * guess, (split, err, guess)
+
+
+def test_the_iim_bundle_takes_the_released_part_where_no_path_is_given() -> None:
+    from lerobot_policy_iim.iim.configuration_iim import IIMConfig
+    from lerobot_policy_iim.iim.modeling_iim import IIMPolicy, encode_part_config
+    from lerobot_policy_iim.primitive.configuration_iim_primitive import IIMPrimitiveConfig
+    from safetensors.torch import load_file
+
+    shipped = shipped_part("keypoint")
+    assert shipped is not None, "checkpoints/keypoint (the released f) is missing"
+    primitive = encode_part_config(IIMPrimitiveConfig(channels=(4, 4, 4, 4), hidden_dim=8))
+    cfg = IIMConfig(baseline="di", parts={"primitive": primitive})  # DI: f and the knot primitive
+    assert cfg.row.parts == ("keypoint", "primitive") and cfg.keypoint_path is None
+    policy = IIMPolicy(cfg)
+    assert policy.config.keypoint_path == str(shipped)
+    released = load_file(str(shipped / "model.safetensors"))
+    loaded = policy.parts["keypoint"].state_dict()
+    assert set(released) <= set(loaded)
+    assert all(torch.equal(loaded[k].float(), released[k].float()) for k in released)
+    assert shipped_part("gcn") is None  # a part not released still needs its path
+    with pytest.raises(ValueError, match="gcn_path"):
+        IIMPolicy(IIMConfig(baseline="iim"))

@@ -198,7 +198,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     torch.set_num_threads(int(os.environ.get("IIM_THREADS", "1")))
     if args.keypoint_path is None:
-        from iim_experiments.release import SHIPPED_ROOT, shipped_part
+        from lerobot_policy_iim.checkpoint import SHIPPED_ROOT, shipped_part
 
         args.keypoint_path = shipped_part("keypoint")
         if args.keypoint_path is None:

@@ -115,7 +115,8 @@ def main(argv: list[str] | None = None) -> int:
         "is done",
         flush=True,
     )
-    from iim_experiments.release import shipped_part
+    from lerobot_policy_iim.checkpoint import shipped_part
+
     from iim_experiments.table1 import main as table1
 
     argv = ["--quick", "--output-dir", str(args.output_dir), "--rows", "IIM", "oracle"]

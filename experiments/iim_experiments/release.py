@@ -30,7 +30,6 @@ from lerobot_policy_iim.checkpoint import WEIGHTS, check_checkpoint
 from lerobot_policy_iim.iim.configuration_iim import PART_TYPES as PARTS
 
 RELEASE_ROOT = Path("checkpoints")
-SHIPPED_ROOT = Path(__file__).resolve().parents[2] / "checkpoints"  # the checkout's released parts
 CARD_DATA = "release.json"  # the card's fields as JSON, for code (tests check a release against its figures)
 
 
@@ -71,12 +70,6 @@ or as a part of the `iim` bundle: `--policy.{part}_path=checkpoints/{part}`.
 
 {fig_text}
 """
-
-
-def shipped_part(part: str) -> Path | None:
-    """The released checkpoint of ``part`` in this checkout (``checkpoints/<part>``), or None."""
-    path = SHIPPED_ROOT / part
-    return path if (path / WEIGHTS).is_file() else None
 
 
 def trained_steps(checkpoint: Path) -> int | None:

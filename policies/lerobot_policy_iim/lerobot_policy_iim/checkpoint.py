@@ -8,6 +8,15 @@ from pathlib import Path
 
 WEIGHTS = "model.safetensors"
 CONFIG = "config.json"
+# The trained parts the project ships (``iim-release-part``), in the checkout this package is installed from.
+SHIPPED_ROOT = Path(__file__).resolve().parents[3] / "checkpoints"
+
+
+def shipped_part(part: str) -> Path | None:
+    """The released checkpoint of ``part`` (``checkpoints/<part>`` of the checkout), or None where this
+    install has none (a package installed from an archive, or a part not released)."""
+    path = SHIPPED_ROOT / part
+    return path if (path / WEIGHTS).is_file() else None
 
 
 def check_checkpoint(path: str | Path, want: str | None = None) -> dict:

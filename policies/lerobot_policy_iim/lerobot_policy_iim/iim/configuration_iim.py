@@ -109,7 +109,9 @@ class IIMConfig(UntrainedPresets, PreTrainedConfig):
         baseline: the row of Table 1 this instance runs: ``iim`` (the method), ``di``, ``rp``, ``vbe_s``,
             ``vbe_t`` or ``hkt`` (``ROWS``: its strategies; ``BASELINE_PARTS``: its parts).
         keypoint_path, gcn_path, sam_path, primitive_path, vbe_path: checkpoints (``pretrained_model``
-            folders) of the parts the baseline needs; ignored for a part whose config is in ``parts``.
+            folders) of the parts the baseline needs; ignored for a part whose config is in ``parts``. None
+            takes the part's release in the checkout's ``checkpoints/<part>`` (``checkpoint.shipped_part``;
+            f is released), and is an error for a part with no release.
         parts: part name -> its encoded config (with ``type``); filled when the parts are loaded, saved
             with the bundle. Leave empty on the command line.
         max_grasps: the paper's limit of pick-and-place steps; at the limit the loop declares the end.

@@ -52,7 +52,7 @@ from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.utils.constants import OBS_IMAGES, OBS_STATE
 from torch import Tensor, nn
 
-from lerobot_policy_iim.checkpoint import check_checkpoint
+from lerobot_policy_iim.checkpoint import SHIPPED_ROOT, check_checkpoint, shipped_part
 from lerobot_policy_iim.config_common import producer_command
 from lerobot_policy_iim.hub import IIMCardMixin
 from lerobot_policy_iim.iim.configuration_iim import PART_TYPES, IIMConfig
@@ -171,10 +171,14 @@ class IIMPolicy(IIMCardMixin, PreTrainedPolicy):
                 raise ValueError(f"iim: policy.parts[{name!r}] is a {part_cfg.type!r} config, not {want!r}")
             return get_policy_class(want)(part_cfg)  # the bundle's model.safetensors fills the weights
         path = cfg.part_path(name)
+        if path is None and shipped_part(name) is not None:
+            path = str(shipped_part(name))  # the released part: what --policy.<part>_path defaults to
+            setattr(cfg, f"{name}_path", path)
         if path is None:
             raise ValueError(
                 f"iim baseline={cfg.baseline!r} needs the {want} part: set --policy.{name}_path to its "
-                f"trained checkpoint (a pretrained_model folder), or load a saved bundle with --policy.path"
+                f"trained checkpoint (a pretrained_model folder; {SHIPPED_ROOT} releases none of it), or "
+                "load a saved bundle with --policy.path"
             )
         part = load_part(name, path, want)
         if part.config.type != want:
