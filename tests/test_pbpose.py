@@ -200,6 +200,66 @@ def test_adjusted_scene_shows_the_bag_the_expert_adjusted_and_lifted() -> None:
     assert lifted >= 1 and lying >= 1, outcomes
 
 
+def test_rig_views_are_the_loops_side_cameras_and_leave_the_random_views_as_they_were() -> None:
+    """With ``p_rig_view`` a share of the views is taken from the rig's own side camera poses (within the
+    jitter) at the rig's field of view; the other views, drawn from the same stream as without rig views,
+    are the very frames the scene had without them."""
+    from iim_lerobot.perception.pbpose.config import RIG_VIEW_JITTER_M
+    from iim_lerobot.task.cameras import SIDE_FOVY_DEG, side_view_positions
+
+    cfg = replace(
+        TINY, variants=("white",), scenes_per_variant=1, views_per_scene=8, p_standing=1.0, p_in_air=0.0
+    )
+    plan = scene_plans(cfg)[0]
+    frames = {}
+    for share in (0.0, 0.5):
+        gen = SceneGenerator(replace(cfg, p_rig_view=share))
+        try:
+            frames[share] = gen.scene(plan)
+        finally:
+            gen.close()
+    rig = side_view_positions()
+    n_rig = 0
+    for a, b in zip(frames[0.0], frames[0.5], strict=True):
+        cam = b["label.camera"][4:].reshape(3, 4)  # T_world_camera: its last column is the camera's position
+        near = float(np.linalg.norm(rig - cam[:, 3], axis=1).min())
+        is_rig = bool(np.isclose(b["label.view"][3], SIDE_FOVY_DEG) and b["label.view"][4] == 0.0)
+        if is_rig:
+            n_rig += 1
+            assert near < 4 * np.sqrt(3) * RIG_VIEW_JITTER_M, near  # at a rig camera, not a random pose
+        else:
+            for k in a:
+                np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+    assert 1 <= n_rig <= 7, n_rig  # 8 views at a share of one half
+
+
+def test_adjusted_to_the_end_a_scene_ends_where_the_expert_declares_the_end() -> None:
+    """``adjust_to_end``: the expert runs until it declares the end (or its budget is spent), so the last
+    state shown is the one the end step triangulates; the expert, asked again there, declares the end (a
+    rate: a scene whose next step broke the world ends at the state before it, which may be no end)."""
+    from iim_lerobot.expert import expert_action_from_state
+    from iim_lerobot.sim.state import world_state
+    from iim_lerobot.task.actions import Primitive, decode
+    from iim_lerobot.task.primitives import MAX_GRASPS
+    from iim_lerobot.task.state import encode_state
+
+    cfg = replace(TINY, variants=("white",), scenes_per_variant=2, views_per_scene=2, seed=1, p_standing=0.0,
+                  p_adjusted=1.0, p_in_air=0.0, adjust_to_end=True)  # fmt: skip
+    gen = SceneGenerator(cfg)
+    ended = 0
+    try:
+        for plan in scene_plans(cfg):
+            last = gen.scene(plan)[-1]
+            steps = int(last["label.adjust_steps"][0])
+            assert 0 <= steps <= MAX_GRASPS - 1, steps
+            w = gen.world("white", FILLER_NAMES[int(last["label.filler"][0])])  # left at the last state shown
+            a = decode(expert_action_from_state(encode_state(world_state(w, grasps=steps))))
+            ended += a.kind is Primitive.END
+    finally:
+        gen.close()
+    assert ended >= 1
+
+
 def test_splits_by_seed_and_grey_held_out() -> None:
     cfg = PBPoseConfig(scenes_per_variant=20, seed=5)
     plans = scene_plans(cfg)

@@ -110,14 +110,54 @@ def robot_end_step(robot: Any, snapshot: Any, vec: np.ndarray) -> tuple[str, boo
     return out.get("fallback", "as sent"), lifted
 
 
+def view_errors_px(xy: np.ndarray, exact: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """Per view, the mean pixel distance of detections (h, 19, 2) to the exact keypoints (h, 19, 3) of
+    the bag's own labelling, under the view's best mirror relabelling (PBPose's labels are view-canonical:
+    left is the image's left, front the layer facing the camera), over the keypoints inside the image of
+    ``size`` (height, width), seen or hidden."""
+    from iim_lerobot.task.skeleton import SYMMETRY_NAMES, SYMMETRY_PERMUTATIONS
+
+    out = np.full(len(xy), np.nan)
+    for v in range(len(xy)):
+        u, w = exact[v, :, 0], exact[v, :, 1]
+        inside = (u >= 0) & (u < size[1]) & (w >= 0) & (w < size[0])
+        errs = [np.linalg.norm(xy[v] - exact[v, list(SYMMETRY_PERMUTATIONS[n]), :2], axis=1)[inside].mean()
+                for n in SYMMETRY_NAMES]  # fmt: skip
+        out[v] = min(errs)
+    return out
+
+
+def noisy_detections(exact: np.ndarray, sigma_px: float, rng: np.random.Generator) -> np.ndarray:
+    """Exact 2-D keypoints (h, 19, 3) as a detector of ``sigma_px`` Gaussian error per coordinate would
+    give them: each view relabelled by a random mirror symmetry (as f's view-canonical labels are), every
+    keypoint with confidence 1 (f also predicts the occluded ones)."""
+    from iim_lerobot.task.skeleton import SYMMETRY_NAMES, SYMMETRY_PERMUTATIONS
+
+    out = np.empty_like(exact)
+    for v in range(len(exact)):
+        perm = list(SYMMETRY_PERMUTATIONS[SYMMETRY_NAMES[rng.integers(len(SYMMETRY_NAMES))]])
+        out[v, :, :2] = exact[v, perm, :2] + rng.normal(0.0, sigma_px, (exact.shape[1], 2))
+    out[..., 2] = 1.0
+    return out
+
+
 def measure(
-    detector: Any, variant: str, seeds: range, normals: tuple[str, ...] = ("tls",), robot: Any = None
+    detector: Any,
+    variant: str,
+    seeds: range,
+    normals: tuple[str, ...] = ("tls",),
+    robot: Any = None,
+    pixel_noise: tuple[float, ...] = (),
 ) -> list[dict[str, Any]]:
     """One record per end state: whether the end step from the detector's skeleton lifted the bag (per
     insertion normal), whether it lifted from the exact keypoints, the skeleton's error and each plan's
     reason. ``detector`` is an ``IIMKeypointPolicy`` (f); the end step is the ``iim`` policy's own
     (``modeling_iim.plan_end_step``) on the simulated rig's calibrations. With ``robot`` (``sim_robot``) each
-    plan also goes through the arms (``robot_<normal>``, ``robot_lifted_<normal>``)."""
+    plan also goes through the arms (``robot_<normal>``, ``robot_lifted_<normal>``). f's own 2-D error in
+    the side views is ``f_view_error_px`` (median over views, ``view_errors_px``). With ``pixel_noise``
+    the same end step (first normal) also runs from the exact 2-D keypoints plus that much Gaussian error
+    (``noisy_detections``): the ring error and lift a detector of that 2-D precision would give
+    (``noise_<sigma>_ring_point_error_mm``, ``noise_<sigma>_lifted``)."""
     import torch
     from lerobot_policy_iim.iim.modeling_iim import plan_end_step
 
@@ -139,6 +179,17 @@ def measure(
         cams = side_calibrations(tuple(images.shape[1:3]), len(names))
         cals = [cams[n] for n in names]
         rec: dict[str, Any] = {"bag": variant, "seed": seed}
+        exact_2d = np.stack([w.keypoints_2d(n) for n in names])  # (h, 19, 3), the bag's own labelling
+        f_px = view_errors_px(keypoints[..., :2], exact_2d, tuple(images.shape[1:3]))
+        rec["f_view_error_px"] = round(float(np.nanmedian(f_px)), 1)
+        rng = np.random.default_rng(seed)
+        for sigma in pixel_noise:
+            vec, info = plan_end_step(noisy_detections(exact_2d, sigma, rng), cals, normals[0], images=images)
+            rec[f"noise_{sigma:g}_ring_point_error_mm"] = round(ring_point_error_mm(info["points"], truth), 1)
+            w.restore(snap)
+            rec[f"noise_{sigma:g}_lifted"] = bool(
+                vec is not None and w.insert_and_lift(decode(vec).rings())["success"]
+            )
         plans: dict[str, np.ndarray | None] = {}
         for h in normals:
             vec, info = plan_end_step(keypoints, cals, h, images=images)
@@ -186,6 +237,14 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--states", type=int, default=12, help="seeds 0..N-1 per bag (the expert's end states)")
     ap.add_argument("--normals", nargs="+", default=["tls"], choices=INSERT_NORMALS)
     ap.add_argument("--output", type=Path, default=None, help="write the per-state records here (JSON)")
+    ap.add_argument(
+        "--pixel-noise",
+        nargs="+",
+        type=float,
+        default=[],
+        metavar="SIGMA",
+        help="also plan from the exact 2-D keypoints plus this Gaussian error (px per coordinate)",
+    )
     robot_help = "also send each plan through the sim dual_kinova robot (reach fallbacks on)"
     ap.add_argument("--robot", action="store_true", help=robot_help)
     return ap
@@ -210,7 +269,7 @@ def main(argv: list[str] | None = None) -> int:
     for v in args.variants:
         robot = sim_robot(v) if args.robot else None
         try:
-            recs = measure(detector, v, range(args.states), normals, robot)
+            recs = measure(detector, v, range(args.states), normals, robot, tuple(args.pixel_noise))
         finally:
             if robot is not None:
                 robot.disconnect()
@@ -223,6 +282,13 @@ def main(argv: list[str] | None = None) -> int:
             f"{np.median(err) if err else float('nan'):.0f} mm (best mirror labelling); ring points "
             f"{median_text([r['ring_point_error_mm'] for r in recs], 'mm')}"
         )
+        f_px = median_text([r["f_view_error_px"] for r in recs], "px")
+        print(f"        f's 2-D error in the side views: {f_px}")
+        for sigma in args.pixel_noise:
+            key = f"noise_{sigma:g}"
+            print(f"        exact 2-D + {sigma:g} px noise: ring points "
+                  f"{median_text([r[key + '_ring_point_error_mm'] for r in recs], 'mm')}, lifted "
+                  f"{sum(r[key + '_lifted'] for r in recs)}/{n}")  # fmt: skip
         for h in normals:  # medians over the states that had a plan; the farther ring and the larger angle
             c = [r[f"ring_centre_error_mm_{h}"] for r in recs if f"ring_centre_error_mm_{h}" in r]
             a = [r[f"normal_error_deg_{h}"] for r in recs if f"normal_error_deg_{h}" in r]

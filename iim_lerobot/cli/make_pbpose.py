@@ -61,6 +61,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--p-adjusted", type=float, default=d.p_adjusted, help="share of dropped scenes the expert adjusts"
     )
     ap.add_argument("--max-adjust-steps", type=int, default=d.max_adjust_steps)
+    ap.add_argument("--adjust-to-end", action="store_true", help="adjusted scenes run to the expert's end")
+    ap.add_argument("--p-rig-view", type=float, default=d.p_rig_view, help="share of rig camera views")
     ap.add_argument("--fillers", nargs="+", default=list(d.fillers), choices=list(FILLER_NAMES))
     ap.add_argument(
         "--workers", type=int, default=os.cpu_count() or 1, help="render scenes in this many processes"
@@ -101,6 +103,8 @@ def main(argv: list[str] | None = None) -> int:
             p_in_air=args.p_in_air,
             p_adjusted=args.p_adjusted,
             max_adjust_steps=args.max_adjust_steps,
+            adjust_to_end=args.adjust_to_end,
+            p_rig_view=args.p_rig_view,
             fillers=tuple(args.fillers),
         ).validate()
         t0 = time.perf_counter()

@@ -43,6 +43,7 @@ CAMERA_NAMES = ("fx", "fy", "cx", "cy", *(f"T_world_camera_{r}{c}" for r in rang
 VISIBLE, OCCLUDED, OUTSIDE = 2.0, 1.0, 0.0
 DEPTH_TOLERANCE = 0.015  # m, as BagWorld.keypoints_2d: a film vertex within this of the depth map is seen
 MIN_KEYPOINTS_IN_VIEW = 15  # a random view is redrawn until this many keypoints lie inside the image
+RIG_VIEW_JITTER_M = 0.02  # m: a rig view's camera and aim point are off the rig's by N(0, this) per axis
 
 
 @dataclass
@@ -65,6 +66,14 @@ class PBPoseConfig:
             one of them: p2 leaves its handles stretched apart and the body pulled long. An adjusted bag
             the expert ended on is lifted like a standing one (``p_in_air``), by the expert's end step.
         max_adjust_steps: the most expert steps of an adjusted scene (drawn uniformly from 1 to this).
+        adjust_to_end: an adjusted scene runs the expert until it declares the end (at most one step fewer
+            than the loop's grasp budget) instead of a drawn number of steps: its last state is then the
+            one the end step triangulates its rings from, the state f must be most precise on.
+        p_rig_view: share of the views taken from one of the rig's side camera poses (``task.cameras``:
+            fixed positions aimed at the table's centre, jittered by ``RIG_VIEW_JITTER_M``), the rest at
+            random distances and angles round the bag. The loop's side views are the rig's: the bag can
+            lie 20-30 cm off their common target, so they see it off-centre, near and cut by the image's
+            edge, which random views aimed at the bag rarely show.
         fillers: filled states to draw from (``FILLERS``).
         split_fractions: train / val / test share of the scenes of each variant.
     """
@@ -78,6 +87,8 @@ class PBPoseConfig:
     p_in_air: float = 0.3
     p_adjusted: float = 0.5
     max_adjust_steps: int = 6
+    adjust_to_end: bool = False
+    p_rig_view: float = 0.0
     fillers: tuple[str, ...] = FILLER_NAMES
     split_fractions: tuple[float, float, float] = (0.8, 0.1, 0.1)
 
@@ -102,7 +113,7 @@ class PBPoseConfig:
             raise ValueError(f"PBPoseConfig.image_size={self.image_size} must lie within 16x16 .. 480x640")
         if self.max_adjust_steps < 1:
             raise ValueError(f"PBPoseConfig.max_adjust_steps={self.max_adjust_steps} must be >= 1")
-        for name in ("p_standing", "p_in_air", "p_adjusted"):
+        for name in ("p_standing", "p_in_air", "p_adjusted", "p_rig_view"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"PBPoseConfig.{name}={getattr(self, name)} must lie in [0, 1]")
         fr = self.split_fractions

@@ -16,6 +16,7 @@ from iim_lerobot.perception.pbpose.config import (
     KNOT_STATES,
     MIN_KEYPOINTS_IN_VIEW,
     PLACEMENTS,
+    RIG_VIEW_JITTER_M,
     SPLITS,
     VARIANT_NAMES,
     PBPoseConfig,
@@ -30,6 +31,7 @@ from iim_lerobot.perception.pbpose.labels import (
 )
 from iim_lerobot.sim.variants import VARIANTS
 from iim_lerobot.task import cameras as rig
+from iim_lerobot.task.primitives import MAX_GRASPS
 from iim_lerobot.task.skeleton import KEYPOINT_INDEX, RINGS
 
 
@@ -120,7 +122,11 @@ class SceneGenerator:
         adjust_steps = 0
         if not want_upright and adj_rng.random() < cfg.p_adjusted:
             adjust_steps = int(adj_rng.integers(1, cfg.max_adjust_steps + 1))
+            if cfg.adjust_to_end:  # the whole task fails at its MAX_GRASPS-th grasp: the end comes before
+                adjust_steps = MAX_GRASPS - 1
             want_air = bool(adj_rng.random() < cfg.p_in_air)
+        # Rig views draw from a stream of their own too: p_rig_view = 0 leaves the random views as they were
+        self._rig_rng = np.random.default_rng([cfg.seed, plan.index, 2])
         perms = self._perms[(plan.variant, filler)]
         states = self._make_states(w, rng, want_upright, want_air, adjust_steps)
         background = self._set_background(w, rng)
@@ -230,6 +236,7 @@ class SceneGenerator:
         kp3 = w.keypoints_3d()
         centre = 0.5 * (kp3.min(axis=0) + kp3.max(axis=0))
         verts = w.vertices
+        rig_view = self.cfg.p_rig_view > 0 and self._rig_rng.random() < self.cfg.p_rig_view
         for _ in range(30):
             az = rng.uniform(0.0, 360.0)
             el = rng.uniform(8.0, 70.0)
@@ -241,6 +248,16 @@ class SceneGenerator:
             a, e = np.radians(az), np.radians(el)
             pos = target + dist * np.array([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)])
             pos[2] = max(pos[2], 0.04)
+            if rig_view:  # one of the loop's own side cameras, a little off its calibrated pose
+                r = self._rig_rng
+                poses = rig.side_view_positions()
+                target = rig.SIDE_TARGET + r.normal(0.0, RIG_VIEW_JITTER_M, 3)
+                pos = poses[r.integers(len(poses))] + r.normal(0.0, RIG_VIEW_JITTER_M, 3)
+                fovy, roll = rig.SIDE_FOVY_DEG, 0.0
+                off = pos - target
+                dist = float(np.linalg.norm(off))
+                az = float(np.degrees(np.arctan2(off[1], off[0])) % 360.0)
+                el = float(np.degrees(np.arcsin(off[2] / dist)))
             m.cam_pos[cid] = pos
             m.cam_quat[cid] = look_at_quat(pos, target, np.radians(roll))
             m.cam_fovy[cid] = fovy
