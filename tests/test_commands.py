@@ -75,7 +75,11 @@ def test_train_config_without_its_dataset_says_which_command_writes_it(path, mon
     assert cfg.policy.push_to_hub is False and cfg.policy.device == "cpu"
     root = Path(cfg.dataset.root)
     # where iim-quickstart writes, or the paper-size PBPose
-    producer = "iim-make-pbpose --root outputs/pbpose" if root == Path("outputs/pbpose") else "iim-quickstart"
+    producer = {
+        Path("outputs/pbpose"): "iim-make-pbpose --root outputs/pbpose",
+        Path("outputs/pbpose_end"): "iim-make-pbpose --root outputs/pbpose_end --repo-id local/pbpose_end "
+        "--scenes-per-variant 60 --p-standing 0 --p-adjusted 1 --adjust-to-end --p-rig-view 0.5 --p-in-air 0",
+    }.get(root, "iim-quickstart")
     assert root.parts[:2] == ("outputs", "quickstart") or producer != "iim-quickstart", root
     with pytest.raises(IIMConfigError) as e:
         cfg.validate()

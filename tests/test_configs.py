@@ -27,7 +27,7 @@ def parse(cls: type, path: Path, monkeypatch: pytest.MonkeyPatch):
 def test_train_configs_parse(path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     cfg = parse(TrainPipelineConfig, path, monkeypatch)
     name = path.stem.removeprefix("train_")
-    if name == "iim_keypoint_pbpose":  # f at the paper's size: checked below
+    if name.startswith("iim_keypoint_pbpose"):  # f at the paper's size and its end-state fine-tune: below
         return
     assert cfg.policy.type == ("iim_vbe" if name.startswith("iim_vbe") else name)
     if cfg.policy.type == "iim_vbe":
@@ -47,6 +47,21 @@ def test_the_paper_size_keypoint_config_trains_on_pbpose_train_no_grey(monkeypat
     assert cfg.dataset.root == "outputs/pbpose" and cfg.dataset.episodes == splits["train_no_grey"]
     assert not set(cfg.dataset.episodes) & set(splits["grey"] + splits["val"] + splits["test"])
     assert cfg.steps >= 10_000 and cfg.save_freq <= 2000 and cfg.policy.push_to_hub is False
+
+
+def test_the_end_state_fine_tune_trains_on_pbpose_end_train_no_grey(monkeypatch) -> None:
+    """The end-state fine-tune of f reads PBPose-end (``iim-make-pbpose --scenes-per-variant 60
+    --adjust-to-end --p-rig-view 0.5 ...``: the splits follow from the seed and the scene count alone) and
+    only its ``train_no_grey`` scenes, at the paper-size run's input."""
+    from iim_lerobot.perception.pbpose import PBPoseConfig, scene_plans, split_episodes
+
+    cfg = parse(TrainPipelineConfig, CONFIGS / "train_iim_keypoint_pbpose_end.json", monkeypatch)
+    paper = parse(TrainPipelineConfig, CONFIGS / "train_iim_keypoint_pbpose.json", monkeypatch)
+    splits = split_episodes(scene_plans(PBPoseConfig(scenes_per_variant=60)))
+    assert cfg.dataset.root == "outputs/pbpose_end" and cfg.dataset.episodes == splits["train_no_grey"]
+    assert not set(cfg.dataset.episodes) & set(splits["grey"] + splits["val"] + splits["test"])
+    assert cfg.policy.type == "iim_keypoint" and cfg.policy.input_size == paper.policy.input_size
+    assert cfg.policy.top_down and cfg.policy.push_to_hub is False
 
 
 @pytest.mark.parametrize("path", sorted(CONFIGS.glob("eval_*.json")), ids=lambda p: p.stem)

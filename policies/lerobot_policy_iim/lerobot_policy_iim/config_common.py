@@ -108,12 +108,20 @@ def default_device() -> str:
 _LAYOUT = ("demos", "demos_kp", "knot_demos", "pbpose", "parts")
 _PART_ROWS = {"vbe_s": "VBE-S", "vbe_t": "VBE-T"}
 PBPOSE_ROOT = Path("outputs/pbpose")  # the paper-size PBPose (configs/train_iim_keypoint_pbpose.json)
+# PBPose-end, the loop's own states and views (datasets/pbpose.md): what f's end-state fine-tune reads
+PBPOSE_END_ROOT = Path("outputs/pbpose_end")
+PBPOSE_END_OPTIONS = (
+    "--repo-id local/pbpose_end --scenes-per-variant 60 --p-standing 0 --p-adjusted 1 --adjust-to-end "
+    "--p-rig-view 0.5 --p-in-air 0"
+)
 
 
 def producer_command(path: str | Path) -> str:
     """The command that writes ``path`` when it lies in the layout ``iim-benchmark table1`` writes."""
     if Path(path) == PBPOSE_ROOT:
         return f"iim-make-pbpose --root {PBPOSE_ROOT}"
+    if Path(path) == PBPOSE_END_ROOT:
+        return f"iim-make-pbpose --root {PBPOSE_END_ROOT} {PBPOSE_END_OPTIONS}"
     parts = Path(path).parts
     for i, name in enumerate(parts):
         if name in _LAYOUT:
