@@ -140,7 +140,7 @@ def test_an_episode_prints_its_outcome_or_the_stage_it_failed_in() -> None:
 def test_the_episode_strip_draws_the_policys_keypoints_under_its_outcome(tmp_path: Path) -> None:
     import cv2
     import numpy as np
-    from iim_experiments.rollout import Episode, outcome_text, write_strip
+    from iim_experiments.rollout import Episode, outcome_text, wrap_text, write_strip
 
     top_w, side_w, h = 40, 64, 48
     frames = [np.zeros((h, top_w + side_w, 3), np.uint8) for _ in range(2)]  # the drop and after step 1
@@ -151,10 +151,12 @@ def test_the_episode_strip_draws_the_policys_keypoints_under_its_outcome(tmp_pat
     title = outcome_text(ep, "IIM")
     assert title == "IIM, grey, seed 7: failed at lift: missed (1 grasps)"
     write_strip(tmp_path / "s.png", ep, title, side_width=side_w)
+    assert wrap_text(title, 10_000) == [title] and len(wrap_text("a b", 1)) == 2
     img = cv2.imread(str(tmp_path / "s.png"))[..., ::-1]
-    assert img.shape == (22 + 2 * h, top_w + side_w, 3)
-    assert img[:22].max() > 200  # the title bar carries text
-    first, second = img[22 : 22 + h], img[22 + h :]
+    bar = img.shape[0] - 2 * h  # the title, wrapped to the strip's width: several lines at 104 px
+    assert bar >= 8 + 16 * 3 and img.shape[1:] == (top_w + side_w, 3)
+    assert img[:bar].max() > 200  # the title bar carries text
+    first, second = img[bar : bar + h], img[bar + h :]
     assert tuple(first[20, top_w + 30]) == (60, 220, 60)  # the last keypoint's colour, at its side-view pixel
     assert first[24:, :top_w].max() == 0  # nothing drawn on the top view (below the label)
     assert second[24:].max() == 0  # no decision was taken on the last frame

@@ -219,10 +219,26 @@ def strip(frames: list[np.ndarray], labels: list[str], title: str = "") -> np.nd
         cv2.putText(f, lab, (4, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1, cv2.LINE_AA)
         tiles.append(f)
     if title:
-        bar = np.zeros((22, tiles[0].shape[1], 3), np.uint8)
-        cv2.putText(bar, title, (4, 15), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1, cv2.LINE_AA)
+        lines = wrap_text(title, tiles[0].shape[1] - 8)
+        bar = np.zeros((8 + 16 * len(lines), tiles[0].shape[1], 3), np.uint8)
+        for k, line in enumerate(lines):
+            org = (4, 15 + 16 * k)
+            cv2.putText(bar, line, org, cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1, cv2.LINE_AA)
         tiles.insert(0, bar)
     return np.concatenate(tiles, axis=0)
+
+
+def wrap_text(text: str, width_px: int) -> list[str]:
+    """``text`` broken at spaces into lines no wider than ``width_px`` in the strip's font."""
+    lines: list[str] = []
+    for word in text.split(" "):
+        line = f"{lines[-1]} {word}" if lines else word
+        fits = cv2.getTextSize(line, cv2.FONT_HERSHEY_SIMPLEX, 0.45, 1)[0][0] <= width_px
+        if lines and fits:
+            lines[-1] = line
+        else:
+            lines.append(word)
+    return lines
 
 
 def outcome_text(ep: Episode, row: str = "") -> str:

@@ -71,8 +71,8 @@ class PBPoseConfig:
             one the end step triangulates its rings from, the state f must be most precise on.
         p_rig_view: share of the views taken from one of the rig's side camera poses (``task.cameras``:
             fixed positions aimed at the table's centre, jittered by ``RIG_VIEW_JITTER_M``), the rest at
-            random distances and angles round the bag. The loop's side views are the rig's: the bag can
-            lie 20-30 cm off their common target, so they see it off-centre, near and cut by the image's
+            random distances and angles round the bag. The loop's side views are the rig's: a bag the
+            expert moved away from their common target is seen off-centre, near and cut by the image's
             edge, which random views aimed at the bag rarely show.
         fillers: filled states to draw from (``FILLERS``).
         split_fractions: train / val / test share of the scenes of each variant.
