@@ -397,3 +397,17 @@ def test_end_step_ring_errors_are_distances_and_angles_under_the_best_pairing() 
             "right": (exact["left"][0] + [0.003, 0.004, 0.0], [np.cos(tilt), np.sin(tilt), 0.0])}  # fmt: skip
     mm, deg = ring_errors(plan, exact)
     assert mm == pytest.approx(8.0) and deg == pytest.approx(20.0)
+
+
+def test_view_errors_are_pixel_distances_under_each_views_best_mirror_labelling() -> None:
+    from iim_experiments.end_step import view_errors_px
+
+    from iim_lerobot.task.skeleton import SYMMETRY_PERMUTATIONS
+
+    rng = np.random.default_rng(2)
+    exact = np.zeros((2, 19, 3))
+    exact[..., :2] = rng.uniform([20, 20], [300, 220], (2, 19, 2))
+    xy = exact[:, list(SYMMETRY_PERMUTATIONS["left_right"]), :2] + [3.0, 4.0]  # view-canonical, 5 px off
+    exact[1, 0, :2] = [-40.0, 100.0]  # outside the 240x320 image: not counted, whatever f says of it
+    xy[1, 6] = [500.0, 500.0]  # the right ring's first slot: keypoint 0 under the left-right mirror
+    assert view_errors_px(xy, exact, (240, 320)) == pytest.approx([5.0, 5.0])

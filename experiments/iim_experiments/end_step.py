@@ -35,9 +35,9 @@ from tqdm import tqdm  # noqa: E402
 
 
 def labelled_distances(points: np.ndarray, truth: np.ndarray) -> np.ndarray:
-    """Per-keypoint distances (m) of a (19, 3) skeleton to the true one under the best of the four mirror
-    labellings (the one with the smallest mean over the finite points; a front/back or left/right swap is
-    not an error the end step cares about). Points the triangulation left non-finite stay inf."""
+    """Per-keypoint distances of a (19, D) skeleton to the true one (in their unit: 3-D points or pixels)
+    under the best of the four mirror labellings (the one with the smallest mean over the finite points; a
+    front/back or left/right swap is not an error the end step cares about). Non-finite points stay inf."""
     from iim_lerobot.task.skeleton import SYMMETRY_NAMES, SYMMETRY_PERMUTATIONS
 
     best, best_mean = np.full(len(points), np.inf), np.inf
@@ -115,15 +115,13 @@ def view_errors_px(xy: np.ndarray, exact: np.ndarray, size: tuple[int, int]) -> 
     the bag's own labelling, under the view's best mirror relabelling (PBPose's labels are view-canonical:
     left is the image's left, front the layer facing the camera), over the keypoints inside the image of
     ``size`` (height, width), seen or hidden."""
-    from iim_lerobot.task.skeleton import SYMMETRY_NAMES, SYMMETRY_PERMUTATIONS
-
     out = np.full(len(xy), np.nan)
     for v in range(len(xy)):
         u, w = exact[v, :, 0], exact[v, :, 1]
         inside = (u >= 0) & (u < size[1]) & (w >= 0) & (w < size[0])
-        errs = [np.linalg.norm(xy[v] - exact[v, list(SYMMETRY_PERMUTATIONS[n]), :2], axis=1)[inside].mean()
-                for n in SYMMETRY_NAMES]  # fmt: skip
-        out[v] = min(errs)
+        d = labelled_distances(xy[v], np.where(inside[:, None], exact[v, :, :2], np.nan))
+        if np.isfinite(d).any():
+            out[v] = float(d[np.isfinite(d)].mean())
     return out
 
 

@@ -241,9 +241,14 @@ def wrap_text(text: str, width_px: int) -> list[str]:
     return lines
 
 
-def outcome_text(ep: Episode, row: str = "") -> str:
+def outcome(success: bool, failure: str) -> str:
     """An episode's outcome in words: knotted, or the stage it failed in (its ``failure``)."""
-    what = "knotted" if ep.success else f"failed at {ep.failure}"
+    return "knotted" if success else f"failed at {failure}"
+
+
+def outcome_text(ep: Episode, row: str = "") -> str:
+    """The episode strip's title: row, bag, seed, ``outcome`` and the grasps used."""
+    what = outcome(ep.success, ep.failure)
     return f"{row + ', ' if row else ''}{ep.variant}, seed {ep.seed}: {what} ({ep.grasps} grasps)"
 
 

@@ -14,6 +14,7 @@ from tqdm import tqdm
 from iim_experiments.rollout import (
     PolicyActor,
     observation_snapshot,
+    outcome,
     outcome_text,
     run_episode,
     write_strip,
@@ -63,9 +64,8 @@ def eval_jobs(size: Size, rows: tuple[str, ...], bags: tuple[str, ...]) -> list[
 
 def episode_line(e: dict) -> str:
     """One finished episode as the run prints it: row, task, bag, seed, and its outcome or failure."""
-    what = "knotted" if e["success"] else f"failed at {e['failure']}"
-    grasps = f", {e['grasps']} grasps" if e["task"] == "full" else ""
-    return f"{e['row']:>7s} {e['task']:4s} {e['bag']:5s} seed {e['seed']}: {what}{grasps}"
+    what = outcome(e["success"], e["failure"]) + (f", {e['grasps']} grasps" if e["task"] == "full" else "")
+    return f"{e['row']:>7s} {e['task']:4s} {e['bag']:5s} seed {e['seed']}: {what}"
 
 
 class _EpisodeRunner:
@@ -89,7 +89,7 @@ class _EpisodeRunner:
         env, actor = self.envs[task, bag], self.actors[row]
         ep = run_episode(env, actor, seed, bag, snapshot=observation_snapshot if strip is not None else None)
         if strip is not None:
-            side_width = env.unwrapped.world.render("side_00").shape[1]
+            side_width = env.unwrapped.world.camera_size("side_00")[1]
             write_strip(strip, ep, outcome_text(ep, row), side_width)
         return {**ep.log(), "row": row, "task": task, "bag": bag}
 
