@@ -126,7 +126,7 @@ class SceneGenerator:
                 adjust_steps = MAX_GRASPS - 1
             want_air = bool(adj_rng.random() < cfg.p_in_air)
         # Rig views draw from a stream of their own too: p_rig_view = 0 leaves the random views as they were
-        self._rig_rng = np.random.default_rng([cfg.seed, plan.index, 2])
+        rig_rng = np.random.default_rng([cfg.seed, plan.index, 2])
         perms = self._perms[(plan.variant, filler)]
         states = self._make_states(w, rng, want_upright, want_air, adjust_steps)
         background = self._set_background(w, rng)
@@ -150,7 +150,7 @@ class SceneGenerator:
                     "label.adjust_steps": steps,
                 }
                 shown = j
-            frame = self._view(w, perms, rng)
+            frame = self._view(w, perms, rng, rig_rng)
             for k, v in {**const, **per_state}.items():
                 frame[k] = np.array([v], dtype=np.int64)
             frames.append(frame)
@@ -228,7 +228,9 @@ class SceneGenerator:
         w.close()
         return kind
 
-    def _view(self, w: Any, perms: dict[str, np.ndarray], rng: np.random.Generator) -> dict[str, np.ndarray]:
+    def _view(
+        self, w: Any, perms: dict[str, np.ndarray], rng: np.random.Generator, rig_rng: np.random.Generator
+    ) -> dict[str, np.ndarray]:
         import mujoco
 
         m, d = w.model, w.data
@@ -236,7 +238,7 @@ class SceneGenerator:
         kp3 = w.keypoints_3d()
         centre = 0.5 * (kp3.min(axis=0) + kp3.max(axis=0))
         verts = w.vertices
-        rig_view = self.cfg.p_rig_view > 0 and self._rig_rng.random() < self.cfg.p_rig_view
+        rig_view = self.cfg.p_rig_view > 0 and rig_rng.random() < self.cfg.p_rig_view
         for _ in range(30):
             az = rng.uniform(0.0, 360.0)
             el = rng.uniform(8.0, 70.0)
@@ -249,10 +251,9 @@ class SceneGenerator:
             pos = target + dist * np.array([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)])
             pos[2] = max(pos[2], 0.04)
             if rig_view:  # one of the loop's own side cameras, a little off its calibrated pose
-                r = self._rig_rng
                 poses = rig.side_view_positions()
-                target = rig.SIDE_TARGET + r.normal(0.0, RIG_VIEW_JITTER_M, 3)
-                pos = poses[r.integers(len(poses))] + r.normal(0.0, RIG_VIEW_JITTER_M, 3)
+                target = rig.SIDE_TARGET + rig_rng.normal(0.0, RIG_VIEW_JITTER_M, 3)
+                pos = poses[rig_rng.integers(len(poses))] + rig_rng.normal(0.0, RIG_VIEW_JITTER_M, 3)
                 fovy, roll = rig.SIDE_FOVY_DEG, 0.0
                 off = pos - target
                 dist = float(np.linalg.norm(off))

@@ -171,8 +171,8 @@ class IIMPolicy(IIMCardMixin, PreTrainedPolicy):
                 raise ValueError(f"iim: policy.parts[{name!r}] is a {part_cfg.type!r} config, not {want!r}")
             return get_policy_class(want)(part_cfg)  # the bundle's model.safetensors fills the weights
         path = cfg.part_path(name)
-        if path is None and shipped_part(name) is not None:
-            path = str(shipped_part(name))  # the released part: what --policy.<part>_path defaults to
+        if path is None and (released := shipped_part(name)) is not None:
+            path = str(released)  # the released part: what --policy.<part>_path defaults to
             setattr(cfg, f"{name}_path", path)
         if path is None:
             raise ValueError(
