@@ -230,3 +230,21 @@ def test_a_stage_is_done_only_when_it_covered_what_the_rerun_needs(tmp_path: Pat
     again.mark("train", 2.5, {"parts": ["gcn", "sam", "vbe_t"]}, vbe_t={"loss": 2.0})
     train = table1.Stages(tmp_path).data["train"]
     assert train["wall_s"] == 7.5 and train["gcn"] == {"loss": 1.0} and train["vbe_t"] == {"loss": 2.0}
+
+
+def test_the_evaluation_loads_the_released_parts_stages_json_names(tmp_path: Path) -> None:
+    from iim_experiments.table1.evaluation import part_paths
+
+    for part in ("gcn", "sam"):
+        (tmp_path / "parts" / part).mkdir(parents=True)
+    stages = table1.Stages(tmp_path)
+    stages.mark("keypoint", 0.0, source="checkpoints/keypoint")
+    stages.mark("release", 0.0, {"parts": ["gcn"]}, paths={"gcn": "checkpoints/gcn"})
+    # a fresh clone has no parts/ but the releases; where both exist, the release (what ships) wins
+    assert part_paths(tmp_path) == {
+        "keypoint": "checkpoints/keypoint",
+        "gcn": "checkpoints/gcn",
+        "sam": str(tmp_path / "parts" / "sam"),
+    }
+    with pytest.raises(FileNotFoundError, match="row VBE-S: no vbe_s part"):
+        table1.make_row_policy("VBE-S", tmp_path)

@@ -21,7 +21,12 @@ import os
 import time
 from pathlib import Path
 
+import numpy as np
+
 os.environ.setdefault("MUJOCO_GL", "egl")
+
+# The parts the IIM row runs: with all of them released, the quickstart evaluates them instead of training
+SHIPPED_IIM_PARTS = ("keypoint", "gcn", "sam", "primitive")
 
 
 def pct(k: int, n: int) -> str:
@@ -37,6 +42,12 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--output-dir", type=Path, default=Path("outputs/quickstart"))
     bags_help = "bags the rows are evaluated on"
     ap.add_argument("--eval-bags", nargs="+", default=["white", "grey"], help=bags_help)
+    ap.add_argument(
+        "--loop-episodes", type=int, default=10, help="whole-task episodes per bag and row of the loop"
+    )
+    ap.add_argument(
+        "--loop-knot-episodes", type=int, default=3, help="knot-task episodes per bag and row of the loop"
+    )
     expert = ap.add_argument_group("--expert: the expert alone on every variant")
     expert.add_argument("--expert", action="store_true", help="run the expert alone instead of the IIM loop")
     expert.add_argument("--episodes", type=int, default=2, help="whole-task episodes per variant")
@@ -108,23 +119,88 @@ def main(argv: list[str] | None = None) -> int:
             flush=True,
         )
         return expert_quickstart(args)
-    print(
-        f"iim-quickstart: the whole IIM loop at a small size next to the oracle, in {args.output_dir}/ "
-        "(f, one demonstration per trained bag, G, φ and the knot primitives trained briefly, then "
-        f"episodes on {', '.join(args.eval_bags)}); about 8 minutes on 2 cores, and a rerun skips what "
-        "is done",
-        flush=True,
-    )
-    from lerobot_policy_iim.checkpoint import shipped_part
+    from lerobot_policy_iim.checkpoint import SHIPPED_ROOT, shipped_part
 
     from iim_experiments.table1 import main as table1
 
-    argv = ["--quick", "--output-dir", str(args.output_dir), "--rows", "IIM", "oracle"]
-    released_f = shipped_part("keypoint")
-    if released_f is not None:  # the shipped f, trained at the paper's size, instead of a brief one
-        print(f"f: the released {released_f}", flush=True)
-        argv += ["--keypoint-path", str(released_f)]
-    return table1([*argv, "--eval-bags", *args.eval_bags])
+    shipped = all(shipped_part(p) is not None for p in SHIPPED_IIM_PARTS)
+    if not shipped:  # a checkout without the released parts: the quick pipeline trains them briefly
+        print(
+            f"iim-quickstart: {SHIPPED_ROOT} does not release {', '.join(SHIPPED_IIM_PARTS)}: the whole "
+            f"IIM loop at a small size next to the oracle instead, in {args.output_dir}/ (one demonstration "
+            "per trained bag, G, φ and the knot primitives trained briefly)",
+            flush=True,
+        )
+        argv = ["--quick", "--output-dir", str(args.output_dir), "--rows", "IIM", "oracle"]
+        if (released_f := shipped_part("keypoint")) is not None:
+            argv += ["--keypoint-path", str(released_f)]
+        return table1([*argv, "--eval-bags", *args.eval_bags])
+    n = args.loop_episodes
+    print(
+        f"iim-quickstart: the released parts of IIM ({SHIPPED_ROOT}) on {n} whole-task episodes per bag "
+        f"({', '.join(args.eval_bags)}) next to the oracle, after a smoke stage that trains G from scratch "
+        f"on one demonstration; in {args.output_dir}/, about 12 minutes on 2 cores, and a rerun skips what "
+        "is done",
+        flush=True,
+    )
+    t0 = time.perf_counter()
+    smoke_train(args.output_dir)
+    print(f"[smoke] {time.perf_counter() - t0:.0f} s", flush=True)
+    argv = ["--output-dir", str(args.output_dir), "--rows", "IIM", "oracle", "--parts-from",
+            str(SHIPPED_ROOT), "--episodes", str(n), "--grey-episodes", str(n), "--knot-episodes",
+            str(args.loop_knot_episodes), "--eval-bags", *args.eval_bags]  # fmt: skip
+    return table1(argv)
+
+
+def smoke_train(out: Path, steps: int = 60, workers: int = 2) -> dict:
+    """The smoke stage: one expert demonstration of each trained bag recorded into ``out/demos/<bag>`` (what
+    ``configs/train_iim_*.json`` read), white's side views annotated by the released f into
+    ``out/demos_kp/white``, and G trained from scratch on it for ``steps`` steps into ``out/smoke/gcn``,
+    then loaded back. It checks that the training path runs on this machine; a G trained on one
+    demonstration decides nothing."""
+    import torch
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from lerobot_policy_iim.annotate_keypoints import annotate
+    from lerobot_policy_iim.checkpoint import shipped_part
+    from lerobot_policy_iim.gcn.configuration_iim_gcn import IIMGcnConfig
+    from lerobot_policy_iim.gcn.modeling_iim_gcn import IIMGcnPolicy
+    from lerobot_policy_iim.keypoint.modeling_iim_keypoint import IIMKeypointPolicy
+
+    from iim_experiments.table1 import TRAINED_BAGS, Recording, load_columns, record_all, train_part
+    from iim_experiments.training import columns_batch, save_policy
+
+    torch.set_num_threads(int(os.environ.get("IIM_THREADS", "1")))
+    # table1's seeds per bag; a recorded demonstration is kept on a rerun
+    record_all(
+        [Recording(out / "demos" / b, b, 1, seed=1000 * i) for i, b in enumerate(TRAINED_BAGS)], workers
+    )
+    kp = out / "demos_kp" / "white"
+    if not (kp / "meta" / "info.json").is_file():
+        detector = IIMKeypointPolicy.from_pretrained(shipped_part("keypoint"))
+        src = LeRobotDataset("local/iim_demos_white", root=out / "demos" / "white")
+        annotate(detector, src, "local/iim_demos_white_kp", kp, progress=False)
+    cols = load_columns([kp], ["observation.keypoints", "action"])
+    keep = np.round(cols["action"][:, 0]).astype(int) <= 2  # G's frames: the adjusting stage's decisions
+    cols = {k: v[keep] for k, v in cols.items()}
+    cols["observation.keypoints"] = cols["observation.keypoints"].reshape(-1, 15, 19, 3)
+    torch.manual_seed(0)
+    policy = IIMGcnPolicy(IIMGcnConfig())
+    report = train_part(policy, cols, steps, 8, seed=0)
+    path = out / "smoke" / "gcn"
+    save_policy(policy, path)
+    back = IIMGcnPolicy.from_pretrained(path)
+    batch = columns_batch(cols, np.arange(len(cols["action"])))
+    with torch.no_grad():
+        same = torch.allclose(policy.forward(batch)[0], back.forward(batch)[0], atol=1e-5)
+    print(
+        f"[smoke] G from scratch on {report['frames']} frames of one demonstration: loss "
+        f"{report['loss_first']} -> {report['loss_last']} over {steps} steps; saved to {path} and "
+        f"loaded back {'with the same loss' if same else 'with ANOTHER loss'}",
+        flush=True,
+    )
+    if not same:
+        raise RuntimeError(f"smoke stage: G saved to {path} loads back with another loss")
+    return report
 
 
 if __name__ == "__main__":

@@ -27,7 +27,14 @@ from pathlib import Path
 from typing import Any
 
 from lerobot_policy_iim.checkpoint import WEIGHTS, check_checkpoint
-from lerobot_policy_iim.iim.configuration_iim import PART_TYPES as PARTS
+from lerobot_policy_iim.iim.configuration_iim import PART_TYPES
+
+# What can be released, folder -> policy type: every part, the VBE classifier as its two rows' models
+PARTS: dict[str, str] = {
+    **{k: v for k, v in PART_TYPES.items() if k != "vbe"},
+    "vbe_s": PART_TYPES["vbe"],
+    "vbe_t": PART_TYPES["vbe"],
+}
 
 RELEASE_ROOT = Path("checkpoints")
 CARD_DATA = "release.json"  # the card's fields as JSON, for code (tests check a release against its figures)
@@ -35,6 +42,8 @@ CARD_DATA = "release.json"  # the card's fields as JSON, for code (tests check a
 
 def _card(part: str, policy_type: str, info: dict[str, Any], size_mb: float) -> str:
     figures = info.get("figures")
+    bundle_flag = (f"--policy.{part}_path" if part in PART_TYPES
+                   else f"--policy.baseline={part} --policy.vbe_path")  # fmt: skip
     fig_text = "```json\n" + json.dumps(figures, indent=1) + "\n```" if figures else "none given"
     return f"""---
 library_name: lerobot
@@ -54,7 +63,7 @@ register_third_party_plugins()
 policy = get_policy_class("{policy_type}").from_pretrained("checkpoints/{part}")
 ```
 
-or as a part of the `iim` bundle: `--policy.{part}_path=checkpoints/{part}`.
+or as a part of the `iim` bundle: `{bundle_flag}=checkpoints/{part}` (the bundle's default).
 
 | | |
 |---|---|

@@ -9,7 +9,7 @@
 from iim_experiments.table1.evaluation import make_row_policy, stage_evaluate
 from iim_experiments.table1.parts import load_columns, parts_for, stage_keypoint, stage_train, train_part
 from iim_experiments.table1.pipeline import build_parser, main
-from iim_experiments.table1.record import demo_features, record_demos
+from iim_experiments.table1.record import Recording, demo_features, record_all, record_demos
 from iim_experiments.table1.report import PAPER, summarize, write_report
 from iim_experiments.table1.stages import (
     DEMO_TASK,
@@ -32,6 +32,7 @@ __all__ = [
     "HELD_OUT_BAG",
     "KNOT_ROWS",
     "PAPER",
+    "Recording",
     "ROWS",
     "ROW_BASELINE",
     "SIZES",
@@ -45,6 +46,7 @@ __all__ = [
     "make_row_policy",
     "needs_recording",
     "parts_for",
+    "record_all",
     "record_demos",
     "recorded_episodes",
     "stage_evaluate",

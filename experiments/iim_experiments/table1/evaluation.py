@@ -19,31 +19,45 @@ from iim_experiments.rollout import (
     run_episode,
     write_strip,
 )
-from iim_experiments.table1.stages import EVAL_SEED, HELD_OUT_BAG, KNOT_ROWS, ROW_BASELINE, Size
+from iim_experiments.table1.stages import EVAL_SEED, HELD_OUT_BAG, KNOT_ROWS, ROW_BASELINE, Size, Stages
+
+
+def part_paths(out: Path) -> dict[str, str]:
+    """Where the run's parts are, by part folder name (``keypoint``, ``gcn``, ``sam``, ``primitive``,
+    ``vbe_s``, ``vbe_t``): the released checkpoints ``stages.json`` records (``--release``, or f taken from
+    ``--keypoint-path``) where there are any, so a fresh clone evaluates the shipped parts, else
+    ``out/parts/<part>``."""
+    stages = Stages(out).data
+    paths = {p.name: str(p) for p in sorted((out / "parts").glob("*")) if p.is_dir()}
+    if "source" in stages.get("keypoint", {}):
+        paths["keypoint"] = stages["keypoint"]["source"]
+    paths.update(stages.get("release", {}).get("paths", {}))
+    return paths
 
 
 def make_row_policy(row: str, out: Path) -> Any:
     """The policy of a Table 1 row: ``iim_oracle`` for ``oracle``, else ``iim`` with the row's baseline
-    switch on the parts trained under ``out/parts``."""
+    switch on the run's parts (``part_paths``)."""
     if row == "oracle":
         from lerobot_policy_iim.oracle.configuration_iim_oracle import IIMOracleConfig
         from lerobot_policy_iim.oracle.modeling_iim_oracle import IIMOraclePolicy
 
         return IIMOraclePolicy(IIMOracleConfig())
-    from lerobot_policy_iim.iim.configuration_iim import IIMConfig
+    from lerobot_policy_iim.iim.configuration_iim import BASELINE_PARTS, IIMConfig, release_folder
     from lerobot_policy_iim.iim.modeling_iim import IIMPolicy
 
-    parts = out / "parts"
+    paths = part_paths(out)
     baseline = ROW_BASELINE[row]
-    vbe = {"vbe_s": parts / "vbe_s", "vbe_t": parts / "vbe_t"}.get(baseline)
-    cfg = IIMConfig(
-        baseline=baseline,
-        keypoint_path=str(parts / "keypoint"),
-        gcn_path=str(parts / "gcn"),
-        sam_path=str(parts / "sam"),
-        primitive_path=str(parts / "primitive"),
-        vbe_path=None if vbe is None else str(vbe),
-    )
+
+    def path(part: str) -> str:
+        if part not in paths:
+            raise FileNotFoundError(f"table1 row {row}: no {part} part under {out / 'parts'} nor released "
+                                    f"in {out / 'stages.json'}: rerun the train stage")  # fmt: skip
+        return paths[part]
+
+    # only the parts the row runs: a path left None would take checkpoints/ instead of this run's part
+    given = {f"{p}_path": path(release_folder(p, baseline)) for p in BASELINE_PARTS[baseline]}
+    cfg = IIMConfig(baseline=baseline, **given)
     return IIMPolicy(cfg)
 
 

@@ -9,7 +9,7 @@ from typing import Any
 
 import numpy as np
 
-from iim_experiments.table1.stages import ROW_BASELINE, ROWS, TRAINED_BAGS, Size
+from iim_experiments.table1.stages import ROW_BASELINE, ROWS, TRAINED_BAGS, Size, cpu_seconds
 from iim_experiments.training import columns_batch, fit, save_policy
 
 
@@ -137,7 +137,9 @@ def stage_train(out: Path, size: Size, seed: int, rows: tuple[str, ...] = ROWS) 
             cfg.goal_prior = mean_knot_goals(cols["action"])  # the regression starts at the mean goals
         policy = cls(cfg)
         batch = max(2, size.batch_size // 4) if name == "sam" else size.batch_size  # 16 copies per image
+        c0 = cpu_seconds()
         report[name] = train_part(policy, cols, n_steps, batch, seed)
+        report[name]["cpu_s"] = round(cpu_seconds() - c0, 1)
         save_policy(policy, path)
         del cols
     return report

@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import sys
 import time
 from dataclasses import asdict
 from pathlib import Path
@@ -46,7 +47,7 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 from iim_experiments.table1.evaluation import stage_evaluate  # noqa: E402
 from iim_experiments.table1.parts import parts_for, stage_keypoint, stage_train  # noqa: E402
-from iim_experiments.table1.record import record_demos  # noqa: E402
+from iim_experiments.table1.record import Recording, record_all  # noqa: E402
 from iim_experiments.table1.report import write_report  # noqa: E402
 from iim_experiments.table1.stages import (  # noqa: E402
     HELD_OUT_BAG,
@@ -60,6 +61,92 @@ from iim_experiments.table1.stages import (  # noqa: E402
     recorded_episodes,
 )
 from iim_experiments.training import save_policy  # noqa: E402
+
+
+def release_parts(
+    out: Path, rows: tuple[str, ...], size: Size, seed: int, stages: Stages, command: str
+) -> dict[str, dict[str, str]]:
+    """Release every part the rows run from ``out/parts`` into ``checkpoints/<part>`` with its model card
+    (the command, the demonstrations, the seed, the steps and CPU-hours of its training); returns the
+    released paths, which the evaluation then loads (``evaluation.part_paths``)."""
+    import subprocess
+
+    from iim_experiments.release import RELEASE_ROOT, release_part
+
+    try:
+        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                                check=True).stdout.strip()  # fmt: skip
+    except (OSError, subprocess.CalledProcessError):
+        commit = "unknown"
+    kp = stages.data.get("keypoint", {}).get("source", str(out / "parts" / "keypoint"))
+    data = (f"{size.demos} successful expert demonstrations of the whole task per trained bag "
+            f"({', '.join(TRAINED_BAGS)}; the run's record stage, {out / 'demos'}), side-view keypoints from "
+            f"f ({kp}); each part on the frames of the action kinds it decides")  # fmt: skip
+    paths = {}
+    for name in sorted(parts_for(rows)):
+        report = stages.data.get("train", {}).get(name)
+        if report is None:
+            raise SystemExit(f"--release: stages.json has no training report of {name}: rerun its training "
+                             f"(delete {out / 'parts' / name})")  # fmt: skip
+        info = {"command": command, "data": data, "seed": seed, "steps": report["steps"],
+                "cpu_hours": round(report.get("cpu_s", 0.0) / 3600, 3), "commit": commit,
+                "figures": {"training": report, "held_out": "none: the part is measured by the Table 1 "
+                            "rows that run it (table1.md of the run)"}}  # fmt: skip
+        paths[name] = str(release_part(name, out / "parts" / name, info, RELEASE_ROOT))
+    return {"paths": paths}
+
+
+def training_stages(
+    args: argparse.Namespace,
+    argv: list[str] | None,
+    size: Size,
+    rows: tuple[str, ...],
+    stages: Stages,
+    run: Any,
+) -> None:
+    """Stages 1-4 and the release: f, the demonstrations, their keypoints, the parts, each through ``run``
+    (which skips a stage ``stages.json`` says is done)."""
+    out = args.output_dir
+    kp_path = out / "parts" / "keypoint"
+    if args.keypoint_path is not None:
+        if not stages.done("keypoint"):
+            from lerobot_policy_iim.keypoint.modeling_iim_keypoint import IIMKeypointPolicy
+
+            save_policy(IIMKeypointPolicy.from_pretrained(args.keypoint_path), kp_path)
+            stages.mark("keypoint", 0.0, source=str(args.keypoint_path))
+    run("keypoint", lambda: {"path": str(stage_keypoint(out, size, args.seed))})
+
+    def record() -> dict:
+        recs = []
+        for i, bag in enumerate(TRAINED_BAGS):
+            recs.append(Recording(out / "demos" / bag, bag, size.demos, seed=args.seed + 1000 * i))
+            if size.knot_demos:
+                recs.append(Recording(out / "knot_demos" / bag, bag, size.knot_demos,
+                                      seed=args.seed + 1000 * i + 500, task="knot"))  # fmt: skip
+        return record_all(recs, args.workers)
+
+    run("record", record, {"demos": size.demos, "knot_demos": size.knot_demos})
+
+    def annotate() -> dict:
+        from lerobot.datasets.lerobot_dataset import LeRobotDataset
+        from lerobot_policy_iim.annotate_keypoints import annotate as annotate_dataset
+        from lerobot_policy_iim.keypoint.modeling_iim_keypoint import IIMKeypointPolicy
+
+        detector = IIMKeypointPolicy.from_pretrained(kp_path)
+        res = {}
+        for bag in TRAINED_BAGS:
+            dst = out / "demos_kp" / bag
+            if needs_recording(dst, recorded_episodes(out / "demos" / bag)):
+                src = LeRobotDataset(f"local/iim_demos_{bag}", root=out / "demos" / bag)
+                res[bag] = annotate_dataset(detector, src, f"local/iim_demos_{bag}_kp", dst, progress=False)
+        return res
+
+    run("annotate", annotate, {"demos": size.demos})
+    run("train", lambda: stage_train(out, size, args.seed, rows), {"parts": sorted(parts_for(rows))})
+    if args.release:
+        command = " ".join(["iim-benchmark table1", *(sys.argv[1:] if argv is None else argv)])
+        run("release", lambda: release_parts(out, rows, size, args.seed, stages, command),
+            {"parts": sorted(parts_for(rows))})  # fmt: skip
 
 
 # ----------------------------------------------------------------------------------------- main
@@ -82,6 +169,18 @@ def build_parser() -> argparse.ArgumentParser:
         "--report-only",
         action="store_true",
         help="run nothing: rebuild table1.md/json and Fig. 7 from --output-dir's eval/<row>.jsonl",
+    )
+    ap.add_argument(
+        "--parts-from",
+        type=Path,
+        default=None,
+        help="take every part the rows run from this folder of releases (e.g. checkpoints): no recording "
+        "or training, only the evaluation",
+    )
+    ap.add_argument(
+        "--release",
+        action="store_true",
+        help="release the trained parts into checkpoints/<part> (fp16, with a model card) and evaluate those",
     )
     ap.add_argument(
         "--workers",
@@ -124,46 +223,17 @@ def main(argv: list[str] | None = None) -> int:
         stages.mark(name, wall, covers, cpu_s=cpu, **(result if isinstance(result, dict) else {}))
         print(f"[{name}] {stages.data[name]['wall_s']} s")
 
-    kp_path = out / "parts" / "keypoint"
-    if args.keypoint_path is not None:
-        if not stages.done("keypoint"):
-            from lerobot_policy_iim.keypoint.modeling_iim_keypoint import IIMKeypointPolicy
+    if args.parts_from is not None:
+        need = sorted(parts_for(rows) | {"keypoint"})
+        missing = [p for p in need if not (args.parts_from / p / "model.safetensors").is_file()]
+        if missing:
+            raise SystemExit(f"--parts-from {args.parts_from}: no released {missing} there (the rows "
+                             f"{', '.join(rows)} run {need})")  # fmt: skip
+        paths = {p: str(args.parts_from / p) for p in need}
+        stages.mark("release", 0.0, {"parts": sorted(parts_for(rows))}, paths=paths)
 
-            save_policy(IIMKeypointPolicy.from_pretrained(args.keypoint_path), kp_path)
-            stages.mark("keypoint", 0.0, source=str(args.keypoint_path))
-    run("keypoint", lambda: {"path": str(stage_keypoint(out, size, args.seed))})
-
-    def record() -> dict:
-        res = {}
-        for i, bag in enumerate(TRAINED_BAGS):
-            root = out / "demos" / bag
-            if needs_recording(root, size.demos):
-                res[bag] = record_demos(root, bag, size.demos, seed=args.seed + 1000 * i)
-            knot_root = out / "knot_demos" / bag
-            if size.knot_demos and needs_recording(knot_root, size.knot_demos):
-                res[f"{bag}_knot"] = record_demos(
-                    knot_root, bag, size.knot_demos, seed=args.seed + 1000 * i + 500, task="knot"
-                )
-        return res
-
-    run("record", record, {"demos": size.demos, "knot_demos": size.knot_demos})
-
-    def annotate() -> dict:
-        from lerobot.datasets.lerobot_dataset import LeRobotDataset
-        from lerobot_policy_iim.annotate_keypoints import annotate as annotate_dataset
-        from lerobot_policy_iim.keypoint.modeling_iim_keypoint import IIMKeypointPolicy
-
-        detector = IIMKeypointPolicy.from_pretrained(kp_path)
-        res = {}
-        for bag in TRAINED_BAGS:
-            dst = out / "demos_kp" / bag
-            if needs_recording(dst, recorded_episodes(out / "demos" / bag)):
-                src = LeRobotDataset(f"local/iim_demos_{bag}", root=out / "demos" / bag)
-                res[bag] = annotate_dataset(detector, src, f"local/iim_demos_{bag}_kp", dst, progress=False)
-        return res
-
-    run("annotate", annotate, {"demos": size.demos})
-    run("train", lambda: stage_train(out, size, args.seed, rows), {"parts": sorted(parts_for(rows))})
+    if args.parts_from is None:
+        training_stages(args, argv, size, rows, stages, run)
     t0, c0 = time.perf_counter(), cpu_seconds()
     stage_evaluate(out, size, rows, tuple(args.eval_bags), args.workers)
     stages.mark("evaluate", time.perf_counter() - t0, cpu_s=cpu_seconds() - c0, workers=args.workers)

@@ -35,6 +35,16 @@ PART_TYPES: dict[str, str] = {
 }
 
 
+def release_folder(part: str, baseline: str) -> str:
+    """The ``checkpoints/`` folder that releases ``part`` for ``baseline``: the part's name, but for the VBE
+    classifier, which VBE-S (side views) and VBE-T (top view) train as two models behind one ``vbe_path``."""
+    if part == "vbe":
+        if baseline not in ("vbe_s", "vbe_t"):
+            raise ValueError(f"iim: baseline={baseline!r} runs no VBE classifier")
+        return baseline
+    return part
+
+
 @dataclass(frozen=True)
 class Row:
     """One row of Table 1 as the loop's three strategies (``strategies.py``): ``progress`` (what decides

@@ -55,7 +55,7 @@ from torch import Tensor, nn
 from lerobot_policy_iim.checkpoint import SHIPPED_ROOT, check_checkpoint, shipped_part
 from lerobot_policy_iim.config_common import producer_command
 from lerobot_policy_iim.hub import IIMCardMixin
-from lerobot_policy_iim.iim.configuration_iim import PART_TYPES, IIMConfig
+from lerobot_policy_iim.iim.configuration_iim import PART_TYPES, IIMConfig, release_folder
 from lerobot_policy_iim.iim.strategies import END, need
 
 CATEGORY_TO_PRIMITIVE = (Primitive.P1, Primitive.P2, Primitive.END)
@@ -171,7 +171,7 @@ class IIMPolicy(IIMCardMixin, PreTrainedPolicy):
                 raise ValueError(f"iim: policy.parts[{name!r}] is a {part_cfg.type!r} config, not {want!r}")
             return get_policy_class(want)(part_cfg)  # the bundle's model.safetensors fills the weights
         path = cfg.part_path(name)
-        if path is None and (released := shipped_part(name)) is not None:
+        if path is None and (released := shipped_part(release_folder(name, cfg.baseline))) is not None:
             path = str(released)  # the released part: what --policy.<part>_path defaults to
             setattr(cfg, f"{name}_path", path)
         if path is None:
