@@ -28,7 +28,6 @@ from lerobot_policy_iim.config_common import (
     check_dataset_root,
     check_part_path,
     one_line_error,
-    producer_command,
 )
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -113,17 +112,23 @@ def test_documented_train_command_through_lerobots_parser(monkeypatch, tmp_path)
 
 
 @pytest.mark.parametrize("path", sorted(CONFIGS.glob("eval_*.json")), ids=lambda p: p.stem)
-def test_eval_configs_read_the_parts_where_the_main_job_writes_them(path, monkeypatch) -> None:
+def test_eval_configs_run_the_released_parts(path, monkeypatch) -> None:
+    from lerobot_policy_iim.checkpoint import shipped_part
+    from lerobot_policy_iim.iim.configuration_iim import release_folder
+
     monkeypatch.setattr(sys, "argv", ["lerobot-eval", f"--config_path={path}"])
     cfg = decode(EvalPipelineConfig, path)
     assert cfg.policy.device == "cpu"
     if cfg.policy.type == "iim_oracle":
         return
     for part in cfg.policy.needed_parts:
-        p = Path(cfg.policy.part_path(part))
-        assert p.parent == Path("outputs/quickstart/parts"), p
-        want = "iim-quickstart" if p.name in ("keypoint", "gcn", "sam", "primitive") else "--rows VBE-"
-        assert want in producer_command(p)
+        assert cfg.policy.part_path(part) is None, (
+            f"{path.name} names a {part} path: the release is the default"
+        )
+        folder = release_folder(part, cfg.policy.baseline)
+        assert shipped_part(folder) is not None, (
+            f"{path.name} runs {part}, but checkpoints/{folder} is missing"
+        )
 
 
 def test_push_to_hub_is_off_and_the_device_is_set_without_warnings(caplog) -> None:

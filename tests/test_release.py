@@ -10,6 +10,8 @@ from pathlib import Path
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
+import cv2
+import numpy as np
 import pytest
 import torch
 from iim_experiments.release import main as release_main
@@ -157,7 +159,7 @@ def test_the_shipped_f_predicts_within_its_cards_held_out_error() -> None:
         assert err < 0.5 * guess, (split, err, guess)
 
 
-def test_the_iim_bundle_takes_the_released_part_where_no_path_is_given() -> None:
+def test_the_iim_bundle_takes_the_released_part_where_no_path_is_given(monkeypatch) -> None:
     from lerobot_policy_iim.iim.configuration_iim import IIMConfig
     from lerobot_policy_iim.iim.modeling_iim import IIMPolicy, encode_part_config
     from lerobot_policy_iim.primitive.configuration_iim_primitive import IIMPrimitiveConfig
@@ -174,6 +176,61 @@ def test_the_iim_bundle_takes_the_released_part_where_no_path_is_given() -> None
     loaded = policy.parts["keypoint"].state_dict()
     assert set(released) <= set(loaded)
     assert all(torch.equal(loaded[k].float(), released[k].float()) for k in released)
-    assert shipped_part("gcn") is None  # a part not released still needs its path
+    import lerobot_policy_iim.iim.modeling_iim as modeling_iim
+
+    # a part with no release (a checkout without checkpoints/gcn) still needs its path
+    monkeypatch.setattr(modeling_iim, "shipped_part", lambda p: None if p == "gcn" else shipped_part(p))
     with pytest.raises(ValueError, match="gcn_path"):
         IIMPolicy(IIMConfig(baseline="iim"))
+
+
+RELEASED_PARTS = ("keypoint", "gcn", "sam", "primitive", "vbe_s", "vbe_t")
+
+
+def test_every_part_is_released_with_a_card_within_the_size_budget() -> None:
+    from lerobot_policy_iim.checkpoint import check_checkpoint
+    from lerobot_policy_iim.iim.configuration_iim import PART_TYPES
+
+    total = 0.0
+    for part in RELEASED_PARTS:
+        path = shipped_part(part)
+        assert path is not None, f"checkpoints/{part} is not released"
+        want = PART_TYPES["vbe" if part.startswith("vbe") else part]
+        check_checkpoint(path, want)
+        card = json.loads((path / "release.json").read_text())
+        assert card["part"] == part and card["steps"] > 0 and card["command"] and card["data"]
+        assert (path / "README.md").read_text().count(card["commit"]) >= 1
+        total += (path / "model.safetensors").stat().st_size / 2**20
+    assert total <= 60.0, f"the released parts take {total:.1f} MB (budget 60)"
+
+
+def test_one_iim_decision_from_the_released_parts_picks_the_bag() -> None:
+    """The bundle with no path given loads every released part; its first decision on a dropped bag is a
+    pick-and-place whose grasp lies on the film (the released φ learned where the bag is), on a few drops."""
+    import gymnasium as gym
+    from iim_experiments.rollout import obs_to_batch
+    from lerobot_policy_iim.iim.configuration_iim import IIMConfig
+    from lerobot_policy_iim.iim.modeling_iim import IIMPolicy
+
+    import iim_lerobot.envs  # noqa: F401
+    from iim_lerobot.task.actions import KIND, Primitive, R
+
+    policy = IIMPolicy(IIMConfig(baseline="iim"))
+    assert policy.config.gcn_path == str(shipped_part("gcn"))
+    env = gym.make("iim/PlasticBag-v0", bag="white")
+    near, picks = 0, 0
+    for seed in (100_000, 100_001, 100_002):
+        obs, _ = env.reset(seed=seed)
+        policy.reset()
+        a = policy.select_action(obs_to_batch(obs))[0].numpy()
+        assert np.isfinite(a).all()
+        if round(float(a[KIND])) in (Primitive.P1, Primitive.P2):
+            picks += 1
+            world = env.unwrapped.world
+            (u, v), _ = (x[0] for x in world.calibration("top").project(a[R][None]))
+            mask = cv2.dilate(world.bag_mask("top").astype(np.uint8), np.ones((5, 5), np.uint8))
+            inside = 0 <= int(v) < mask.shape[0] and 0 <= int(u) < mask.shape[1]
+            near += bool(inside and mask[int(v), int(u)])
+    env.close()
+    assert picks >= 2, "the first decision on a freshly dropped bag should mostly be a pick-and-place"
+    assert near >= picks - 1, f"{picks - near} of {picks} grasps off the bag in the top view (2 px margin)"

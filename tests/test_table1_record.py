@@ -46,7 +46,9 @@ def test_the_first_successful_seeds_are_kept_in_seed_order(tmp_path: Path, monke
     assert progress["dropped"] == [10, 13] and progress["attempts"] == 6
 
 
-def test_a_stopped_recording_keeps_its_episodes_and_goes_on_from_the_next_seed(tmp_path: Path, monkeypatch) -> None:
+def test_a_stopped_recording_keeps_its_episodes_and_goes_on_from_the_next_seed(
+    tmp_path: Path, monkeypatch
+) -> None:
     root = tmp_path / "red"
     monkeypatch.setattr(record, "expert_episode", _fake_episode(crash_at={3}))
     with pytest.raises(RuntimeError, match="stopped at seed 3"):

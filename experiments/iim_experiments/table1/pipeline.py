@@ -84,11 +84,23 @@ def release_parts(
             f"f ({kp}); each part on the frames of the action kinds it decides")  # fmt: skip
     paths = {}
     for name in sorted(parts_for(rows)):
-        report = stages.data.get("train", {}).get(name)
+        if name == "keypoint" and "source" in stages.data.get("keypoint", {}):
+            paths[name] = kp  # f came released (--keypoint-path): nothing to release
+            continue
+        if name == "keypoint":  # f trained by stage 1
+            rec = stages.data["keypoint"]
+            report = {
+                "steps": size.keypoint_steps,
+                "cpu_s": rec.get("cpu_s", 0.0),
+                "pbpose": str(out / "pbpose"),
+            }
+        else:
+            report = stages.data.get("train", {}).get(name)
         if report is None:
             raise SystemExit(f"--release: stages.json has no training report of {name}: rerun its training "
                              f"(delete {out / 'parts' / name})")  # fmt: skip
-        info = {"command": command, "data": data, "seed": seed, "steps": report["steps"],
+        what = f"PBPose of the trained bags ({out / 'pbpose'}), train_no_grey" if name == "keypoint" else data
+        info = {"command": command, "data": what, "seed": seed, "steps": report["steps"],
                 "cpu_hours": round(report.get("cpu_s", 0.0) / 3600, 3), "commit": commit,
                 "figures": {"training": report, "held_out": "none: the part is measured by the Table 1 "
                             "rows that run it (table1.md of the run)"}}  # fmt: skip
