@@ -253,7 +253,10 @@ def test_dataset_and_part_paths_are_named(tmp_path: Path, monkeypatch) -> None:
     with pytest.raises(IIMConfigError, match="has no meta/info.json"):
         check_dataset_root(tmp_path)
     check_dataset_root(make_dataset(tmp_path / "ds"))
-    with pytest.raises(IIMConfigError, match="parts/sam does not exist; run iim-quickstart first"):
+    with pytest.raises(
+        IIMConfigError,
+        match="parts/sam does not exist; run iim-benchmark table1 --quick --output-dir outputs/quickstart",
+    ):
         check_part_path("--policy.sam_path", "outputs/quickstart/parts/sam", "iim_sam")
     with pytest.raises(IIMConfigError, match="--rows VBE-S"):
         check_part_path("--policy.vbe_path", "outputs/quickstart/parts/vbe_s", "iim_vbe")

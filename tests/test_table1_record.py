@@ -40,7 +40,7 @@ def test_the_first_successful_seeds_are_kept_in_seed_order(tmp_path: Path, monke
     rec = record.Recording(tmp_path / "white", "white", 4, seed=10)
     res = record.record_all([rec], 1, features=FEATS)
     # seeds 10 (10 % 3 = 1: failed), 11, 12, 13 (1: failed), 14 -> kept 11, 12, 14 and ... 15
-    assert res[str(tmp_path / "white")] == {"episodes": 4, "attempts": 6}
+    assert res == {"white": {"episodes": 4, "attempts": 6}}
     assert _episode_seeds(tmp_path / "white") == [11, 12, 14, 15]
     progress = json.loads((tmp_path / "white" / record.PROGRESS).read_text())
     assert progress["dropped"] == [10, 13] and progress["attempts"] == 6

@@ -247,8 +247,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.parts_from is None:
         training_stages(args, argv, size, rows, stages, run)
     t0, c0 = time.perf_counter(), cpu_seconds()
-    stage_evaluate(out, size, rows, tuple(args.eval_bags), args.workers)
-    stages.mark("evaluate", time.perf_counter() - t0, cpu_s=cpu_seconds() - c0, workers=args.workers)
+    try:
+        stage_evaluate(out, size, rows, tuple(args.eval_bags), args.workers)
+    finally:  # a stopped evaluation's time counts too: its episodes are logged and a rerun goes on after them
+        stages.mark("evaluate", time.perf_counter() - t0, cpu_s=cpu_seconds() - c0, workers=args.workers)
     text = write_report(out, rows, stages)
     print(
         "\nTable 1 in simulation (rows as in the paper; 'paper, real' are the paper's real-robot numbers)\n"

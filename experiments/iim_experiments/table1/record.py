@@ -109,6 +109,11 @@ class Recording:
         return f"local/iim_demos_{self.bag}" if self.task == "full" else f"local/iim_knot_demos_{self.bag}"
 
     @property
+    def key(self) -> str:
+        """The recording's name in a stage report: the bag, ``<bag>_knot`` for knot-task ones."""
+        return self.bag if self.task == "full" else f"{self.bag}_knot"
+
+    @property
     def kept(self) -> int:
         return 0 if self.ds is None else self.ds.meta.total_episodes
 
@@ -168,8 +173,8 @@ def record_all(
 ) -> dict[str, dict]:
     """Fill every recording's dataset with its ``n`` successful expert episodes, the episodes running on
     ``workers`` processes (a spawn ``ProcessPoolExecutor``; 1 runs them here). ``features``: the datasets'
-    LeRobot features (default: the env's, ``demo_features``). Returns, per dataset root, the episodes kept
-    and the attempts made; raises when a bag ran out of attempts."""
+    LeRobot features (default: the env's, ``demo_features``). Returns, per recording (``Recording.key``),
+    the episodes kept and the attempts made; raises when a bag ran out of attempts."""
     if workers < 1:
         raise ValueError(f"record_all needs workers >= 1, got workers={workers}")
     import gymnasium as gym
@@ -243,7 +248,7 @@ def record_all(
         r = short[0]
         raise RuntimeError(f"record {r.bag} ({r.task}): only {r.kept} of {r.n} demonstrations succeeded "
                            f"in {r.attempts} attempts")  # fmt: skip
-    return {str(r.root): {"episodes": r.kept, "attempts": r.attempts} for r in recordings}
+    return {r.key: {"episodes": r.kept, "attempts": r.attempts} for r in recordings}
 
 
 def record_demos(
@@ -254,4 +259,4 @@ def record_demos(
     the in-air start) on ``bag`` into a LeRobot dataset at ``root``. A failed episode is not kept, as a
     person would not hand in a failed demonstration."""
     rec = Recording(root, bag, n, seed, task, max_attempts)
-    return record_all([rec], workers)[str(root)]
+    return record_all([rec], workers)[rec.key]

@@ -129,6 +129,9 @@ def producer_command(path: str | Path) -> str:
             leaf = parts[i + 1] if i + 1 < len(parts) else ""
             if name == "parts" and leaf in _PART_ROWS:
                 return f"iim-benchmark table1 --quick --output-dir {out} --rows {_PART_ROWS[leaf]}"
+            if name == "parts" and out != Path("outputs/table1"):
+                # iim-quickstart evaluates the releases in checkpoints/ and trains no parts/ of its own
+                return f"iim-benchmark table1 --quick --output-dir {out}"
             if out == Path("outputs/quickstart"):
                 return "iim-quickstart"
             if out == Path("outputs/table1"):
