@@ -25,9 +25,6 @@ import numpy as np
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-# The parts the IIM row runs: with all of them released, the quickstart evaluates them instead of training
-SHIPPED_IIM_PARTS = ("keypoint", "gcn", "sam", "primitive")
-
 
 def pct(k: int, n: int) -> str:
     """``k`` of ``n`` as a right-aligned percentage with the counts (``-`` when ``n`` is 0)."""
@@ -120,13 +117,15 @@ def main(argv: list[str] | None = None) -> int:
         )
         return expert_quickstart(args)
     from lerobot_policy_iim.checkpoint import SHIPPED_ROOT, shipped_part
+    from lerobot_policy_iim.iim.configuration_iim import BASELINE_PARTS
 
     from iim_experiments.table1 import main as table1
 
-    shipped = all(shipped_part(p) is not None for p in SHIPPED_IIM_PARTS)
+    iim_parts = BASELINE_PARTS["iim"]  # with all of them released, they are evaluated instead of trained
+    shipped = all(shipped_part(p) is not None for p in iim_parts)
     if not shipped:  # a checkout without the released parts: the quick pipeline trains them briefly
         print(
-            f"iim-quickstart: {SHIPPED_ROOT} does not release {', '.join(SHIPPED_IIM_PARTS)}: the whole "
+            f"iim-quickstart: {SHIPPED_ROOT} does not release {', '.join(iim_parts)}: the whole "
             f"IIM loop at a small size next to the oracle instead, in {args.output_dir}/ (one demonstration "
             "per trained bag, G, φ and the knot primitives trained briefly)",
             flush=True,

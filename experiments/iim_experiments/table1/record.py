@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import multiprocessing
 import os
+import shutil
 from collections import deque
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from dataclasses import dataclass, field
@@ -138,8 +139,6 @@ class Recording:
             print(f"[resume] {self.root}: {self.kept} of {self.n} episodes, from attempt {self.attempts}")
         else:
             if self.root.exists():
-                import shutil
-
                 shutil.rmtree(self.root)  # a folder without its progress record: nothing in it is known
             self.ds = LeRobotDataset.create(self.name, fps=1, root=self.root, features=features,
                                             use_videos=False)  # fmt: skip
