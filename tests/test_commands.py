@@ -111,26 +111,6 @@ def test_documented_train_command_through_lerobots_parser(monkeypatch, tmp_path)
     TrainPipelineConfig.from_pretrained(config_path, cli_args=cli).validate()
 
 
-@pytest.mark.parametrize("path", sorted(CONFIGS.glob("eval_*.json")), ids=lambda p: p.stem)
-def test_eval_configs_run_the_released_parts(path, monkeypatch) -> None:
-    from lerobot_policy_iim.checkpoint import shipped_part
-    from lerobot_policy_iim.iim.configuration_iim import release_folder
-
-    monkeypatch.setattr(sys, "argv", ["lerobot-eval", f"--config_path={path}"])
-    cfg = decode(EvalPipelineConfig, path)
-    assert cfg.policy.device == "cpu"
-    if cfg.policy.type == "iim_oracle":
-        return
-    for part in cfg.policy.needed_parts:
-        assert cfg.policy.part_path(part) is None, (
-            f"{path.name} names a {part} path: the release is the default"
-        )
-        folder = release_folder(part, cfg.policy.baseline)
-        assert shipped_part(folder) is not None, (
-            f"{path.name} runs {part}, but checkpoints/{folder} is missing"
-        )
-
-
 def test_push_to_hub_is_off_and_the_device_is_set_without_warnings(caplog) -> None:
     from lerobot_policy_iim import IIMGcnConfig, IIMKeypointConfig, IIMOracleConfig, IIMPrimitiveConfig
     from lerobot_policy_iim.sam.configuration_iim_sam import IIMSamConfig

@@ -65,15 +65,21 @@ def test_the_end_state_fine_tune_trains_on_pbpose_end_train_no_grey(monkeypatch)
 
 
 @pytest.mark.parametrize("path", sorted(CONFIGS.glob("eval_*.json")), ids=lambda p: p.stem)
-def test_eval_configs_parse_and_point_at_the_benchmark_parts(path: Path, monkeypatch) -> None:
+def test_eval_configs_parse_and_run_the_released_parts(path: Path, monkeypatch) -> None:
+    from lerobot_policy_iim.checkpoint import shipped_part
+    from lerobot_policy_iim.iim.configuration_iim import release_folder
+
     cfg = parse(EvalPipelineConfig, path, monkeypatch)
     row = path.stem.removeprefix("eval_")
     assert cfg.env.type == "plastic_bag" and cfg.env.task == "full"
+    assert cfg.policy.device == "cpu"
     if row == "oracle":
         assert cfg.policy.type == "iim_oracle"
         return
     assert cfg.policy.type == "iim" and cfg.policy.baseline == row
-    for part in BASELINE_PARTS[row]:  # table1 writes part p to <output-dir>/parts/<p> (vbe: parts/vbe_s|t)
-        folder = row if part == "vbe" else part
-        assert cfg.policy.part_path(part) == f"outputs/quickstart/parts/{folder}", part
+    for part in BASELINE_PARTS[row]:  # no path given: the bundle takes checkpoints/<part> (vbe: vbe_s|t)
+        assert cfg.policy.part_path(part) is None, f"{path.name} names a {part} path (default: its release)"
+        folder = release_folder(part, row)
+        assert folder == (row if part == "vbe" else part)
+        assert shipped_part(folder) is not None, f"{path.name} runs {part}; checkpoints/{folder} is missing"
     assert len(list(CONFIGS.glob("eval_*.json"))) == len(BASELINE_PARTS) + 1

@@ -230,9 +230,13 @@ def test_each_row_of_table_1_is_its_strategies_and_their_parts() -> None:
         Row(progress="gcn", pick="phi", knot="learned")
 
 
-def test_errors_name_what_is_wrong() -> None:
-    with pytest.raises(ValueError, match="--policy.gcn_path"):
-        IIMPolicy(IIMConfig(baseline="iim", parts={k: v for k, v in tiny_parts().items() if k != "gcn"}))
+def test_errors_name_what_is_wrong(monkeypatch) -> None:
+    import lerobot_policy_iim.iim.modeling_iim as modeling_iim
+
+    with monkeypatch.context() as m:  # a checkout without releases: a part with no path is an error
+        m.setattr(modeling_iim, "shipped_part", lambda part: None)
+        with pytest.raises(ValueError, match="--policy.gcn_path"):
+            IIMPolicy(IIMConfig(baseline="iim", parts={k: v for k, v in tiny_parts().items() if k != "gcn"}))
     with pytest.raises(ValueError, match="baseline"):
         IIMConfig(baseline="vbe")
     with pytest.raises(ValueError, match="insert_normal='pca'"):
