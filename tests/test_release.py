@@ -184,18 +184,15 @@ def test_the_iim_bundle_takes_the_released_part_where_no_path_is_given(monkeypat
         IIMPolicy(IIMConfig(baseline="iim"))
 
 
-RELEASED_PARTS = ("keypoint", "gcn", "sam", "primitive", "vbe_s", "vbe_t")
-
-
 def test_every_part_is_released_with_a_card_within_the_size_budget() -> None:
+    from iim_experiments.release import PARTS
     from lerobot_policy_iim.checkpoint import check_checkpoint
-    from lerobot_policy_iim.iim.configuration_iim import PART_TYPES
 
+    assert sorted(PARTS) == ["gcn", "keypoint", "primitive", "sam", "vbe_s", "vbe_t"]
     total = 0.0
-    for part in RELEASED_PARTS:
+    for part, want in PARTS.items():
         path = shipped_part(part)
         assert path is not None, f"checkpoints/{part} is not released"
-        want = PART_TYPES["vbe" if part.startswith("vbe") else part]
         check_checkpoint(path, want)
         card = json.loads((path / "release.json").read_text())
         assert card["part"] == part and card["steps"] > 0 and card["command"] and card["data"]

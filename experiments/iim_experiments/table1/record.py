@@ -217,10 +217,8 @@ def record_all(
                 bar.update(rec.kept - before)
                 continue
             pending: list[Future] = [f for r in active for _, f in r.inflight]
-            if not pending:  # out of attempts with nothing running
-                for r in active:
-                    r.attempts = r.max_attempts
-                continue
+            # an unfinished recording has attempts left, so the loop above keeps one in flight
+            assert pending, "record_all: unfinished recordings with no episode in flight"
             wait(pending, return_when=FIRST_COMPLETED)
             for rec in active:
                 while rec.inflight and rec.inflight[0][1].done():
