@@ -92,7 +92,7 @@ def test_the_knot_task_starts_where_the_whole_task_knots():
     from iim_lerobot.kinematics.frames import KNOT_MIN_TCP_DISTANCE
     from iim_lerobot.kinematics.gripper import FINGER_RADIUS
     from iim_lerobot.sim.bag import layer_triangles
-    from iim_lerobot.sim.primitives import KNOT_TOLERANCE
+    from iim_lerobot.sim.primitives import KNOT_TOLERANCE, knot_goal_check
     from iim_lerobot.sim.scene import FILM_RADIUS
     from iim_lerobot.task.cameras import knot_wrist_calibrations
     from iim_lerobot.task.primitives import INSERT_DEPTH, KNOT_GRASP_OFFSETS
@@ -167,6 +167,17 @@ def test_the_knot_task_starts_where_the_whole_task_knots():
         assert clear.max() > KNOT_TOLERANCE, f"no point 4 cm off the layer lies {KNOT_TOLERANCE} m from it"
         assert not w.knot_action(1, off_film)["success"], "a point 4 cm off the rear layer must be a miss"
         w.restore(snap)
+        # The same verdicts from the recorded state alone (what iim-benchmark knot-view judges offline):
+        # the vertices and ring codes of environment_state, the bag's mesh, no world.
+        rec = decode_state(obs["environment_state"])
+        for point, hit in ((goal, True), (mid, True), (off_film, False)):
+            ok, d_want, d_other = knot_goal_check(w.mesh, rec.vertices, rec.hooked, 1, point)
+            assert ok is hit, (point, d_want, d_other)
+        ok, d_want, d_other = knot_goal_check(w.mesh, rec.vertices, rec.hooked, 1, off_film)
+        assert abs(d_want - clear.max()) < 1e-4  # float32 vertices in the recorded state
+        # the front layer of the same handle is not what action 1 wants, however near
+        front_left = w.knot_layer_surface(left, "front")
+        assert not knot_goal_check(w.mesh, rec.vertices, rec.hooked, 1, front_left[len(front_left) // 2])[0]
         # After the expert's knot action 1 the left gripper has backed off; its wrist camera is where the
         # world-free calibration for knot action 2 says.
         obs, _, terminated, _, info = knot.step(expert_action_from_state(obs["environment_state"]))

@@ -13,6 +13,8 @@
                                         (``reachability``)
     iim-benchmark view-search           the reachable side-view positions nearest to the rig's 15
                                         (``view_search``)
+    iim-benchmark knot-view ...         which image the knot primitive should see: goals from each view
+                                        pair judged on held-out demonstrations (``knot_view``)
     iim-benchmark loops ...             how open the handle loops are after the drop and where the bag
                                         stands, and the dropped bag's footprint (``loops``)
 
@@ -35,6 +37,7 @@ SUBCOMMANDS = {
     "reachability": "reachability",
     "view-search": "view_search",
     "loops": "loops",
+    "knot-view": "knot_view",
 }
 
 

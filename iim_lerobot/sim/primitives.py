@@ -15,7 +15,7 @@ from scipy.spatial.transform import Rotation  # noqa: E402
 
 from iim_lerobot.geometry.rotations import quat_from_minus_z, quat_matrix, slerp  # noqa: E402
 from iim_lerobot.kinematics.gripper import FINGER_RADIUS, TABLE_CLEARANCE, gripper_lowest_z  # noqa: E402
-from iim_lerobot.sim.bag import layer_surface, layer_triangles  # noqa: E402
+from iim_lerobot.sim.bag import BagMesh, layer_surface, layer_triangles  # noqa: E402
 from iim_lerobot.sim.rings import INSERT_MIN_CLEARANCE, aimed_ring, kp_vertices, segment_film_hit  # noqa: E402
 from iim_lerobot.sim.scene import FILM_RADIUS, POOL  # noqa: E402
 from iim_lerobot.task.primitives import (  # noqa: E402
@@ -65,6 +65,34 @@ def jaw_capture(vertices: np.ndarray, triangles: np.ndarray, point: np.ndarray, 
         & (rel[..., 2] <= JAW_ABOVE)
     )
     return np.unique(tri[inside.any(axis=1)])
+
+
+def knot_layer_film(mesh: BagMesh, vertices: np.ndarray, handle: str, layer: str) -> np.ndarray:
+    """Points spread over the film of ``handle``'s ``layer`` ("back" or "front") at ``vertices``
+    (``layer_surface``): what a gripper closing there holds, not only the layer's 9 vertices 4 cm apart."""
+    idx = (mesh.handle_back if layer == "back" else mesh.handle_front)[handle]
+    return layer_surface(vertices, layer_triangles(mesh, idx))
+
+
+def knot_goal_check(
+    mesh: BagMesh, vertices: np.ndarray, hooked: dict[str, str | None], action: int, goal: np.ndarray
+) -> tuple[bool, float, float]:
+    """Whether knot action ``action`` (1 or 2) closing at ``goal`` holds the layer it needs, in the state
+    ``vertices`` (V, 3) with the rings ``hooked`` by each finger: (ok, distance to the wanted layer's film,
+    distance to the other layer's film). Action 1 wants the back layer of the handle the left finger is in,
+    action 2 the front layer of the right finger's; ok when the wanted film is within KNOT_TOLERANCE and
+    nearer than the other layer's. A function of the state alone, so a goal can be judged offline on a
+    recorded ``environment_state`` (``iim-benchmark knot-view``) exactly as the world judges it."""
+    if action not in (1, 2):
+        raise ValueError(f"knot_goal_check: action must be 1 or 2, got {action}")
+    goal = np.asarray(goal, float)
+    holder, want, other = ("left", "back", "front") if action == 1 else ("right", "front", "back")
+    # "the left handle" is the one the left gripper hooked (the handles' own names do not matter here)
+    handle = hooked.get(holder) or holder
+
+    d_want = float(np.linalg.norm(knot_layer_film(mesh, vertices, handle, want) - goal, axis=1).min())
+    d_other = float(np.linalg.norm(knot_layer_film(mesh, vertices, handle, other) - goal, axis=1).min())
+    return bool(d_want <= KNOT_TOLERANCE and d_want <= d_other), d_want, d_other
 
 
 class WorldPrimitives:
@@ -335,9 +363,8 @@ class WorldPrimitives:
         return (self.mesh.handle_back if layer == "back" else self.mesh.handle_front)[handle]
 
     def knot_layer_surface(self, handle: str, layer: str) -> np.ndarray:
-        """Points spread over the film of ``handle``'s ``layer`` ("back" or "front") now (``layer_surface``):
-        what a gripper closing there holds, not only the layer's 9 vertices 4 cm apart."""
-        return layer_surface(self.vertices, layer_triangles(self.mesh, self.knot_layers(handle, layer)))
+        """``knot_layer_film`` of ``handle``'s ``layer`` now."""
+        return knot_layer_film(self.mesh, self.vertices, handle, layer)
 
     def knot_action(self, action: int, goal: np.ndarray) -> dict:
         """Ian knot from the in-air initial stage, as a proxy of the two motion primitives.
@@ -351,14 +378,8 @@ class WorldPrimitives:
         action 1 left; both grippers then pull apart. The knot counts as tied when both actions succeeded
         and the bag is still held clear of the table after the pull. Where the handles dangle is physical."""
         goal = np.asarray(goal, float)
-        # "the left handle" is the one the left gripper hooked (the handles' own names do not matter here)
-        arm, holder, want, other = (
-            ("right", "left", "back", "front") if action == 1 else ("left", "right", "front", "back")
-        )
-        handle = self.hooked.get(holder, holder)
-        d_want = float(np.linalg.norm(self.knot_layer_surface(handle, want) - goal, axis=1).min())
-        d_other = float(np.linalg.norm(self.knot_layer_surface(handle, other) - goal, axis=1).min())
-        ok = d_want <= KNOT_TOLERANCE and d_want <= d_other
+        arm = "right" if action == 1 else "left"
+        ok, d_want, _ = knot_goal_check(self.mesh, self.vertices, self.hooked, action, goal)
         info = {"success": bool(ok), "goal_distance": d_want}
         if ok:
             # Opening the jaws does not free a loop that encircles the finger: the gripper carries its own
