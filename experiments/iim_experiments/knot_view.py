@@ -16,6 +16,7 @@ layer's film and nearer to it than to the other layer. Knot action 2's frame is 
 each action is judged on its own; the knot-task KSR also needs the bag to stay held after the pull.
 
     iim-benchmark knot-view --demos results/table1/demos_kp --views wrist top --steps 1500
+    iim-benchmark knot-view --knot-demos 100    # 100 more expert knot episodes per bag to train on
 
 Views (action 1's image, action 2's image) are named in ``VIEW_PAIRS``; each must be recorded at the
 primitive's ``image_size`` (the wrist and top views both are 120 x 160).
@@ -160,6 +161,29 @@ def blind_goals(frames: dict[str, np.ndarray], train: np.ndarray) -> dict[str, n
     return {"mean goal": mean, "HKT": hkt, "expert": a[:, GOAL].astype(float)}
 
 
+def knot_task_frames(
+    args: argparse.Namespace, bags: tuple[str, ...], keys: list[str]
+) -> dict[str, np.ndarray]:
+    """The knot frames of ``--knot-demos`` expert knot-task episodes per bag, recorded first where the folder
+    lacks them (``table1.record``, the seeds ``iim-benchmark table1 --knot-demos`` uses): training frames
+    only, from drops none of the whole-task demonstrations saw."""
+    from iim_experiments.table1.record import Recording, first_seed, record_all
+    from iim_experiments.table1.stages import TRAINED_BAGS
+
+    root = args.knot_demos_dir or args.demos.parent / "knot_demos"
+    seeds = {bag: first_seed(args.seed, TRAINED_BAGS.index(bag), "knot") for bag in bags}
+    recs = [Recording(root / bag, bag, args.knot_demos, seed=seeds[bag], task="knot") for bag in bags]
+    if any(not (r.root / "meta" / "info.json").is_file() for r in recs) or any(
+        _episodes(r.root) < args.knot_demos for r in recs
+    ):
+        record_all(recs, args.workers)
+    return load_knot_frames(root, bags, keys)
+
+
+def _episodes(root: Path) -> int:
+    return int(json.loads((root / "meta" / "info.json").read_text())["total_episodes"])
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="iim-benchmark knot-view", description=__doc__.split("\n\n")[0])
     ap.add_argument("--demos", type=Path, default=Path("results/table1/demos_kp"),
@@ -171,6 +195,12 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--steps", type=int, default=1500, help="training steps per view pair (table1's 1500)")
     ap.add_argument("--batch-size", type=int, default=32)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--knot-demos", type=int, default=0,
+                    help="also train on N expert knot-task episodes per bag from the in-air start, recorded "
+                    "(or resumed) under --knot-demos-dir with table1's seeds for them")  # fmt: skip
+    ap.add_argument("--knot-demos-dir", type=Path, default=None,
+                    help="the knot-task episodes (default: knot_demos/ beside --demos)")  # fmt: skip
+    ap.add_argument("--workers", type=int, default=2, help="processes recording the knot-task episodes")
     ap.add_argument("--output", type=Path, default=None, help="write the figures as JSON here")
     return ap
 
@@ -186,11 +216,17 @@ def main(argv: list[str] | None = None) -> int:
     bags = tuple(args.bags)
     keys = sorted({k for v in args.views for k in VIEW_PAIRS[v]})
     frames = load_knot_frames(args.demos, bags, keys)
+    n_ep = {bag: int(len(np.unique(frames["episode_index"][frames["bag"] == bag]))) for bag in bags}
     test = np.zeros(len(frames["bag"]), dtype=bool)
     for bag in bags:
         sel = frames["bag"] == bag
         test[sel] = split_episodes(frames["episode_index"][sel], args.test_frac)
     train = ~test
+    if args.knot_demos:
+        extra = knot_task_frames(args, bags, keys)
+        frames = {k: np.concatenate([v, extra[k]]) for k, v in frames.items()}
+        test = np.concatenate([test, np.zeros(len(extra["bag"]), dtype=bool)])
+        train = ~test
     meshes = {bag: build_bag_mesh(resolve_bag(bag)) for bag in bags}
     held = {k: v[test] for k, v in frames.items()}
 
@@ -206,8 +242,8 @@ def main(argv: list[str] | None = None) -> int:
             "training_frames": judge(goals[train], {k: v[train] for k, v in frames.items()}, meshes),
         }
 
-    n_ep = {bag: int(len(np.unique(frames["episode_index"][frames["bag"] == bag]))) for bag in bags}
-    print(f"knot frames of {args.demos}: {n_ep} episodes; {int(train.sum())} training frames, "
+    extra = f" and {args.knot_demos} knot-task episodes per bag" if args.knot_demos else ""
+    print(f"knot frames of {args.demos}: {n_ep} episodes{extra}; {int(train.sum())} training frames, "
           f"{int(test.sum())} held out (the last {args.test_frac:.0%} of each bag's episodes)\n")  # fmt: skip
     print("| goal from | action 1 holds its layer | action 2 | median mm to the film (1 / 2) | "
           "median mm to the demonstrated goal (1 / 2) |")  # fmt: skip

@@ -47,7 +47,7 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 from iim_experiments.table1.evaluation import stage_evaluate  # noqa: E402
 from iim_experiments.table1.parts import parts_for, stage_keypoint, stage_train  # noqa: E402
-from iim_experiments.table1.record import Recording, record_all  # noqa: E402
+from iim_experiments.table1.record import Recording, first_seed, record_all  # noqa: E402
 from iim_experiments.table1.report import write_report  # noqa: E402
 from iim_experiments.table1.stages import (  # noqa: E402
     HELD_OUT_BAG,
@@ -131,10 +131,10 @@ def training_stages(
     def record() -> dict:
         recs = []
         for i, bag in enumerate(TRAINED_BAGS):
-            recs.append(Recording(out / "demos" / bag, bag, size.demos, seed=args.seed + 1000 * i))
+            recs.append(Recording(out / "demos" / bag, bag, size.demos, seed=first_seed(args.seed, i)))
             if size.knot_demos:
                 recs.append(Recording(out / "knot_demos" / bag, bag, size.knot_demos,
-                                      seed=args.seed + 1000 * i + 500, task="knot"))  # fmt: skip
+                                      seed=first_seed(args.seed, i, "knot"), task="knot"))  # fmt: skip
         return record_all(recs, args.workers)
 
     run("record", record, {"demos": size.demos, "knot_demos": size.knot_demos})

@@ -84,6 +84,12 @@ def _init_worker() -> None:
     torch.set_num_threads(1)
 
 
+def first_seed(seed: int, bag_index: int, task: str = "full") -> int:
+    """The first seed of the ``bag_index``-th trained bag's recording: 1000 seeds apart per bag, the knot
+    task's 500 after the whole task's, so no two recordings of a run share a drop in their first 500."""
+    return seed + 1000 * bag_index + (500 if task == "knot" else 0)
+
+
 # ------------------------------------------------------------------------------- one bag's dataset
 @dataclass
 class Recording:
