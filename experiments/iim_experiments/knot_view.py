@@ -95,8 +95,8 @@ def judge(goals: np.ndarray, frames: dict[str, np.ndarray], meshes: dict[str, An
 
 
 def load_knot_frames(demos: Path, bags: tuple[str, ...], keys: list[str]) -> dict[str, np.ndarray]:
-    """The knot frames (kinds 3 and 4) of each bag's dataset ``demos/<bag>``: the named columns, the bag of
-    each frame and whether it is held out (``is_test``, filled in by the caller)."""
+    """The knot frames (kinds 3 and 4) of each bag's dataset ``demos/<bag>``: the named columns and the bag
+    of each frame (``bag``)."""
     from iim_experiments.table1.parts import load_columns
     from iim_lerobot.task.actions import KIND
 
@@ -173,15 +173,8 @@ def knot_task_frames(
     root = args.knot_demos_dir or args.demos.parent / "knot_demos"
     seeds = {bag: first_seed(args.seed, TRAINED_BAGS.index(bag), "knot") for bag in bags}
     recs = [Recording(root / bag, bag, args.knot_demos, seed=seeds[bag], task="knot") for bag in bags]
-    if any(not (r.root / "meta" / "info.json").is_file() for r in recs) or any(
-        _episodes(r.root) < args.knot_demos for r in recs
-    ):
-        record_all(recs, args.workers)
+    record_all(recs, args.workers)  # a recording already complete is opened and left as it is
     return load_knot_frames(root, bags, keys)
-
-
-def _episodes(root: Path) -> int:
-    return int(json.loads((root / "meta" / "info.json").read_text())["total_episodes"])
 
 
 def build_parser() -> argparse.ArgumentParser:
