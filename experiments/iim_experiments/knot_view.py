@@ -217,6 +217,7 @@ def main(argv: list[str] | None = None) -> int:
     train = ~test
     if args.knot_demos:
         extra = knot_task_frames(args, bags, keys)
+        n_knot = {bag: len(np.unique(extra["episode_index"][extra["bag"] == bag])) for bag in bags}
         frames = {k: np.concatenate([v, extra[k]]) for k, v in frames.items()}
         test = np.concatenate([test, np.zeros(len(extra["bag"]), dtype=bool)])
         train = ~test
@@ -235,8 +236,8 @@ def main(argv: list[str] | None = None) -> int:
             "training_frames": judge(goals[train], {k: v[train] for k, v in frames.items()}, meshes),
         }
 
-    extra = f" and {args.knot_demos} knot-task episodes per bag" if args.knot_demos else ""
-    print(f"knot frames of {args.demos}: {n_ep} episodes{extra}; {int(train.sum())} training frames, "
+    more = f" and knot-task episodes {n_knot}" if args.knot_demos else ""
+    print(f"knot frames of {args.demos}: {n_ep} episodes{more}; {int(train.sum())} training frames, "
           f"{int(test.sum())} held out (the last {args.test_frac:.0%} of each bag's episodes)\n")  # fmt: skip
     print("| goal from | action 1 holds its layer | action 2 | median mm to the film (1 / 2) | "
           "median mm to the demonstrated goal (1 / 2) |")  # fmt: skip
