@@ -106,10 +106,9 @@ def load_knot_frames(demos: Path, bags: tuple[str, ...], keys: list[str]) -> dic
         if not (root / "meta" / "info.json").is_file():
             raise SystemExit(f"knot-view: {root} is not a recorded dataset (no meta/info.json)")
         small = ["action", "episode_index", "observation.state", "observation.environment_state"]
-        c = load_columns([root], small)
+        c = load_columns([root], [*small, *keys])
         keep = np.round(c["action"][:, KIND]).astype(int) >= 3
-        images = load_columns([root], keys) if keys else {}
-        for k, v in {**c, **images}.items():
+        for k, v in c.items():
             cols.setdefault(k, []).append(v[keep])
         cols.setdefault("bag", []).append(np.array([bag] * int(keep.sum())))
     return {k: np.concatenate(v) for k, v in cols.items()}

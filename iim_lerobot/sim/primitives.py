@@ -67,11 +67,15 @@ def jaw_capture(vertices: np.ndarray, triangles: np.ndarray, point: np.ndarray, 
     return np.unique(tri[inside.any(axis=1)])
 
 
+def knot_layer_vertices(mesh: BagMesh, handle: str, layer: str) -> np.ndarray:
+    """The vertex indices of ``handle``'s ``layer`` ("back" or "front")."""
+    return (mesh.handle_back if layer == "back" else mesh.handle_front)[handle]
+
+
 def knot_layer_film(mesh: BagMesh, vertices: np.ndarray, handle: str, layer: str) -> np.ndarray:
     """Points spread over the film of ``handle``'s ``layer`` ("back" or "front") at ``vertices``
     (``layer_surface``): what a gripper closing there holds, not only the layer's 9 vertices 4 cm apart."""
-    idx = (mesh.handle_back if layer == "back" else mesh.handle_front)[handle]
-    return layer_surface(vertices, layer_triangles(mesh, idx))
+    return layer_surface(vertices, layer_triangles(mesh, knot_layer_vertices(mesh, handle, layer)))
 
 
 def knot_goal_check(
@@ -360,7 +364,7 @@ class WorldPrimitives:
 
     # ----------------------------------------------------------------- knot (proxy)
     def knot_layers(self, handle: str, layer: str) -> np.ndarray:
-        return (self.mesh.handle_back if layer == "back" else self.mesh.handle_front)[handle]
+        return knot_layer_vertices(self.mesh, handle, layer)
 
     def knot_layer_surface(self, handle: str, layer: str) -> np.ndarray:
         """``knot_layer_film`` of ``handle``'s ``layer`` now."""
