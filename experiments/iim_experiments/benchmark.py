@@ -15,6 +15,8 @@
                                         (``view_search``)
     iim-benchmark knot-view ...         which image the knot primitive should see: goals from each view
                                         pair judged on held-out demonstrations (``knot_view``)
+    iim-benchmark grasps ...            where φ's grasps close (handle, body, bottom seal, nothing) on
+                                        held-out expert states, beside the expert's and RP's (``grasps``)
     iim-benchmark loops ...             how open the handle loops are after the drop and where the bag
                                         stands, and the dropped bag's footprint (``loops``)
 
@@ -38,6 +40,7 @@ SUBCOMMANDS = {
     "view-search": "view_search",
     "loops": "loops",
     "knot-view": "knot_view",
+    "grasps": "grasps",
 }
 
 

@@ -1,0 +1,223 @@
+"""``iim-benchmark grasps``: where φ's grasps close, judged on held-out expert states by the capture rule.
+
+φ (``iim_sam``) chooses the grasp pixels and yaws of every p1 / p2 of the learned loop. This judges its
+choices on the p1 / p2 frames of expert episodes it never trained on (drops of a seed range no Table 1
+recording uses, and the held-out grey bag), with the loop's own selection rule
+(``IIMSamPolicy.plan_from_values``, asked for p2 where the expert chose p2) and the loop's depth rule, the
+paper's cylinder rule (``perception.sfm.grasp_depth``), on the exact film surface rather than an SfM cloud:
+what is judged is the choice of pixel and yaw, not the depth. Each grasp is closed on the frame's recorded
+``environment_state`` by the world's capture rule (``sim.primitives.jaw_capture``) and sorted by the film
+it holds:
+
+* ``handle``: handle film only (what the expert takes: ``expert.handle_grasp``);
+* ``body``: film of the body, the bottom seal excepted;
+* ``bottom``: the bottom seal among what it holds: the bag is lifted upside down and the filler falls out
+  of the open mouth (the commonest health failure of the learned rows, docs/results/table1.md);
+* ``nothing``: no film in the jaws: the pick moves nothing.
+
+Beside each φ checkpoint (``--sam-path``, several to compare) it judges the expert's own grasps and RP's
+random pixels of the bag mask (``strategies.RandomPick``), and gives the median table distance of the right
+arm's grasp from the expert's.
+
+    iim-benchmark grasps --record 20 --sam-path checkpoints/sam results/table1/parts/sam
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+from pathlib import Path
+from types import SimpleNamespace
+from typing import Any
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+
+import numpy as np  # noqa: E402
+
+TOP = "observation.images.top"
+GRASP_CLASSES = ("handle", "body", "bottom", "nothing")
+# Held-out expert episodes: 1000 seeds apart per bag, far from table1's demonstrations (seeds below 5000)
+# and its evaluation drops (from 100,000).
+HELD_OUT_SEED = 300_000
+HELD_OUT_BAGS = ("white", "red", "black", "grey")
+
+
+def grasp_class(mesh: Any, vertices: np.ndarray, point: np.ndarray, yaw: float) -> str:
+    """What a top-down grasp at ``point`` with ``yaw`` holds in the state ``vertices``: one of
+    ``GRASP_CLASSES`` (the capture rule's vertices against the mesh's handle and bottom-seal sets)."""
+    from iim_lerobot.sim.primitives import jaw_capture
+
+    held = jaw_capture(vertices, mesh.triangles, point, yaw)
+    if not len(held):
+        return "nothing"
+    if np.isin(held, mesh.bottom).any():
+        return "bottom"
+    handles = np.concatenate([mesh.handle_vertices["left"], mesh.handle_vertices["right"]])
+    return "handle" if np.isin(held, handles).all() else "body"
+
+
+def exact_depth(mesh: Any, vertices: np.ndarray):
+    """The loop's depth rule (``grasp_depth``, the paper's cylinder) on the exact film surface of the state:
+    table xy (2,) -> grasp z, NaN where there is no film."""
+    from iim_lerobot.perception.sfm.depth import grasp_depth
+    from iim_lerobot.sim.bag import layer_surface
+
+    cloud = layer_surface(vertices, mesh.triangles)
+    return lambda xy: grasp_depth(cloud, np.asarray(xy, float)).z
+
+
+def load_pick_frames(root: Path, bags: tuple[str, ...]) -> dict[str, np.ndarray]:
+    """The p1 / p2 frames of each bag's dataset ``root/<bag>``: top image, action, environment state and the
+    bag of each frame (``bag``)."""
+    from iim_experiments.table1.parts import load_columns
+    from iim_lerobot.task.actions import KIND
+
+    cols: dict[str, list] = {}
+    for bag in bags:
+        if not (root / bag / "meta" / "info.json").is_file():
+            raise SystemExit(f"grasps: {root / bag} is not a recorded dataset (no meta/info.json)")
+        c = load_columns([root / bag], [TOP, "action", "observation.environment_state"])
+        keep = np.round(c["action"][:, KIND]).astype(int) <= 1
+        for k, v in c.items():
+            cols.setdefault(k, []).append(v[keep])
+        cols.setdefault("bag", []).append(np.array([bag] * int(keep.sum())))
+    return {k: np.concatenate(v) for k, v in cols.items()}
+
+
+def grasps_of(action: np.ndarray) -> list[tuple[np.ndarray, float]]:
+    """The (point, yaw) of each arm's grasp in a p1 / p2 action vector, the right arm's first."""
+    from iim_lerobot.task.actions import KIND, THETA_L, THETA_R, L, Primitive, R
+
+    out = [(np.asarray(action[R], float), float(action[THETA_R]))]
+    if int(round(action[KIND])) == int(Primitive.P2):
+        out.append((np.asarray(action[L], float), float(action[THETA_L])))
+    return out
+
+
+def choose(frames: dict[str, np.ndarray], picker: str, sam: Any = None, seed: int = 0) -> np.ndarray:
+    """The action (N, 19) ``picker`` takes on each frame: ``expert`` (the recorded one), ``random`` (RP) or
+    ``sam`` (φ ``sam``), asked for p2 where the expert took p2, with the exact-surface depth."""
+    import torch
+    from lerobot_policy_iim.iim.strategies import RandomPick
+    from torch import nn
+
+    from iim_lerobot.sim.bag import build_bag_mesh
+    from iim_lerobot.sim.variants import resolve_bag
+    from iim_lerobot.task.actions import KIND, Primitive
+    from iim_lerobot.task.state import decode_state
+
+    actions = frames["action"].astype(float)
+    if picker == "expert":
+        return actions
+    meshes = {b: build_bag_mesh(resolve_bag(b)) for b in np.unique(frames["bag"])}
+    rp = RandomPick(SimpleNamespace(fixed_grasp_height=0.03), nn.ModuleDict())
+    mem = SimpleNamespace(rng=np.random.default_rng(seed), refused_px=[])
+    out = np.zeros_like(actions)
+    for i in range(len(actions)):
+        mesh = meshes[frames["bag"][i]]
+        s = decode_state(frames["observation.environment_state"][i], len(mesh.points))
+        depth = exact_depth(mesh, s.vertices)
+        want_p2 = int(round(actions[i, KIND])) == int(Primitive.P2)
+        top = torch.from_numpy(frames[TOP][i : i + 1]).float() / 255.0
+        if picker == "random":
+            out[i] = rp.pick(top, want_p2, mem, depth, [])[0]
+        else:
+            values, masks = sam.predict_heatmaps(top)
+            out[i] = sam.plan_from_values(values[0].numpy(), masks[0].numpy(), want_p2, depth)[0]
+    return out
+
+
+def judge(actions: np.ndarray, frames: dict[str, np.ndarray]) -> dict[str, Any]:
+    """Every grasp of ``actions`` (N, 19) classed by ``grasp_class`` on its frame's state: counts per class
+    with Wilson intervals, and the median table distance (mm) of the right arm's grasp from the expert's."""
+    from iim_experiments.table1.report import wilson_interval
+    from iim_lerobot.sim.bag import build_bag_mesh
+    from iim_lerobot.sim.variants import resolve_bag
+    from iim_lerobot.task.actions import R
+    from iim_lerobot.task.state import decode_state
+
+    meshes = {b: build_bag_mesh(resolve_bag(b)) for b in np.unique(frames["bag"])}
+    counts = dict.fromkeys(GRASP_CLASSES, 0)
+    for i, a in enumerate(actions):
+        mesh = meshes[frames["bag"][i]]
+        s = decode_state(frames["observation.environment_state"][i], len(mesh.points))
+        for point, yaw in grasps_of(a):
+            counts[grasp_class(mesh, s.vertices, point, yaw)] += 1
+    n = sum(counts.values())
+    dist = np.linalg.norm(actions[:, R][:, :2] - frames["action"][:, R][:, :2], axis=1)
+    return {
+        "grasps": n,
+        "classes": {
+            c: {"k": k, "interval": [round(v, 3) for v in wilson_interval(k, n)]} for c, k in counts.items()
+        },
+        "median_mm_from_expert": round(float(np.median(dist)) * 1000, 1),
+    }
+
+
+def record_held_out(root: Path, bags: tuple[str, ...], n: int, workers: int) -> None:
+    """``n`` successful expert episodes per bag under ``root/<bag>`` (``table1.record``; a complete folder
+    is left as it is), seeds from ``HELD_OUT_SEED`` + 1000 x the bag's place in ``HELD_OUT_BAGS``."""
+    from iim_experiments.table1.record import Recording, record_all
+
+    for bag in bags:
+        if bag not in HELD_OUT_BAGS:
+            raise SystemExit(f"grasps: --bags takes {list(HELD_OUT_BAGS)}, got {bag!r}")
+    recs = [Recording(root / b, b, n, seed=HELD_OUT_SEED + 1000 * HELD_OUT_BAGS.index(b)) for b in bags]
+    record_all(recs, workers)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="iim-benchmark grasps", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--sam-path", nargs="+", default=["checkpoints/sam"], help="φ checkpoints to judge")
+    ap.add_argument("--demos", type=Path, default=Path("results/grasps/demos"),
+                    help="held-out expert episodes, one dataset per bag (<demos>/<bag>)")  # fmt: skip
+    ap.add_argument("--bags", nargs="+", default=list(HELD_OUT_BAGS))
+    ap.add_argument("--record", type=int, default=0,
+                    help="first record (or complete) N successful expert episodes per bag "
+                    "under --demos")  # fmt: skip
+    ap.add_argument("--workers", type=int, default=2, help="processes recording the episodes")
+    ap.add_argument("--seed", type=int, default=0, help="RP's random generator")
+    ap.add_argument("--output", type=Path, default=None, help="write the figures as JSON here")
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    import torch
+    from lerobot_policy_iim.sam.modeling_iim_sam import IIMSamPolicy
+
+    args = build_parser().parse_args(argv)
+    torch.set_num_threads(int(os.environ.get("IIM_THREADS", "1")))
+    bags = tuple(args.bags)
+    if args.record:
+        record_held_out(args.demos, bags, args.record, args.workers)
+    frames = load_pick_frames(args.demos, bags)
+    results: dict[str, Any] = {bag: {} for bag in (*bags, "all")}
+    pickers: list[tuple[str, str, Any]] = [("expert", "expert", None), ("RP", "random", None)]
+    for path in args.sam_path:
+        pickers.append((f"φ {path}", "sam", IIMSamPolicy.from_pretrained(path).eval()))
+    for name, picker, sam in pickers:
+        actions = choose(frames, picker, sam, args.seed)
+        for bag in results:
+            sel = np.ones(len(actions), bool) if bag == "all" else frames["bag"] == bag
+            results[bag][name] = judge(actions[sel], {k: v[sel] for k, v in frames.items()})
+
+    n_frames = {b: int((frames["bag"] == b).sum()) for b in bags}
+    print(f"p1 / p2 frames of {args.demos}: {n_frames}\n")
+    print("| bags | grasps from | grasps | handle | body | bottom (tips the filler out) | nothing | "
+          "median mm from the expert's |")  # fmt: skip
+    print("|---|---|---|---|---|---|---|---|")
+    for bag, rows in results.items():
+        for name, r in rows.items():
+            cells = []
+            for c in GRASP_CLASSES:
+                k, (lo, hi) = r["classes"][c]["k"], r["classes"][c]["interval"]
+                cells.append(f"{k} [{lo * 100:.0f}-{hi * 100:.0f}]")
+            print(f"| {bag} | {name} | {r['grasps']} | {' | '.join(cells)} | {r['median_mm_from_expert']} |")
+    if args.output is not None:
+        args.output.parent.mkdir(parents=True, exist_ok=True)
+        run = {**vars(args), "demos": str(args.demos), "output": str(args.output)}
+        args.output.write_text(json.dumps({"args": run, "frames": n_frames, "results": results}, indent=2))
+        print(f"\nwritten: {args.output}")
+    return 0

@@ -1,0 +1,69 @@
+"""``iim-benchmark grasps``'s pieces: what a grasp holds on a known state, the exact-surface depth and the
+judge."""
+
+import numpy as np
+import pytest
+from iim_experiments.grasps import GRASP_CLASSES, exact_depth, grasp_class, grasps_of, judge
+
+from iim_lerobot.sim.bag import build_bag_mesh
+from iim_lerobot.sim.variants import resolve_bag
+from iim_lerobot.task import actions as A
+from iim_lerobot.task.state import EnvState, encode_state
+
+
+@pytest.fixture(scope="module")
+def standing():
+    """The white bag's mesh in its rest shape: standing on the table (bottom seal at z = 0), handles up."""
+    mesh = build_bag_mesh(resolve_bag("white"))
+    return mesh, mesh.points.copy()
+
+
+def test_a_grasp_is_classed_by_the_film_it_holds(standing):
+    mesh, v = standing
+    apex = v[mesh.apex["left"]].mean(axis=0)
+    assert grasp_class(mesh, v, apex, 0.0) == "handle"
+    bottom = v[mesh.bottom[len(mesh.bottom) // 2]]
+    assert grasp_class(mesh, v, bottom, 0.0) == "bottom"
+    # 5 cm beyond the bag's widest point on the table: no film in the jaws
+    far = np.array([v[:, 0].max() + 0.05, 0.0, 0.01])
+    assert grasp_class(mesh, v, far, 0.0) == "nothing"
+    # the mouth's rim between the handles, halfway across: body film, no handle and no bottom seal
+    handles = np.concatenate([mesh.handle_vertices["left"], mesh.handle_vertices["right"]])
+    body = np.setdiff1d(np.arange(len(v)), np.concatenate([handles, mesh.bottom]))
+    rim = body[np.argmax(v[body, 2] - 10 * np.abs(v[body, 0]))]
+    assert grasp_class(mesh, v, v[rim], np.pi / 2) == "body"
+
+
+def test_exact_depth_reads_the_top_of_the_film(standing):
+    mesh, v = standing
+    depth = exact_depth(mesh, v)
+    apex = v[mesh.apex["right"]].mean(axis=0)
+    # the cylinder rule averages the 10 highest surface points within 1 cm: at the sealed top, within a few mm
+    assert abs(depth(apex[:2]) - apex[2]) < 0.01
+    assert np.isnan(depth(np.array([v[:, 0].max() + 0.2, 0.0])))
+
+
+def test_the_judge_counts_each_arms_grasp_and_the_distance_from_the_expert(standing):
+    mesh, v = standing
+    state = EnvState(0, 0, np.zeros(3), np.zeros(3), np.zeros(7), np.zeros((19, 3)), v, {})
+    env = np.stack([encode_state(state)] * 2)
+    apex_l, apex_r = v[mesh.apex["left"]].mean(axis=0), v[mesh.apex["right"]].mean(axis=0)
+    bottom = v[mesh.bottom[len(mesh.bottom) // 2]]
+    expert = np.zeros((2, A.ACTION_DIM))
+    expert[0, A.KIND], expert[0, A.R] = int(A.Primitive.P1), apex_r
+    expert[1, A.KIND], expert[1, A.R], expert[1, A.L] = int(A.Primitive.P2), apex_r, apex_l
+    frames = {"action": expert, "observation.environment_state": env, "bag": np.array(["white", "white"])}
+    assert len(grasps_of(expert[0])) == 1 and len(grasps_of(expert[1])) == 2
+
+    r = judge(expert, frames)
+    assert r["grasps"] == 3 and r["classes"]["handle"]["k"] == 3 and r["median_mm_from_expert"] == 0.0
+    assert set(r["classes"]) == set(GRASP_CLASSES)
+
+    other = expert.copy()
+    other[:, A.R] = bottom  # both right-arm grasps on the bottom seal
+    r = judge(other, frames)
+    assert r["classes"]["bottom"]["k"] == 2 and r["classes"]["handle"]["k"] == 1
+    want = np.linalg.norm(bottom[:2] - apex_r[:2]) * 1000
+    assert r["median_mm_from_expert"] == pytest.approx(want, abs=0.1)
+    lo, hi = r["classes"]["bottom"]["interval"]
+    assert lo < 2 / 3 < hi
