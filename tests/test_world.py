@@ -87,6 +87,31 @@ def test_drops_are_healthy(white_world):
     assert sum(ok for ok, *_ in health.values()) >= 2, health
 
 
+def test_a_drop_that_spills_the_filler_is_drawn_again(white_world, monkeypatch):
+    """reset draws the drop again from the same generator while the filler lies out of the bag, up to
+    MAX_DROP_DRAWS; a set-down bag is never drawn again."""
+    from iim_lerobot.sim.world import DROP_SPILL, MAX_DROP_DRAWS, BagWorld
+
+    w = white_world
+    for seed in (0, 1):  # the real check: a drop handed out has its filler in the bag (or ran out of draws)
+        w.reset(seed)
+        assert w.filler_outside() <= DROP_SPILL or w.drop_draws == MAX_DROP_DRAWS, seed
+    monkeypatch.setattr(BagWorld, "drop_spilled", lambda self: False)
+    w.reset(5)
+    first = w.vertices
+    assert w.drop_draws == 1
+    spills = iter([True, False])
+    monkeypatch.setattr(BagWorld, "drop_spilled", lambda self: next(spills))
+    w.reset(5)
+    assert w.drop_draws == 2
+    assert np.abs(w.vertices - first).max() > 0.01  # the second draw is another drop
+    monkeypatch.setattr(BagWorld, "drop_spilled", lambda self: True)
+    w.reset(5)
+    assert w.drop_draws == MAX_DROP_DRAWS
+    w.reset(5, pose="upright")
+    assert w.drop_draws == 1
+
+
 @pytest.mark.parametrize("seed", [0, 2])
 def test_visible_keypoints_land_on_the_bag_mask(white_world, seed):
     w = white_world

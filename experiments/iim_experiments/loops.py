@@ -3,7 +3,8 @@ where the expert declares the end (the bag standing, before insert-and-lift), an
 lies. Per state and loop: the opening's area on its TLS plane and the clearance round its aim point (the
 deepest point of the opening: ``sim.rings.loop_opening``) and how its layers lie (``sim.rings.layers_tilt``:
 0 side by side, 90 one above the other); per drop: the top-view footprint over the laid-flat
-area (``sim.rings.footprint_area``).
+area (``sim.rings.footprint_area``), and whether the filler left the bag so that the drop was drawn again
+(``BagWorld.reset``).
 
     iim-benchmark loops [--variants BAG ...] [--drops N] [--episodes N] [--flat] [--pictures DIR]
 
@@ -51,7 +52,8 @@ def drop_states(params: BagParams, seeds: list[int], picture: Path | None = None
     out = []
     for i, s in enumerate(tqdm(seeds, desc="drops", leave=False)):
         w.reset(s, pose="drop")
-        out.append({"seed": s, "ok": w.health.ok, **state_record(w, params)})
+        out.append({"seed": s, "ok": w.health.ok, "draws": w.drop_draws, "spilled": w.drop_spilled(),
+                    **state_record(w, params)})  # fmt: skip
         if picture is not None and i == 0:
             _save(picture, side_picture(w))
     w.close()
@@ -116,17 +118,22 @@ def summary(states: list[dict]) -> dict:
         .tolist(),
         "open": float(np.mean(c >= 1000 * INSERT_MIN_CLEARANCE)),
         "footprint": float(np.median([s["footprint"] for s in states])),
+        # drops only: how many were drawn again because the filler left the bag (``BagWorld.reset``), and
+        # how many still had it out after the last draw
+        "redrawn": sum(s.get("draws", 1) > 1 for s in states),
+        "spilled": sum(bool(s.get("spilled", False)) for s in states),
     }
 
 
 def _row(label: str, kind: str, s: dict) -> str:
     if not s["states"]:
-        return f"| {label} | {kind} | 0 | - | - | - | - | - |"
+        return f"| {label} | {kind} | 0 | - | - | - | - | - | - |"
     c, a, t = s["clearance_mm"], s["area_cm2"], s["tilt_deg"]
+    redrawn = f"{s['redrawn']} ({s['spilled']} still out)" if kind == "dropped" else "-"
     return (
         f"| {label} | {kind} | {s['states']} | {c[1]:.0f} ({c[0]:.0f}-{c[2]:.0f}) "
         f"| {a[1]:.0f} ({a[0]:.0f}-{a[2]:.0f}) | {t[1]:.0f} ({t[0]:.0f}-{t[2]:.0f}) "
-        f"| {100 * s['open']:.0f} % | {s['footprint']:.2f} |"
+        f"| {100 * s['open']:.0f} % | {s['footprint']:.2f} | {redrawn} |"
     )
 
 
@@ -152,8 +159,9 @@ def main(argv: list[str] | None = None) -> int:
             bags.append({**({"variant": bag} if isinstance(bag, str) else bag), "gusset_depth": 0.0})
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     print("| bag | state | states | clearance mm, median (quartiles) | area cm^2 | layers' tilt deg "
-          "| loops a finger enters | footprint / laid flat |")  # fmt: skip
-    print("|---|---|---|---|---|---|---|---|")
+          "| loops a finger enters | footprint / laid flat "
+          "| drops drawn again (filler out of the bag) |")  # fmt: skip
+    print("|---|---|---|---|---|---|---|---|---|")
     for bag in bags:
         label, params = bag_label(bag), resolve_bag(bag)
         name = label if isinstance(bag, str) and args.pictures else None

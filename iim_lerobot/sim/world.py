@@ -41,6 +41,10 @@ from iim_lerobot.task import cameras as rig  # noqa: E402
 from iim_lerobot.task.primitives import ARMS, HOME  # noqa: E402
 
 FILLER_OUTSIDE_NOTE = 0.01  # m: a filler poking out farther than this gets a note in ``info``
+# A dropped bag's filler farther out than this has left the bag (not a corner pressing into the film): the
+# drop is drawn again (``BagWorld.reset``)
+DROP_SPILL = FILLER_OUTSIDE_NOTE
+MAX_DROP_DRAWS = 10
 DROP_AXIS_Z = (-0.35, 0.5)  # range of the bag axis' world-z component at a drop (see reset)
 
 
@@ -96,6 +100,7 @@ class BagWorld(WorldPrimitives):
         self._models: dict[int, tuple[mujoco.MjModel, mujoco.MjData]] = {}
         self._renderers: dict[tuple[int, tuple[int, int]], mujoco.Renderer] = {}
         self.filler_index = 0
+        self.drop_draws = 0  # draws the last reset made (``reset``)
         self.health = Health()
         self.held: dict[str, np.ndarray] = {a: np.zeros(0, dtype=int) for a in ARMS}
         self.hooked: dict[str, str] = {}  # arm -> handle ring it holds after insert-and-lift
@@ -197,9 +202,27 @@ class BagWorld(WorldPrimitives):
     def reset(self, seed: int, pose: str = "drop") -> None:
         """``drop``: the paper's random drop from the air. ``upright``: set down standing on its filler
         (a standing bag for tests and studies of the end step; the knot task's in-air start is an adjusted
-        drop, see ``PlasticBagEnv``)."""
+        drop, see ``PlasticBagEnv``).
+
+        A drop that leaves the filler out of the bag (more than ``DROP_SPILL`` outside the film: it slid
+        out of the open mouth on landing) is drawn again from the same generator, as a person would pick
+        the contents up and drop the bag again; ``drop_draws`` counts the draws (at most
+        ``MAX_DROP_DRAWS``, the last one kept whatever it left). Such a start fails every policy alike."""
         rng = np.random.default_rng(seed)
         self._use(int(rng.integers(len(self.params.fillers))))
+        self.drop_draws = 0
+        while True:
+            self._place(rng, pose)
+            self.drop_draws += 1
+            if pose != "drop" or self.drop_draws >= MAX_DROP_DRAWS or not self.drop_spilled():
+                break
+
+    def drop_spilled(self) -> bool:
+        """Whether the filler lies more than ``DROP_SPILL`` outside the film now."""
+        return self.filler_outside() > DROP_SPILL
+
+    def _place(self, rng: np.random.Generator, pose: str) -> None:
+        """One draw of ``reset``: the world back to rest, the bag and filler posed from ``rng``, settled."""
         m, d = self.model, self.data
         mujoco.mj_resetData(m, d)
         self.health = Health()
