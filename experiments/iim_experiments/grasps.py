@@ -135,7 +135,7 @@ def judge(actions: np.ndarray, frames: dict[str, np.ndarray]) -> dict[str, Any]:
     from iim_experiments.table1.report import wilson_interval
     from iim_lerobot.sim.bag import build_bag_mesh
     from iim_lerobot.sim.variants import resolve_bag
-    from iim_lerobot.task.actions import R
+    from iim_lerobot.task.actions import KIND, Primitive, R
     from iim_lerobot.task.state import decode_state
 
     meshes = {b: build_bag_mesh(resolve_bag(b)) for b in np.unique(frames["bag"])}
@@ -147,8 +147,12 @@ def judge(actions: np.ndarray, frames: dict[str, np.ndarray]) -> dict[str, Any]:
             counts[grasp_class(mesh, s.vertices, point, yaw)] += 1
     n = sum(counts.values())
     dist = np.linalg.norm(actions[:, R][:, :2] - frames["action"][:, R][:, :2], axis=1)
+    asked = np.round(frames["action"][:, KIND]).astype(int) == int(Primitive.P2)
+    made = np.round(actions[:, KIND]).astype(int) == int(Primitive.P2)
     return {
         "grasps": n,
+        "p2_asked": int(asked.sum()),  # frames where the expert took p2 (the picker was asked for p2)
+        "p2_made": int((asked & made).sum()),
         "classes": {
             c: {"k": k, "interval": [round(v, 3) for v in wilson_interval(k, n)]} for c, k in counts.items()
         },
@@ -178,6 +182,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="first record (or complete) N successful expert episodes per bag "
                     "under --demos")  # fmt: skip
     ap.add_argument("--workers", type=int, default=2, help="processes recording the episodes")
+    ap.add_argument("--p2-min-value", type=float, nargs="+", default=None,
+                    help="judge each φ with these selection-rule thresholds for L (default: its config's, "
+                    "the paper's 0.8)")  # fmt: skip
     ap.add_argument("--seed", type=int, default=0, help="RP's random generator")
     ap.add_argument("--output", type=Path, default=None, help="write the figures as JSON here")
     return ap
@@ -196,7 +203,12 @@ def main(argv: list[str] | None = None) -> int:
     results: dict[str, Any] = {bag: {} for bag in (*bags, "all")}
     pickers: list[tuple[str, str, Any]] = [("expert", "expert", None), ("RP", "random", None)]
     for path in args.sam_path:
-        pickers.append((f"φ {path}", "sam", IIMSamPolicy.from_pretrained(path).eval()))
+        for value in args.p2_min_value or [None]:
+            sam = IIMSamPolicy.from_pretrained(path).eval()
+            if value is not None:
+                sam.config.p2_min_value = value
+            label = f"φ {path}" + (f", L above {value:g}" if value is not None else "")
+            pickers.append((label, "sam", sam))
     for name, picker, sam in pickers:
         actions = choose(frames, picker, sam, args.seed)
         for bag in results:
@@ -206,15 +218,16 @@ def main(argv: list[str] | None = None) -> int:
     n_frames = {b: int((frames["bag"] == b).sum()) for b in bags}
     print(f"p1 / p2 frames of {args.demos}: {n_frames}\n")
     print("| bags | grasps from | grasps | handle | body | bottom (tips the filler out) | nothing | "
-          "median mm from the expert's |")  # fmt: skip
-    print("|---|---|---|---|---|---|---|---|")
+          "median mm from the expert's | p2 made where the expert took p2 |")  # fmt: skip
+    print("|---|---|---|---|---|---|---|---|---|")
     for bag, rows in results.items():
         for name, r in rows.items():
             cells = []
             for c in GRASP_CLASSES:
                 k, (lo, hi) = r["classes"][c]["k"], r["classes"][c]["interval"]
                 cells.append(f"{k} [{lo * 100:.0f}-{hi * 100:.0f}]")
-            print(f"| {bag} | {name} | {r['grasps']} | {' | '.join(cells)} | {r['median_mm_from_expert']} |")
+            print(f"| {bag} | {name} | {r['grasps']} | {' | '.join(cells)} | {r['median_mm_from_expert']} "
+                  f"| {r['p2_made']}/{r['p2_asked']} |")  # fmt: skip
     if args.output is not None:
         args.output.parent.mkdir(parents=True, exist_ok=True)
         run = {**vars(args), "demos": str(args.demos), "output": str(args.output)}
