@@ -57,6 +57,11 @@ def test_the_judge_counts_each_arms_grasp_and_the_distance_from_the_expert(stand
 
     r = judge(expert, frames)
     assert r["grasps"] == 3 and r["classes"]["handle"]["k"] == 3 and r["median_mm_from_expert"] == 0.0
+    assert (r["p2_made"], r["p2_asked"]) == (1, 1)
+    single = expert.copy()
+    single[1, A.KIND] = int(A.Primitive.P1)  # asked for p2, made p1: its L is not a grasp
+    r1 = judge(single, frames)
+    assert (r1["p2_made"], r1["p2_asked"], r1["grasps"]) == (0, 1, 2)
     assert set(r["classes"]) == set(GRASP_CLASSES)
 
     other = expert.copy()

@@ -176,6 +176,38 @@ def test_a_rerun_with_another_row_trains_only_the_part_it_adds(quick_run: Path, 
     assert not (quick_run / "eval" / "VBE-T.jsonl").exists()  # no episode asked for
 
 
+def test_a_rerun_with_more_steps_goes_on_from_the_part_and_redoes_only_the_episodes_that_ran_it(
+    quick_run: Path, capsys
+) -> None:
+    parts, evals = quick_run / "parts", quick_run / "eval"
+    kept = {p: (parts / p / "model.safetensors").read_bytes() for p in ("gcn", "primitive", "vbe_t")}
+    sam = (parts / "sam" / "model.safetensors").read_bytes()
+    di, oracle = (evals / "DI.jsonl").read_text(), (evals / "oracle.jsonl").read_text()
+    iim = _episodes(quick_run, "IIM")
+    assert {e["task"] for e in iim} == {"full", "knot"}
+    rows = (*ROWS, "VBE-T")
+    no_episodes = ["--episodes", "0", "--grey-episodes", "0", "--knot-episodes", "0"]
+    argv = ["--quick", "--output-dir", str(quick_run), "--rows", *rows, "--eval-bags", *BAGS, *no_episodes]
+    quick_sam = table1.SIZES["quick"].sam_steps
+    assert table1.main([*argv, "--sam-steps", str(quick_sam + 2)]) == 0
+    printed = capsys.readouterr().out
+    assert "[train] done before" not in printed
+    train = json.loads((quick_run / "stages.json").read_text())["train"]
+    assert train["sam"]["steps"] == quick_sam + 2 and train["sam"]["continued_from"] == quick_sam
+    assert train["covers"]["sam_steps"] == quick_sam + 2
+    assert (parts / "sam" / "model.safetensors").read_bytes() != sam  # φ went on
+    for p, weights in kept.items():
+        assert (parts / p / "model.safetensors").read_bytes() == weights, f"{p} was trained again"
+    # IIM's whole-task episodes ran φ and are dropped to be run again; its knot-task ones ran no φ and stay,
+    # as do the rows that run no φ
+    assert _episodes(quick_run, "IIM") == [e for e in iim if e["task"] == "knot"]
+    assert "IIM: 1 episode lines ran a part trained now (sam): dropped" in printed
+    assert (evals / "DI.jsonl").read_text() == di and (evals / "oracle.jsonl").read_text() == oracle
+    # the same steps again: nothing to do
+    assert table1.main([*argv, "--sam-steps", str(quick_sam + 2)]) == 0
+    assert "[train] done before" in capsys.readouterr().out
+
+
 def test_lerobot_eval_runs_a_bundle_of_the_trained_parts(quick_run: Path, tmp_path: Path) -> None:
     from lerobot_policy_iim.iim.configuration_iim import IIMConfig
     from lerobot_policy_iim.iim.modeling_iim import IIMPolicy, save_bundle

@@ -19,7 +19,8 @@ from iim_experiments.rollout import (
     run_episode,
     write_strip,
 )
-from iim_experiments.table1.stages import EVAL_SEED, HELD_OUT_BAG, KNOT_ROWS, ROW_BASELINE, Size, Stages
+from iim_experiments.table1.parts import parts_for
+from iim_experiments.table1.stages import EVAL_SEED, HELD_OUT_BAG, KNOT_ROWS, ROW_BASELINE, ROWS, Size, Stages
 
 
 def part_paths(out: Path) -> dict[str, str]:
@@ -74,6 +75,25 @@ def eval_jobs(size: Size, rows: tuple[str, ...], bags: tuple[str, ...]) -> list[
                 if row in KNOT_ROWS and i < size.knot_episodes:
                     jobs.append((row, "knot", bag, EVAL_SEED + i))
     return jobs
+
+
+def drop_stale_episodes(out: Path, changed: set[str], rows: tuple[str, ...] = ROWS) -> dict[str, int]:
+    """Remove from ``out/eval/<row>.jsonl`` the episode lines that ran a part in ``changed`` (folder names
+    under ``parts/``): every whole-task line of a row that runs one, and the knot-task lines of a row whose
+    knot goal it gives (``primitive``; HKT and the oracle knot without it). The evaluation then runs those
+    episodes again with the parts as they are now. Returns the lines dropped per row."""
+    dropped = {}
+    for row in rows:
+        path = out / "eval" / f"{row}.jsonl"
+        hit = parts_for((row,)) & changed
+        if not hit or not path.is_file():
+            continue
+        lines = path.read_text().splitlines()
+        keep = [ln for ln in lines if json.loads(ln)["task"] == "knot" and "primitive" not in hit]
+        if len(keep) < len(lines):
+            path.write_text("".join(f"{ln}\n" for ln in keep))
+            dropped[row] = len(lines) - len(keep)
+    return dropped
 
 
 def episode_line(e: dict) -> str:

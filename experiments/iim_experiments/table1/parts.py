@@ -89,9 +89,22 @@ def parts_for(rows: tuple[str, ...]) -> set[str]:
     return need
 
 
-def stage_train(out: Path, size: Size, seed: int, rows: tuple[str, ...] = ROWS) -> dict:
-    """Train every part the rows run and ``parts/`` lacks on the annotated demonstrations of the trained
-    bags (each part on the frames of the action kinds it decides); returns each part's training report."""
+def stage_train(
+    out: Path,
+    size: Size,
+    seed: int,
+    rows: tuple[str, ...] = ROWS,
+    reports: dict[str, dict] | None = None,
+    released: dict[str, str] | None = None,
+) -> dict:
+    """Train every part the rows run on the annotated demonstrations of the trained bags (each part on the
+    frames of the action kinds it decides); returns the training report of each part it trained.
+
+    A part is there when ``parts/<part>`` holds it or ``released`` names its release. One that is there
+    with the steps its size asks for (its earlier report in ``reports``, ``stages.json``'s) is skipped; one
+    that is there with fewer steps goes on from those weights for the steps it lacks, along the same
+    schedule (``schedule_start_step``), and its report counts the steps and CPU time of both runs; any
+    other part is trained from scratch."""
     import torch
     from lerobot_policy_iim.gcn.configuration_iim_gcn import IIMGcnConfig
     from lerobot_policy_iim.gcn.modeling_iim_gcn import IIMGcnPolicy
@@ -120,9 +133,16 @@ def stage_train(out: Path, size: Size, seed: int, rows: tuple[str, ...] = ROWS) 
         ("vbe_s", IIMVbePolicy, IIMVbeConfig(view="side"), [*side, "action"], kind <= 2, steps),
     ]
     need = parts_for(rows)
+    reports, released = reports or {}, released or {}
     for name, cls, cfg, keys, keep, n_steps in jobs:
         path = out / "parts" / name
-        if name not in need or (path / "model.safetensors").exists():
+        if name not in need:
+            continue
+        source = path if (path / "model.safetensors").exists() else None
+        if source is None and name in released and (Path(released[name]) / "model.safetensors").exists():
+            source = Path(released[name])
+        done = int(reports.get(name, {}).get("steps", n_steps)) if source is not None else 0
+        if source is not None and done >= n_steps:  # (a part there without a report counts as done)
             continue
         torch.manual_seed(seed)
         shrink = cfg.resolved_resize if name == "vbe_s" else None  # VBE-S shrinks its 15 views to 60x80
@@ -135,11 +155,25 @@ def stage_train(out: Path, size: Size, seed: int, rows: tuple[str, ...] = ROWS) 
             cols["observation.keypoints"] = cols["observation.keypoints"].reshape(-1, 15, 19, 3)
         if name == "primitive":
             cfg.goal_prior = mean_knot_goals(cols["action"])  # the regression starts at the mean goals
-        policy = cls(cfg)
+        if done:
+            policy = cls.from_pretrained(source)
+            policy.config.schedule_start_step = done  # the schedule goes on where the first run left it
+            policy.train()
+        else:
+            policy = cls(cfg)
         batch = max(2, size.batch_size // 4) if name == "sam" else size.batch_size  # 16 copies per image
         c0 = cpu_seconds()
-        report[name] = train_part(policy, cols, n_steps, batch, seed)
+        # a continued part draws other batches than its first run did (seed + the steps done)
+        report[name] = train_part(policy, cols, n_steps - done, batch, seed + done)
         report[name]["cpu_s"] = round(cpu_seconds() - c0, 1)
+        if done:  # one report of both runs: loss_first is the first run's, loss_last this run's
+            first, now = reports[name], report[name]
+            report[name] = {**now, "steps": n_steps, "continued_from": done,
+                            "cpu_s": round(now["cpu_s"] + first.get("cpu_s", 0.0), 1),
+                            "wall_s": round(now["wall_s"] + first.get("wall_s", 0.0), 1),
+                            "loss_first": first.get("loss_first"),
+                            "loss_at_continuation": first.get("loss_last"),
+                            "loss_first_continued": now["loss_first"]}  # fmt: skip
         save_policy(policy, path)
         del cols
     return report

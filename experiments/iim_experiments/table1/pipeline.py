@@ -35,6 +35,7 @@ parts they add, one with more demonstrations records them; delete a part's or a 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import sys
 import time
@@ -45,7 +46,7 @@ from typing import Any
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
-from iim_experiments.table1.evaluation import stage_evaluate  # noqa: E402
+from iim_experiments.table1.evaluation import drop_stale_episodes, stage_evaluate  # noqa: E402
 from iim_experiments.table1.parts import parts_for, stage_keypoint, stage_train  # noqa: E402
 from iim_experiments.table1.record import Recording, first_seed, record_all  # noqa: E402
 from iim_experiments.table1.report import write_report  # noqa: E402
@@ -63,12 +64,21 @@ from iim_experiments.table1.stages import (  # noqa: E402
 from iim_experiments.training import save_policy  # noqa: E402
 
 
+def _released_steps(path: str | None) -> int | None:
+    """The training steps a release holds (its config's ``schedule_start_step``), None where there is none."""
+    config = Path(path) / "config.json" if path else None
+    if config is None or not config.is_file():
+        return None
+    return json.loads(config.read_text()).get("schedule_start_step")
+
+
 def release_parts(
     out: Path, rows: tuple[str, ...], size: Size, seed: int, stages: Stages, command: str
 ) -> dict[str, dict[str, str]]:
     """Release every part the rows run from ``out/parts`` into ``checkpoints/<part>`` with its model card
-    (the command, the demonstrations, the seed, the steps and CPU-hours of its training); returns the
-    released paths, which the evaluation then loads (``evaluation.part_paths``)."""
+    (the command, the demonstrations, the seed, the steps and CPU-hours of its training), but a part already
+    released with the steps of its training report; returns the released paths, which the evaluation then
+    loads (``evaluation.part_paths``)."""
     import subprocess
 
     from iim_experiments.release import RELEASE_ROOT, release_part
@@ -82,8 +92,12 @@ def release_parts(
     data = (f"{size.demos} successful expert demonstrations of the whole task per trained bag "
             f"({', '.join(TRAINED_BAGS)}; the run's record stage, {out / 'demos'}), side-view keypoints from "
             f"f ({kp}); each part on the frames of the action kinds it decides")  # fmt: skip
-    paths = {}
+    paths = dict(stages.data.get("release", {}).get("paths", {}))
     for name in sorted(parts_for(rows)):
+        if name != "keypoint" and _released_steps(paths.get(name)) == stages.data.get("train", {}).get(
+            name, {}
+        ).get("steps"):
+            continue  # released after the training it holds: the same weights again would change nothing
         if name == "keypoint" and "source" in stages.data.get("keypoint", {}):
             paths[name] = kp  # f came released (--keypoint-path): nothing to release
             continue
@@ -154,11 +168,24 @@ def training_stages(
         return res
 
     run("annotate", annotate, {"demos": size.demos})
-    run("train", lambda: stage_train(out, size, args.seed, rows), {"parts": sorted(parts_for(rows))})
+    trained: list[str] = []
+
+    def train() -> dict:
+        reports = {k: v for k, v in stages.data.get("train", {}).items() if isinstance(v, dict)}
+        released = stages.data.get("release", {}).get("paths", {})
+        report = stage_train(out, size, args.seed, rows, reports, released)
+        trained.extend(k for k in report if k in parts_for(ROWS))
+        return report
+
+    steps = {"part_steps": size.part_steps, "sam_steps": size.sam_steps}
+    run("train", train, {"parts": sorted(parts_for(rows)), **steps})
+    if trained:  # an episode line stands only for the parts it ran
+        for row, n in drop_stale_episodes(out, set(trained)).items():
+            print(f"[train] {row}: {n} episode lines ran a part trained now ({', '.join(trained)}): dropped")
     if args.release:
         command = " ".join(["iim-benchmark table1", *(sys.argv[1:] if argv is None else argv)])
         run("release", lambda: release_parts(out, rows, size, args.seed, stages, command),
-            {"parts": sorted(parts_for(rows))})  # fmt: skip
+            {"parts": sorted(parts_for(rows)), **steps})  # fmt: skip
 
 
 # ----------------------------------------------------------------------------------------- main
