@@ -58,6 +58,10 @@ def make_row_policy(row: str, out: Path) -> Any:
 
     # only the parts the row runs: a path left None would take checkpoints/ instead of this run's part
     given = {f"{p}_path": path(release_folder(p, baseline)) for p in BASELINE_PARTS[baseline]}
+    # the run's policy settings (``--p2-min-value``), recorded in stages.json so every worker reads them
+    policy = Stages(out).data.get("policy", {})
+    if policy.get("p2_min_value") is not None:
+        given["p2_min_value"] = policy["p2_min_value"]
     cfg = IIMConfig(baseline=baseline, **given)
     return IIMPolicy(cfg)
 

@@ -227,6 +227,13 @@ def build_parser() -> argparse.ArgumentParser:
         default=min(2, os.cpu_count() or 1),
         help="processes the evaluated episodes run on (default: 2, or 1 on a one-core machine)",
     )
+    ap.add_argument(
+        "--p2-min-value",
+        type=float,
+        default=None,
+        help="the selection rule's threshold for φ's second grasp in every row that runs φ (IIMConfig."
+        "p2_min_value; default: φ's own, the paper's 0.8); kept in stages.json, one value per --output-dir",
+    )
     for f in Size.__dataclass_fields__:
         ap.add_argument(f"--{f.replace('_', '-')}", type=int, default=None, help=f"override the size's {f}")
     return ap
@@ -273,6 +280,12 @@ def main(argv: list[str] | None = None) -> int:
 
     if args.parts_from is None:
         training_stages(args, argv, size, rows, stages, run)
+    had = stages.data.get("policy", {}).get("p2_min_value")
+    if had != args.p2_min_value:
+        if any(p.stat().st_size for p in (out / "eval").glob("*.jsonl")):
+            raise SystemExit(f"--p2-min-value {args.p2_min_value}: {out / 'eval'} holds episodes run with "
+                             f"{had}; give the other value its own --output-dir")  # fmt: skip
+        stages.mark("policy", 0.0, p2_min_value=args.p2_min_value)
     t0, c0 = time.perf_counter(), cpu_seconds()
     try:
         stage_evaluate(out, size, rows, tuple(args.eval_bags), args.workers)

@@ -148,6 +148,11 @@ class IIMConfig(UntrainedPresets, PreTrainedConfig):
             ring's opening where a view sees the table through it, ``planning.sightline``; the TLS plan
             where a ring has no such line). Why the last two exist: from a learned skeleton the TLS normal
             of six noisy ring points is unreliable (README, "Table 1 in simulation").
+        p2_min_value: the selection rule's threshold for φ's second grasp L (a p2 falls back to p1 below
+            it); None keeps the φ part's own (``IIMSamConfig.p2_min_value``, the paper's 0.8). φ's values
+            are each grasp's probability over the largest one's, so 0.8 asks for two nearly equal peaks;
+            ``iim-benchmark grasps --p2-min-value`` measures how often each threshold gives p2 where the
+            expert took p2 (docs/results/grasps.md).
     """
 
     baseline: str = "iim"
@@ -168,6 +173,7 @@ class IIMConfig(UntrainedPresets, PreTrainedConfig):
     sfm_preset: str = "fast"
     sfm_threads: int = 1
     insert_normal: str = "tls"
+    p2_min_value: float | None = None
 
     normalization_mapping: dict[str, NormalizationMode] = field(default_factory=identity_normalization)
 
@@ -181,6 +187,10 @@ class IIMConfig(UntrainedPresets, PreTrainedConfig):
             raise ValueError(f"iim sfm_preset={self.sfm_preset!r}; choose one of {SFM_PRESET_NAMES}")
         if self.insert_normal not in INSERT_NORMALS:
             raise ValueError(f"iim insert_normal={self.insert_normal!r}; choose one of {INSERT_NORMALS}")
+        if self.p2_min_value is not None:
+            self.p2_min_value = float(self.p2_min_value)
+            if not 0.0 <= self.p2_min_value < 1.0:
+                raise ValueError(f"iim p2_min_value={self.p2_min_value} must lie in [0, 1) (None: φ's own)")
         self.hkt_goal_offsets = tuple(float(v) for v in self.hkt_goal_offsets)
         if len(self.hkt_goal_offsets) != 6:
             raise ValueError(f"iim hkt_goal_offsets must hold 6 numbers, got {len(self.hkt_goal_offsets)}")

@@ -166,7 +166,7 @@ class SamPick(PickStrategy):
         if mem.refused_px:
             v = gs.blank_refused(v, mem.refused_px, sam.config.blank_radius_px)
             notes.append(f"{len(mem.refused_px)} grasp pixel(s) the robot refused in this state left out")
-        return sam.plan_from_values(v, masks[0].numpy(), want_p2, depth_fn)
+        return sam.plan_from_values(v, masks[0].numpy(), want_p2, depth_fn, self.config.p2_min_value)
 
 
 class RandomPick(PickStrategy):

@@ -268,11 +268,18 @@ class IIMSamPolicy(IIMCardMixin, PreTrainedPolicy):
         return torch.from_numpy(np.stack(vals)).float(), masks.cpu()
 
     def plan_from_values(
-        self, values: np.ndarray, mask: np.ndarray, want_p2: bool, depth_fn: DepthFn
+        self,
+        values: np.ndarray,
+        mask: np.ndarray,
+        want_p2: bool,
+        depth_fn: DepthFn,
+        p2_min_value: float | None = None,
     ) -> tuple[np.ndarray, dict]:
-        """One frame: the selection rule, the grasp points and the place side -> (action (19,), info)."""
+        """One frame: the selection rule (L's threshold ``p2_min_value``, default the config's), the grasp
+        points and the place side -> (action (19,), info)."""
         cfg = self.config
-        choice = gs.select_grasps(values, want_p2, cfg.blank_radius_px, cfg.p2_min_value)
+        threshold = cfg.p2_min_value if p2_min_value is None else p2_min_value
+        choice = gs.select_grasps(values, want_p2, cfg.blank_radius_px, threshold)
         best = choice.R
         if cfg.right_arm_takes_right:
             choice = gs.assign_arms(choice)
