@@ -178,6 +178,19 @@ def test_plan_turns_the_rule_into_the_shared_action_vector() -> None:
     act = decode(policy.plan_from_values(values, mask, want_p2=True, depth_fn=depth)[0])
     assert act.kind is Primitive.P1
     np.testing.assert_allclose(gs.table_point_to_pixel(act.R[None], cal)[0], [100.5, 50.5], atol=1e-6)
+    # the caller's threshold (IIMConfig.p2_min_value) instead of the config's 0.8: the same L passes
+    act = decode(policy.plan_from_values(values, mask, want_p2=True, depth_fn=depth, p2_min_value=0.4)[0])
+    assert act.kind is Primitive.P2
+    np.testing.assert_allclose(gs.table_point_to_pixel(act.R[None], cal)[0], [140.5, 70.5], atol=1e-6)
+    assert policy.config.p2_min_value == 0.8  # the part's own threshold is left as it was
+
+
+def test_iim_p2_min_value_is_checked() -> None:
+    from lerobot_policy_iim.iim.configuration_iim import IIMConfig
+
+    assert IIMConfig().p2_min_value is None and IIMConfig(p2_min_value="0.1").p2_min_value == 0.1
+    with pytest.raises(ValueError, match="p2_min_value=1.0"):
+        IIMConfig(p2_min_value=1.0)
 
 
 def test_select_action_needs_a_depth_source_and_returns_valid_actions() -> None:

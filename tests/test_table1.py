@@ -280,3 +280,17 @@ def test_the_evaluation_loads_the_released_parts_stages_json_names(tmp_path: Pat
     }
     with pytest.raises(FileNotFoundError, match="row VBE-S: no vbe_s part"):
         table1.make_row_policy("VBE-S", tmp_path)
+
+
+def test_a_run_keeps_its_p2_threshold_and_refuses_another_over_its_episodes(tmp_path: Path) -> None:
+    parts = ("keypoint", "gcn", "sam", "primitive")
+    stages = table1.Stages(tmp_path)
+    stages.mark("release", 0.0, paths={p: str(REPO / "checkpoints" / p) for p in parts})
+    stages.mark("policy", 0.0, p2_min_value=0.1)
+    # every worker builds its rows' policies from stages.json, the run's threshold included
+    assert table1.make_row_policy("IIM", tmp_path).config.p2_min_value == 0.1
+    (tmp_path / "eval").mkdir()
+    (tmp_path / "eval" / "IIM.jsonl").write_text('{"row": "IIM", "task": "full"}\n')
+    argv = ["--parts-from", str(REPO / "checkpoints"), "--rows", "IIM", "--output-dir", str(tmp_path)]
+    with pytest.raises(SystemExit, match="run with 0.1"):
+        table1.main([*argv, "--p2-min-value", "0.3", "--episodes", "0", "--grey-episodes", "0"])
