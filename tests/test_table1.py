@@ -294,3 +294,34 @@ def test_a_run_keeps_its_p2_threshold_and_refuses_another_over_its_episodes(tmp_
     argv = ["--parts-from", str(REPO / "checkpoints"), "--rows", "IIM", "--output-dir", str(tmp_path)]
     with pytest.raises(SystemExit, match="run with 0.1"):
         table1.main([*argv, "--p2-min-value", "0.3", "--episodes", "0", "--grey-episodes", "0"])
+
+
+def test_the_release_writes_again_only_a_part_trained_since(tmp_path: Path, monkeypatch) -> None:
+    import iim_experiments.release as release
+    from iim_experiments.table1.pipeline import release_parts
+    from iim_experiments.training import save_policy
+    from lerobot_policy_iim.primitive.configuration_iim_primitive import IIMPrimitiveConfig
+    from lerobot_policy_iim.primitive.modeling_iim_primitive import IIMPrimitivePolicy
+
+    monkeypatch.setattr(release, "RELEASE_ROOT", tmp_path / "checkpoints")
+    save_policy(IIMPrimitivePolicy(IIMPrimitiveConfig()), tmp_path / "parts" / "primitive")
+    stages = table1.Stages(tmp_path)
+    stages.mark("keypoint", 0.0, source="checkpoints/keypoint")
+    stages.mark("train", 1.0, primitive={"steps": 7, "cpu_s": 3.6})
+    size = table1.SIZES["quick"]
+
+    def released() -> dict:
+        paths = release_parts(tmp_path, ("DI",), size, 0, stages, "test", ())["paths"]
+        stages.mark("release", 0.0, paths=paths)
+        return json.loads((Path(paths["primitive"]) / "config.json").read_text())
+
+    assert released()["schedule_start_step"] == 7 and stages.data["release"]["paths"]["keypoint"]
+    marker = tmp_path / "checkpoints" / "primitive" / "marker"
+    marker.write_text("the release as it was")
+    released()
+    assert marker.exists()  # the release holds the report's steps: left as it is
+    stages.mark("train", 1.0, primitive={"steps": 9, "cpu_s": 4.0})
+    assert released()["schedule_start_step"] == 9 and not marker.exists()  # trained on: released again
+    marker.write_text("the release as it was")
+    release_parts(tmp_path, ("DI",), size, 0, stages, "test", ("primitive",))
+    assert not marker.exists()  # trained in this run (same steps, other weights): released again

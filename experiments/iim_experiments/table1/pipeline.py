@@ -73,12 +73,18 @@ def _released_steps(path: str | None) -> int | None:
 
 
 def release_parts(
-    out: Path, rows: tuple[str, ...], size: Size, seed: int, stages: Stages, command: str
+    out: Path,
+    rows: tuple[str, ...],
+    size: Size,
+    seed: int,
+    stages: Stages,
+    command: str,
+    trained: tuple[str, ...] = (),
 ) -> dict[str, dict[str, str]]:
     """Release every part the rows run from ``out/parts`` into ``checkpoints/<part>`` with its model card
-    (the command, the demonstrations, the seed, the steps and CPU-hours of its training), but a part already
-    released with the steps of its training report; returns the released paths, which the evaluation then
-    loads (``evaluation.part_paths``)."""
+    (the command, the demonstrations, the seed, the steps and CPU-hours of its training), but a part this
+    run did not train (``trained``) whose release already holds the steps of its training report; returns
+    the released paths, which the evaluation then loads (``evaluation.part_paths``)."""
     import subprocess
 
     from iim_experiments.release import RELEASE_ROOT, release_part
@@ -94,9 +100,8 @@ def release_parts(
             f"f ({kp}); each part on the frames of the action kinds it decides")  # fmt: skip
     paths = dict(stages.data.get("release", {}).get("paths", {}))
     for name in sorted(parts_for(rows)):
-        if name != "keypoint" and _released_steps(paths.get(name)) == stages.data.get("train", {}).get(
-            name, {}
-        ).get("steps"):
+        report_steps = stages.data.get("train", {}).get(name, {}).get("steps")
+        if name != "keypoint" and name not in trained and _released_steps(paths.get(name)) == report_steps:
             continue  # released after the training it holds: the same weights again would change nothing
         if name == "keypoint" and "source" in stages.data.get("keypoint", {}):
             paths[name] = kp  # f came released (--keypoint-path): nothing to release
@@ -184,7 +189,7 @@ def training_stages(
             print(f"[train] {row}: {n} episode lines ran a part trained now ({', '.join(trained)}): dropped")
     if args.release:
         command = " ".join(["iim-benchmark table1", *(sys.argv[1:] if argv is None else argv)])
-        run("release", lambda: release_parts(out, rows, size, args.seed, stages, command),
+        run("release", lambda: release_parts(out, rows, size, args.seed, stages, command, tuple(trained)),
             {"parts": sorted(parts_for(rows)), **steps})  # fmt: skip
 
 
