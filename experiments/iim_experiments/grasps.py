@@ -27,6 +27,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+from functools import lru_cache
 from pathlib import Path
 from types import SimpleNamespace
 from typing import Any
@@ -42,6 +43,23 @@ GRASP_CLASSES = ("handle", "body", "bottom", "nothing")
 # and its evaluation drops (from 100,000).
 HELD_OUT_SEED = 300_000
 HELD_OUT_BAGS = ("white", "red", "black", "grey")
+
+
+@lru_cache
+def bag_mesh(bag: str) -> Any:
+    """The mesh of the bag variant ``bag`` (built once per process)."""
+    from iim_lerobot.sim.bag import build_bag_mesh
+    from iim_lerobot.sim.variants import resolve_bag
+
+    return build_bag_mesh(resolve_bag(bag))
+
+
+def frame_vertices(frames: dict[str, np.ndarray], i: int) -> tuple[Any, np.ndarray]:
+    """Frame ``i``'s bag mesh and the film vertices of its recorded ``environment_state``."""
+    from iim_lerobot.task.state import decode_state
+
+    mesh = bag_mesh(str(frames["bag"][i]))
+    return mesh, decode_state(frames["observation.environment_state"][i], len(mesh.points)).vertices
 
 
 def grasp_class(mesh: Any, vertices: np.ndarray, point: np.ndarray, yaw: float) -> str:
@@ -71,19 +89,11 @@ def exact_depth(mesh: Any, vertices: np.ndarray):
 def load_pick_frames(root: Path, bags: tuple[str, ...]) -> dict[str, np.ndarray]:
     """The p1 / p2 frames of each bag's dataset ``root/<bag>``: top image, action, environment state and the
     bag of each frame (``bag``)."""
-    from iim_experiments.table1.parts import load_columns
-    from iim_lerobot.task.actions import KIND
+    from iim_experiments.table1.parts import load_bag_frames
+    from iim_lerobot.task.actions import Primitive
 
-    cols: dict[str, list] = {}
-    for bag in bags:
-        if not (root / bag / "meta" / "info.json").is_file():
-            raise SystemExit(f"grasps: {root / bag} is not a recorded dataset (no meta/info.json)")
-        c = load_columns([root / bag], [TOP, "action", "observation.environment_state"])
-        keep = np.round(c["action"][:, KIND]).astype(int) <= 1
-        for k, v in c.items():
-            cols.setdefault(k, []).append(v[keep])
-        cols.setdefault("bag", []).append(np.array([bag] * int(keep.sum())))
-    return {k: np.concatenate(v) for k, v in cols.items()}
+    keys = [TOP, "action", "observation.environment_state"]
+    return load_bag_frames(root, bags, keys, (int(Primitive.P1), int(Primitive.P2)), "grasps")
 
 
 def grasps_of(action: np.ndarray) -> list[tuple[np.ndarray, float]]:
@@ -103,22 +113,16 @@ def choose(frames: dict[str, np.ndarray], picker: str, sam: Any = None, seed: in
     from lerobot_policy_iim.iim.strategies import RandomPick
     from torch import nn
 
-    from iim_lerobot.sim.bag import build_bag_mesh
-    from iim_lerobot.sim.variants import resolve_bag
     from iim_lerobot.task.actions import KIND, Primitive
-    from iim_lerobot.task.state import decode_state
 
     actions = frames["action"].astype(float)
     if picker == "expert":
         return actions
-    meshes = {b: build_bag_mesh(resolve_bag(b)) for b in np.unique(frames["bag"])}
     rp = RandomPick(SimpleNamespace(fixed_grasp_height=0.03), nn.ModuleDict())
     mem = SimpleNamespace(rng=np.random.default_rng(seed), refused_px=[])
     out = np.zeros_like(actions)
     for i in range(len(actions)):
-        mesh = meshes[frames["bag"][i]]
-        s = decode_state(frames["observation.environment_state"][i], len(mesh.points))
-        depth = exact_depth(mesh, s.vertices)
+        depth = exact_depth(*frame_vertices(frames, i))
         want_p2 = int(round(actions[i, KIND])) == int(Primitive.P2)
         top = torch.from_numpy(frames[TOP][i : i + 1]).float() / 255.0
         if picker == "random":
@@ -129,22 +133,28 @@ def choose(frames: dict[str, np.ndarray], picker: str, sam: Any = None, seed: in
     return out
 
 
-def judge(actions: np.ndarray, frames: dict[str, np.ndarray]) -> dict[str, Any]:
-    """Every grasp of ``actions`` (N, 19) classed by ``grasp_class`` on its frame's state: counts per class
-    with Wilson intervals, and the median table distance (mm) of the right arm's grasp from the expert's."""
-    from iim_experiments.table1.report import wilson_interval
-    from iim_lerobot.sim.bag import build_bag_mesh
-    from iim_lerobot.sim.variants import resolve_bag
-    from iim_lerobot.task.actions import KIND, Primitive, R
-    from iim_lerobot.task.state import decode_state
-
-    meshes = {b: build_bag_mesh(resolve_bag(b)) for b in np.unique(frames["bag"])}
-    counts = dict.fromkeys(GRASP_CLASSES, 0)
+def frame_classes(actions: np.ndarray, frames: dict[str, np.ndarray]) -> list[list[str]]:
+    """Per frame, the ``grasp_class`` of each arm's grasp of ``actions`` (N, 19) on the frame's state."""
+    out = []
     for i, a in enumerate(actions):
-        mesh = meshes[frames["bag"][i]]
-        s = decode_state(frames["observation.environment_state"][i], len(mesh.points))
-        for point, yaw in grasps_of(a):
-            counts[grasp_class(mesh, s.vertices, point, yaw)] += 1
+        mesh, vertices = frame_vertices(frames, i)
+        out.append([grasp_class(mesh, vertices, point, yaw) for point, yaw in grasps_of(a)])
+    return out
+
+
+def judge(
+    actions: np.ndarray, frames: dict[str, np.ndarray], classes: list[list[str]] | None = None
+) -> dict[str, Any]:
+    """Every grasp of ``actions`` (N, 19) classed by ``grasp_class`` on its frame's state (``classes``, where
+    ``frame_classes`` gave them already): counts per class with Wilson intervals, the median table distance
+    (mm) of the right arm's grasp from the expert's, and p2 made where the expert took p2."""
+    from iim_experiments.table1.report import wilson_interval
+    from iim_lerobot.task.actions import KIND, Primitive, R
+
+    classes = frame_classes(actions, frames) if classes is None else classes
+    counts = dict.fromkeys(GRASP_CLASSES, 0)
+    for c in (c for per_frame in classes for c in per_frame):
+        counts[c] += 1
     n = sum(counts.values())
     dist = np.linalg.norm(actions[:, R][:, :2] - frames["action"][:, R][:, :2], axis=1)
     asked = np.round(frames["action"][:, KIND]).astype(int) == int(Primitive.P2)
@@ -211,9 +221,11 @@ def main(argv: list[str] | None = None) -> int:
             pickers.append((label, "sam", sam))
     for name, picker, sam in pickers:
         actions = choose(frames, picker, sam, args.seed)
+        classes = frame_classes(actions, frames)  # once per picker; each bag's rows and "all" count them
         for bag in results:
             sel = np.ones(len(actions), bool) if bag == "all" else frames["bag"] == bag
-            results[bag][name] = judge(actions[sel], {k: v[sel] for k, v in frames.items()})
+            sub = {k: v[sel] for k, v in frames.items()}
+            results[bag][name] = judge(actions[sel], sub, [classes[i] for i in np.flatnonzero(sel)])
 
     n_frames = {b: int((frames["bag"] == b).sum()) for b in bags}
     print(f"p1 / p2 frames of {args.demos}: {n_frames}\n")

@@ -97,21 +97,12 @@ def judge(goals: np.ndarray, frames: dict[str, np.ndarray], meshes: dict[str, An
 def load_knot_frames(demos: Path, bags: tuple[str, ...], keys: list[str]) -> dict[str, np.ndarray]:
     """The knot frames (kinds 3 and 4) of each bag's dataset ``demos/<bag>``: the named columns and the bag
     of each frame (``bag``)."""
-    from iim_experiments.table1.parts import load_columns
-    from iim_lerobot.task.actions import KIND
+    from iim_experiments.table1.parts import load_bag_frames
+    from iim_lerobot.task.actions import Primitive
 
-    cols: dict[str, list] = {}
-    for bag in bags:
-        root = demos / bag
-        if not (root / "meta" / "info.json").is_file():
-            raise SystemExit(f"knot-view: {root} is not a recorded dataset (no meta/info.json)")
-        small = ["action", "episode_index", "observation.state", "observation.environment_state"]
-        c = load_columns([root], [*small, *keys])
-        keep = np.round(c["action"][:, KIND]).astype(int) >= 3
-        for k, v in c.items():
-            cols.setdefault(k, []).append(v[keep])
-        cols.setdefault("bag", []).append(np.array([bag] * int(keep.sum())))
-    return {k: np.concatenate(v) for k, v in cols.items()}
+    small = ["action", "episode_index", "observation.state", "observation.environment_state"]
+    kinds = (int(Primitive.KNOT1), int(Primitive.KNOT2))
+    return load_bag_frames(demos, bags, [*small, *keys], kinds, "knot-view")
 
 
 def train_views(

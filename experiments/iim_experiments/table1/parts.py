@@ -71,6 +71,26 @@ def load_columns(
     return {k: np.concatenate(v) for k, v in cols.items()}
 
 
+def load_bag_frames(
+    root: Path, bags: tuple[str, ...], keys: list[str], kinds: tuple[int, ...], command: str
+) -> dict[str, np.ndarray]:
+    """The frames whose action kind is one of ``kinds`` in each bag's dataset ``root/<bag>``: the named
+    columns (``load_columns``) and the bag of each frame (``bag``). A folder that is not a recorded dataset
+    stops ``command`` with its path."""
+    from iim_lerobot.task.actions import KIND
+
+    cols: dict[str, list] = {}
+    for bag in bags:
+        if not (root / bag / "meta" / "info.json").is_file():
+            raise SystemExit(f"{command}: {root / bag} is not a recorded dataset (no meta/info.json)")
+        c = load_columns([root / bag], keys)
+        keep = np.isin(np.round(c["action"][:, KIND]).astype(int), kinds)
+        for k, v in c.items():
+            cols.setdefault(k, []).append(v[keep])
+        cols.setdefault("bag", []).append(np.array([bag] * int(keep.sum())))
+    return {k: np.concatenate(v) for k, v in cols.items()}
+
+
 def train_part(policy: Any, cols: dict[str, np.ndarray], steps: int, batch_size: int, seed: int) -> dict:
     """lerobot-train's update (presets, clipping, ``forward``) on batches drawn from the decoded columns."""
     n = len(next(iter(cols.values())))
