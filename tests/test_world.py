@@ -301,6 +301,33 @@ def test_filler_outside_reads_a_filler_taken_out_of_the_bag(white_world):
         w.data.qpos[w.filler_qadr] -= shift
 
 
+def test_a_filler_out_of_the_bag_is_named_where_it_is_and_not_counted_as_poking_through(white_world):
+    """A filler 30 cm beside the bag on the table is out; one that rolled off the table's edge and fell is
+    out and said to have fallen (the table has no floor: its metres are a fall, not a blow-up). Neither
+    counts in ``filler_outside``, the depth a filler pokes through the film."""
+    from iim_lerobot.sim.scene import TABLE_HALF
+    from iim_lerobot.sim.world import Health
+
+    w = white_world
+    w.reset(1)
+    centroid = w.vertices.mean(axis=0)
+    before = w.data.qpos[w.filler_qadr : w.filler_qadr + 3].copy()
+    try:
+        for place, fallen in ((centroid + [0.0, 0.8 * w.params.length + 0.05, 0.0], False),
+                              (np.array([TABLE_HALF[0] + 0.3, 0.0, -2.0]), True)):  # fmt: skip
+            w.health = Health()
+            w.data.qpos[w.filler_qadr : w.filler_qadr + 2] = place[:2]
+            w.data.qpos[w.filler_qadr + 2] = place[2] if fallen else before[2]
+            h = w.check_health()
+            assert h.filler_out and not h.ok
+            outs = [n for n in h.notes if n.startswith("filler out")]
+            assert len(outs) == 1 and ("fell off the table" in outs[0]) == fallen, h.notes
+            assert h.filler_outside == 0.0 and not any("pokes" in n for n in h.notes), h.notes
+    finally:
+        w.data.qpos[w.filler_qadr : w.filler_qadr + 3] = before
+        w.health = Health()
+
+
 def test_rounded_box_filler_geometry():
     """The box filler is the box shrunk by ``edge_radius`` and swept by a sphere of it: its hull points reach
     the half sizes along the axes, lie ``edge_radius`` from the shrunk box, and its lowest point (what

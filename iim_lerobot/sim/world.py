@@ -44,6 +44,7 @@ FILLER_OUTSIDE_NOTE = 0.01  # m: a filler poking out farther than this gets a no
 # A dropped bag's filler farther out than this has left the bag (not a corner pressing into the film): the
 # drop is drawn again (``BagWorld.reset``)
 DROP_SPILL = FILLER_OUTSIDE_NOTE
+FILLER_FALLEN = 0.05  # m: a filler whose lowest point is this far below the table top has fallen off it
 MAX_DROP_DRAWS = 10
 DROP_AXIS_Z = (-0.35, 0.5)  # range of the bag axis' world-z component at a drop (see reset)
 
@@ -339,18 +340,22 @@ class BagWorld(WorldPrimitives):
             self.health.unstable = True
             self.health.notes.append("non-finite vertex positions")
             return self.health
-        outside = self.filler_outside()
-        if outside > FILLER_OUTSIDE_NOTE >= self.health.filler_outside:
-            self.health.notes.append(
-                f"filler pokes {outside * 1000:.0f} mm out through the film, t={self.data.time:.2f}s"
-            )
-        self.health.filler_outside = max(self.health.filler_outside, outside)
         fp = self.filler_pose()[:3]
         centroid = v.mean(axis=0)
-        if np.linalg.norm(fp - centroid) > 0.8 * self.params.length and not self.health.filler_out:
+        gap = float(np.linalg.norm(fp - centroid))
+        if gap > 0.8 * self.params.length and not self.health.filler_out:
             self.health.filler_out = True
-            gap = float(np.linalg.norm(fp - centroid))
-            self.health.notes.append(f"filler out: {gap:.2f} m from the bag, t={self.data.time:.2f}s")
+            # The table has no floor beneath it: a filler that rolled off its edge falls on, metres a
+            # second, so its distance says when the check ran, not how violently it left the bag.
+            where = "it fell off the table, " if self.filler_bottom_z() < -FILLER_FALLEN else ""
+            self.health.notes.append(f"filler out: {where}{gap:.2f} m from the bag, t={self.data.time:.2f}s")
+        if not self.health.filler_out:  # how far a filler pokes through the film; once out, it is not in it
+            outside = self.filler_outside()
+            if outside > FILLER_OUTSIDE_NOTE >= self.health.filler_outside:
+                self.health.notes.append(
+                    f"filler pokes {outside * 1000:.0f} mm out through the film, t={self.data.time:.2f}s"
+                )
+            self.health.filler_outside = max(self.health.filler_outside, outside)
         if (np.abs(centroid[0]) > TABLE_HALF[0] or np.abs(centroid[1]) > TABLE_HALF[1]) or v[
             :, 2
         ].min() < -0.1:
