@@ -208,6 +208,40 @@ def test_a_rerun_with_more_steps_goes_on_from_the_part_and_redoes_only_the_episo
     assert "[train] done before" in capsys.readouterr().out
 
 
+def test_knot_demonstrations_added_train_the_knot_primitive_again_and_drop_only_its_episodes(
+    quick_run: Path, capsys
+) -> None:
+    parts, evals = quick_run / "parts", quick_run / "eval"
+    others = [p.name for p in parts.iterdir() if p.name != "primitive" and (p / "model.safetensors").exists()]
+    kept = {p: (parts / p / "model.safetensors").read_bytes() for p in others}
+    primitive = (parts / "primitive" / "model.safetensors").read_bytes()
+    before = json.loads((quick_run / "stages.json").read_text())["train"]["primitive"]
+    oracle = (evals / "oracle.jsonl").read_text()
+    assert any(e["task"] == "knot" for e in _episodes(quick_run, "IIM"))  # knot-task lines ran the primitive
+    knot_demos = table1.SIZES["quick"].knot_demos
+    assert before["knot_episodes"] == dict.fromkeys(("white", "red", "black"), knot_demos)
+    no_episodes = ["--episodes", "0", "--grey-episodes", "0", "--knot-episodes", "0"]
+    argv = ["--quick", "--output-dir", str(quick_run), "--rows", *ROWS, "VBE-T", "--eval-bags", *BAGS,
+            *no_episodes, "--knot-demos", str(knot_demos + 1)]  # fmt: skip
+    assert table1.main(argv) == 0
+    printed = capsys.readouterr().out
+    stages = json.loads((quick_run / "stages.json").read_text())
+    report = stages["train"]["primitive"]
+    assert report["knot_episodes"] == dict.fromkeys(("white", "red", "black"), knot_demos + 1)
+    assert report["frames"] == before["frames"] + 6  # two knot frames (actions 1 and 2) per knot episode
+    assert stages["train"]["covers"]["knot_demos"] == knot_demos + 1
+    assert (parts / "primitive" / "model.safetensors").read_bytes() != primitive
+    for p, weights in kept.items():
+        assert (parts / p / "model.safetensors").read_bytes() == weights, f"{p} was trained again"
+    # every line that knotted with the learned primitive goes (IIM's knot-task ones, DI's whole-task ones,
+    # which end with it); the oracle knots without it and keeps its lines
+    assert _episodes(quick_run, "IIM") == [] and _episodes(quick_run, "DI") == []
+    assert "ran a part trained now (primitive): dropped" in printed
+    assert (evals / "oracle.jsonl").read_text() == oracle
+    assert table1.main(argv) == 0  # the same knot episodes again: nothing to train
+    assert "[train] done before" in capsys.readouterr().out
+
+
 def test_lerobot_eval_runs_a_bundle_of_the_trained_parts(quick_run: Path, tmp_path: Path) -> None:
     from lerobot_policy_iim.iim.configuration_iim import IIMConfig
     from lerobot_policy_iim.iim.modeling_iim import IIMPolicy, save_bundle

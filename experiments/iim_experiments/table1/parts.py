@@ -9,7 +9,14 @@ from typing import Any
 
 import numpy as np
 
-from iim_experiments.table1.stages import ROW_BASELINE, ROWS, TRAINED_BAGS, Size, cpu_seconds
+from iim_experiments.table1.stages import (
+    ROW_BASELINE,
+    ROWS,
+    TRAINED_BAGS,
+    Size,
+    cpu_seconds,
+    recorded_episodes,
+)
 from iim_experiments.training import columns_batch, fit, save_policy
 
 
@@ -124,7 +131,10 @@ def stage_train(
     with the steps its size asks for (its earlier report in ``reports``, ``stages.json``'s) is skipped; one
     that is there with fewer steps goes on from those weights for the steps it lacks, along the same
     schedule (``schedule_start_step``), and its report counts the steps and CPU time of both runs; any
-    other part is trained from scratch."""
+    other part is trained from scratch. ``iim_primitive`` also trains on the knot-task episodes under
+    ``knot_demos/<bag>`` when every trained bag has them; its report names their count per bag
+    (``knot_episodes``), and a primitive trained on other knot episodes than the folders hold now is trained
+    again from scratch."""
     import torch
     from lerobot_policy_iim.gcn.configuration_iim_gcn import IIMGcnConfig
     from lerobot_policy_iim.gcn.modeling_iim_gcn import IIMGcnPolicy
@@ -154,6 +164,12 @@ def stage_train(
     ]
     need = parts_for(rows)
     reports, released = reports or {}, released or {}
+    knot_roots = [out / "knot_demos" / bag for bag in TRAINED_BAGS]
+    knot_episodes = (
+        {bag: recorded_episodes(r) for bag, r in zip(TRAINED_BAGS, knot_roots, strict=True)}
+        if all((r / "meta" / "info.json").exists() for r in knot_roots)
+        else {}
+    )
     for name, cls, cfg, keys, keep, n_steps in jobs:
         path = out / "parts" / name
         if name not in need:
@@ -162,13 +178,14 @@ def stage_train(
         if source is None and name in released and (Path(released[name]) / "model.safetensors").exists():
             source = Path(released[name])
         done = int(reports.get(name, {}).get("steps", n_steps)) if source is not None else 0
+        if name == "primitive" and reports.get(name, {}).get("knot_episodes", {}) != knot_episodes:
+            done = 0  # its knot frames are not the ones there now
         if source is not None and done >= n_steps:  # (a part there without a report counts as done)
             continue
         torch.manual_seed(seed)
         shrink = cfg.resolved_resize if name == "vbe_s" else None  # VBE-S shrinks its 15 views to 60x80
         cols = {k: v[keep] for k, v in load_columns(roots, keys, shrink).items()}
-        knot_roots = [out / "knot_demos" / bag for bag in TRAINED_BAGS]
-        if name == "primitive" and all((r / "meta" / "info.json").exists() for r in knot_roots):
+        if name == "primitive" and knot_episodes:
             extra = load_columns(knot_roots, keys)
             cols = {k: np.concatenate([v, extra[k]]) for k, v in cols.items()}
         if name == "gcn":
@@ -186,6 +203,8 @@ def stage_train(
         # a continued part draws other batches than its first run did (seed + the steps done)
         report[name] = train_part(policy, cols, n_steps - done, batch, seed + done)
         report[name]["cpu_s"] = round(cpu_seconds() - c0, 1)
+        if name == "primitive":
+            report[name]["knot_episodes"] = knot_episodes
         if done:  # one report of both runs: loss_first is the first run's, loss_last this run's
             first, now = reports[name], report[name]
             report[name] = {**now, "steps": n_steps, "continued_from": done,

@@ -183,7 +183,8 @@ def training_stages(
         return report
 
     steps = {"part_steps": size.part_steps, "sam_steps": size.sam_steps}
-    run("train", train, {"parts": sorted(parts_for(rows)), **steps})
+    # the knot demonstrations count too: more of them train the knot primitive again (stage_train)
+    run("train", train, {"parts": sorted(parts_for(rows)), **steps, "knot_demos": size.knot_demos})
     if trained:  # an episode line stands only for the parts it ran
         for row, n in drop_stale_episodes(out, set(trained)).items():
             print(f"[train] {row}: {n} episode lines ran a part trained now ({', '.join(trained)}): dropped")
