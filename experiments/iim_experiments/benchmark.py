@@ -19,6 +19,8 @@
                                         held-out expert states, beside the expert's and RP's (``grasps``)
     iim-benchmark loops ...             how open the handle loops are after the drop and where the bag
                                         stands, and the dropped bag's footprint (``loops``)
+    iim-benchmark set-down ...          where the expert's pick-and-places leave the bag: standing, on
+                                        its bottom, let go in the air (``set_down``)
 
 The command lives in ``iim_experiments``, the one distribution that imports both plugins; the core library
 and the plugins never import it.
@@ -41,6 +43,7 @@ SUBCOMMANDS = {
     "loops": "loops",
     "knot-view": "knot_view",
     "grasps": "grasps",
+    "set-down": "set_down",
 }
 
 

@@ -246,6 +246,12 @@ class WorldPrimitives:
         else:
             self.step_time(0.2)
             self._move({a: np.array([*(up[a] + shift)[:2], RELEASE_HEIGHT]) for a in grasps}, speed=0.6)
+        # where the bag was when the jaws opened: a bag let go in the air falls the rest of the way
+        released = {
+            "gripper_z": float(np.mean([d.mocap_pos[self.mocap[a]][2] for a in grasps])),
+            "filler_bottom_z": self.filler_bottom_z(),
+            "film_min_z": float(self.vertices[:, 2].min()),
+        }
         self._park(tuple(grasps))
         settle = self.settle(max_time=2.0)
         handle = set(np.concatenate([self.mesh.handle_vertices["left"], self.mesh.handle_vertices["right"]]))
@@ -255,6 +261,7 @@ class WorldPrimitives:
             "held_handle": {a: bool(len(set(v) & handle) > 0) for a, v in held.items()},
             "held_body": {a: bool(len(set(v) - handle) > 2) for a, v in held.items()},
             "settle_time": settle,
+            "released": released,
         }
 
     # ----------------------------------------------------------------- insert and lift (physical)

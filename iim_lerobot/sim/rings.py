@@ -61,6 +61,7 @@ def ring_geometry(vertices: np.ndarray, mesh: BagMesh) -> dict[str, dict]:
 
 
 STANDING_RING_MIN_Z = 0.10  # m: a standing bag's loop centres are at least this high
+BOTTOM_ON_TABLE = 0.06  # m: a standing bag's bottom seam lies this low or lower (its mean height)
 
 
 def standing_pose(
@@ -76,7 +77,7 @@ def standing_pose(
     kp = vertices[mesh.keypoint_vertex]
     bottom_z = vertices[mesh.bottom, 2].mean()
     mouth_z = kp[12, 2]
-    if bottom_z > 0.06:
+    if bottom_z > BOTTOM_ON_TABLE:
         return False, f"bottom seam not on the table (mean z {bottom_z:.3f})"
     if mouth_z - bottom_z < 0.08:
         return False, f"mouth not above the bottom (dz {mouth_z - bottom_z:.3f})"
