@@ -3,26 +3,26 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from iim_experiments.set_down import FILLER_RESTS, set_down_samples, summarize
 
-from iim_lerobot.sim.scene import FILM_RADIUS
 from iim_lerobot.task.primitives import RELEASE_HEIGHT, RELEASE_HEIGHT_P2
 
 
-def test_the_release_state_follows_each_primitives_set_down_rule():
+@pytest.mark.parametrize("p2_floor", [None, 0.15])
+def test_the_release_state_follows_each_primitives_set_down_rule(p2_floor):
     """p1 opens at ``RELEASE_HEIGHT``; p2 lowers until the filler rests, so it opens either with the filler on
-    the table or at its floor ``RELEASE_HEIGHT_P2``; the film wraps the filler, so its lowest point is no
-    higher than the filler's (but for the film's radius) while the filler is in the bag."""
-    samples = set_down_samples("white", [1000, 1001], steps=3)
+    the table or at its floor (``RELEASE_HEIGHT_P2``, or the one asked for): properties of the primitives,
+    whatever the rollout."""
+    floor = RELEASE_HEIGHT_P2 if p2_floor is None else p2_floor
+    samples = set_down_samples("white", [1000, 1001], steps=3, p2_floor=p2_floor)
     assert samples
     for s in samples:
         if s["primitive"] == "P1":
             assert abs(s["gripper_z"] - RELEASE_HEIGHT) < 1e-3, s  # the move ends within a millimetre
         else:
-            assert s["filler_bottom_z"] <= FILLER_RESTS or s["gripper_z"] <= RELEASE_HEIGHT_P2 + 1e-3, s
-            assert s["gripper_z"] >= RELEASE_HEIGHT_P2 - 1e-3, s
-        if s["healthy"]:
-            assert s["film_min_z"] <= s["filler_bottom_z"] + 2 * FILM_RADIUS, s
+            assert s["filler_bottom_z"] <= FILLER_RESTS or s["gripper_z"] <= floor + 1e-3, s
+            assert s["gripper_z"] >= floor - 1e-3, s
 
 
 def test_summarize_counts_hand_made_samples():

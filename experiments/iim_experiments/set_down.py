@@ -4,7 +4,7 @@ pick-and-place leaves the bag standing (``standing_pose``) or with its bottom se
 bag was when the jaws opened: the grippers' height, the filler's lowest point and the film's lowest point
 (``pick_and_place``'s ``released``). A bag let go with its filler in the air falls the rest of the way.
 
-    iim-benchmark set-down [--variants BAG ...] [--drops N] [--steps N]
+    iim-benchmark set-down [--variants BAG ...] [--drops N] [--steps N] [--p2-floor M]
 
 Each seeded drop (seeds 1000 on) is followed by the expert's first ``--steps`` pick-and-places (fewer when it
 declares the end or the world turns unhealthy); every one of them is a sample.
@@ -26,9 +26,12 @@ from iim_lerobot.sim.rings import BOTTOM_ON_TABLE  # noqa: E402
 FILLER_RESTS = 0.004  # m: the filler's lowest point this low is on the table (``_lower_until_filler_rests``)
 
 
-def set_down_samples(variant: str | dict, seeds: list[int], steps: int) -> list[dict[str, Any]]:
+def set_down_samples(
+    variant: str | dict, seeds: list[int], steps: int, p2_floor: float | None = None
+) -> list[dict[str, Any]]:
     """One record per expert pick-and-place after each seeded drop: its primitive, the release state and
-    the bag's pose after the settle."""
+    the bag's pose after the settle; ``p2_floor`` replaces p2's lowest set-down height
+    (``BagWorld.p2_floor``)."""
     from iim_lerobot import expert as E
     from iim_lerobot.sim.state import world_state
     from iim_lerobot.sim.variants import resolve_bag
@@ -38,6 +41,8 @@ def set_down_samples(variant: str | dict, seeds: list[int], steps: int) -> list[
 
     small = (24, 32)  # no image is read: the smallest renders
     w = BagWorld(resolve_bag(variant), side_views=1, top_size=small, side_size=small, wrist_size=small)
+    if p2_floor is not None:
+        w.p2_floor = p2_floor
     out = []
     for seed in tqdm(seeds, desc="set-down", leave=False):
         w.reset(seed)
@@ -92,16 +97,21 @@ def main(argv: list[str] | None = None) -> int:
                     help="variant names or JSON objects of overrides, as --env.bag takes them")  # fmt: skip
     ap.add_argument("--drops", type=int, default=10, help="seeded drops per bag (seeds 1000 on)")
     ap.add_argument("--steps", type=int, default=5, help="the expert's pick-and-places after each drop")
+    ap.add_argument("--p2-floor", type=float, default=None, metavar="M",
+                    help="p2's lowest set-down height (default: RELEASE_HEIGHT_P2, 0.25 m)")  # fmt: skip
     args = ap.parse_args(argv)
     if args.drops < 1 or args.steps < 1:
         ap.error(f"--drops {args.drops} and --steps {args.steps} must be >= 1")
+    if args.p2_floor is not None and not 0.05 <= args.p2_floor <= 0.55:
+        ap.error(f"--p2-floor {args.p2_floor} must lie in [0.05, 0.55] m (above the table, below the lift)")
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     print("| bag | primitive | pick-and-places | bag standing after | bottom seam on the table after | "
           "filler in the air at the release | gripper mm at the release | filler's lowest mm | "
           "film's lowest mm |")  # fmt: skip
     print("|---|---|---|---|---|---|---|---|---|")
     for bag in parse_variants(ap, args.variants):
-        rows = summarize(set_down_samples(bag, list(range(1000, 1000 + args.drops)), args.steps))
+        seeds = list(range(1000, 1000 + args.drops))
+        rows = summarize(set_down_samples(bag, seeds, args.steps, args.p2_floor))
         for prim, r in rows.items():
             print(f"| {bag_label(bag)} | {prim.lower()} | {r['n']} | {r['standing']} | "
                   f"{r['bottom_on_table']} | {r['filler_in_the_air']} | {r['gripper_mm']:.0f} | "

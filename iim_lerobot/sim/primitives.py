@@ -31,7 +31,6 @@ from iim_lerobot.task.primitives import (  # noqa: E402
     LIFT_HEIGHT,
     PLACE_POINTS,
     RELEASE_HEIGHT,
-    RELEASE_HEIGHT_P2,
     SET_DOWN_SPEED,
     knot_tcp,
 )
@@ -241,7 +240,7 @@ class WorldPrimitives:
             # p2 sets the bag down the way a person does: let it stop swinging, lower it slowly until the
             # filler rests on the table (on the robot: the wrist force drops), then open.
             self._wait_still(max_time=1.0)
-            self._lower_until_filler_rests(tuple(grasps), speed=SET_DOWN_SPEED, z_min=RELEASE_HEIGHT_P2)
+            self._lower_until_filler_rests(tuple(grasps), speed=SET_DOWN_SPEED, z_min=self.p2_floor)
             self.step_time(0.15)
         else:
             self.step_time(0.2)

@@ -38,7 +38,7 @@ from iim_lerobot.sim.rings import ring_geometry, standing_pose  # noqa: E402
 from iim_lerobot.sim.scene import TABLE_HALF, build_scene_xml  # noqa: E402
 from iim_lerobot.sim.variants import BagParams  # noqa: E402
 from iim_lerobot.task import cameras as rig  # noqa: E402
-from iim_lerobot.task.primitives import ARMS, HOME  # noqa: E402
+from iim_lerobot.task.primitives import ARMS, HOME, RELEASE_HEIGHT_P2  # noqa: E402
 
 FILLER_OUTSIDE_NOTE = 0.01  # m: a filler poking out farther than this gets a note in ``info``
 # A dropped bag's filler farther out than this has left the bag (not a corner pressing into the film): the
@@ -103,6 +103,8 @@ class BagWorld(WorldPrimitives):
         self.filler_index = 0
         self.drop_draws = 0  # draws the last reset made (``reset``)
         self.health = Health()
+        # p2's lowest set-down height; ``iim-benchmark set-down --p2-floor`` tries others
+        self.p2_floor = RELEASE_HEIGHT_P2
         self.held: dict[str, np.ndarray] = {a: np.zeros(0, dtype=int) for a in ARMS}
         self.hooked: dict[str, str] = {}  # arm -> handle ring it holds after insert-and-lift
         self._use(0)
