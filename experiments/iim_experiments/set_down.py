@@ -21,9 +21,8 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import numpy as np  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
+from iim_lerobot.sim.primitives import FILLER_RESTS  # noqa: E402
 from iim_lerobot.sim.rings import BOTTOM_ON_TABLE  # noqa: E402
-
-FILLER_RESTS = 0.004  # m: the filler's lowest point this low is on the table (``_lower_until_filler_rests``)
 
 
 def set_down_samples(

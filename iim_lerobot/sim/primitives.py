@@ -38,6 +38,7 @@ from iim_lerobot.task.skeleton import RINGS  # noqa: E402
 
 JAW_HALF = np.array([0.04, 0.011])  # closing axis, pad width (m)
 JAW_BELOW, JAW_ABOVE = 0.005, 0.035
+FILLER_RESTS = 0.004  # m: p2's set-down takes a filler whose lowest point is this low as resting on the table
 KNOT_TOLERANCE = 0.025  # m
 # After the pull the bag must still hang: its lowest film above this (film resting on the table sits at
 # its 3 mm radius; a long bag hanging from the knot height just clears the table, so 2 cm would fail held
@@ -162,7 +163,7 @@ class WorldPrimitives:
     def _lower_until_filler_rests(self, arms: tuple[str, ...], speed: float, z_min: float) -> None:
         d, dt = self.data, 0.02
         while not self.health.unstable:
-            if self.filler_bottom_z() < 0.004:
+            if self.filler_bottom_z() < FILLER_RESTS:
                 return
             z = d.mocap_pos[self.mocap[arms[0]]][2]
             if z <= z_min:
