@@ -359,3 +359,40 @@ def test_the_release_writes_again_only_a_part_trained_since(tmp_path: Path, monk
     marker.write_text("the release as it was")
     release_parts(tmp_path, ("DI",), size, 0, stages, "test", ("primitive",))
     assert not marker.exists()  # trained in this run (same steps, other weights): released again
+
+
+def test_lines_of_a_drop_the_world_now_draws_again_are_run_again_and_the_others_kept(tmp_path: Path) -> None:
+    from iim_experiments.table1.evaluation import check_drops
+
+    (tmp_path / "eval").mkdir()
+
+    def line(row: str, task: str, bag: str, seed: int, **extra) -> str:
+        return json.dumps({"row": row, "task": task, "bag": bag, "seed": seed, "success": False, **extra})
+
+    (tmp_path / "eval" / "DI.jsonl").write_text("\n".join([
+        line("DI", "full", "white", 100000), line("DI", "full", "white", 100001),
+        line("DI", "full", "grey", 100001), line("DI", "full", "black", 100002, drop_draws=3),
+    ]) + "\n")  # fmt: skip
+    (tmp_path / "eval" / "IIM.jsonl").write_text("\n".join([
+        line("IIM", "full", "white", 100001), line("IIM", "knot", "white", 100001),
+    ]) + "\n")  # fmt: skip
+    draws_now = {("white", 100000): 1, ("white", 100001): 2, ("grey", 100001): 1}
+    asked = []
+
+    def draws_of(drops):
+        asked.extend(drops)
+        return [draws_now[d] for d in drops]
+
+    removed = check_drops(tmp_path, ("DI", "IIM"), draws_of=draws_of)
+    # each drop is reset once whatever the rows that ran it; a line that records its draws is not asked about
+    assert sorted(asked) == sorted(draws_now)
+    assert removed == {"DI": 1, "IIM": 1}
+    di = [json.loads(x) for x in (tmp_path / "eval" / "DI.jsonl").read_text().splitlines()]
+    assert [(e["bag"], e["seed"], e["drop_draws"]) for e in di] == [
+        ("white", 100000, 1), ("grey", 100001, 1), ("black", 100002, 3),
+    ]  # fmt: skip
+    iim = [json.loads(x) for x in (tmp_path / "eval" / "IIM.jsonl").read_text().splitlines()]
+    assert [(e["task"], "drop_draws" in e) for e in iim] == [("knot", False)]  # the knot start is not a drop
+    # checked once: a second pass asks nothing and removes nothing
+    asked.clear()
+    assert check_drops(tmp_path, ("DI", "IIM"), draws_of=draws_of) == {} and asked == []

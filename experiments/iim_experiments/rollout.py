@@ -34,6 +34,7 @@ class Episode:
     keypoints: list[np.ndarray | None] = field(default_factory=list)  # per decision: side_00 (19, 3) or None
     stood: bool = False  # the bag was in the standing pose at some point of the adjusting stage
     failure: str = ""  # why the episode failed, "<stage>: <detail>" (``failure_reason``); "" on success
+    drop_draws: int = 1  # draws of the start's drop (``BagWorld.reset``: a drop that spills is drawn again)
 
     def log(self) -> dict[str, Any]:
         """The episode's record in ``eval/<row>.jsonl`` (without frames)."""
@@ -48,6 +49,7 @@ class Episode:
             "health": self.health,
             "stood": self.stood,
             "failure": self.failure,
+            "drop_draws": self.drop_draws,
         }
 
 
@@ -114,6 +116,7 @@ def run_episode(
     obs, info = env.reset(seed=seed)
     actor.reset()
     ep.stood = bool(info["standing"]) and env.unwrapped.task != "knot"
+    ep.drop_draws = int(info.get("drop_draws", 1))
     if snapshot is not None:
         ep.frames.append(snapshot(env, obs))
     done = False

@@ -109,6 +109,7 @@ class PlasticBagEnv(gym.Env):
             "off_table": h.off_table,
             "filler_outside_m": h.filler_outside,
             "health_notes": list(h.notes),
+            "drop_draws": self.world.drop_draws,
             **extra,
         }
 

@@ -100,6 +100,65 @@ def drop_stale_episodes(out: Path, changed: set[str], rows: tuple[str, ...] = RO
     return dropped
 
 
+_WORLDS: dict[str, Any] = {}
+
+
+def drop_draws_now(bag: str, seed: int) -> int:
+    """The draws ``BagWorld.reset`` takes now for ``bag``'s drop of ``seed`` (a world per bag is kept for the
+    calls that follow in this process)."""
+    from iim_lerobot.sim.variants import resolve_bag
+    from iim_lerobot.sim.world import BagWorld
+
+    if bag not in _WORLDS:
+        _WORLDS[bag] = BagWorld(resolve_bag(bag), side_views=1, side_size=(24, 32))
+    world = _WORLDS[bag]
+    world.reset(seed, pose="drop")
+    return int(world.drop_draws)
+
+
+def _pooled_draws(drops: list[tuple[str, int]], workers: int) -> list[int]:
+    if workers == 1 or len(drops) <= 1:
+        return [drop_draws_now(*d) for d in drops]
+    ctx = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(workers, mp_context=ctx) as pool:
+        return list(pool.map(drop_draws_now, *zip(*drops, strict=True)))
+
+
+def check_drops(
+    out: Path, rows: tuple[str, ...] = ROWS, workers: int = 1, draws_of: Any = None
+) -> dict[str, int]:
+    """Whole-task lines of ``eval/<row>.jsonl`` logged without ``drop_draws`` may have run a drop the world
+    no longer gives: since a drop that spills the filler is drawn again (``BagWorld.reset``), such a seed
+    starts from another drop. Each of their drops is reset once here (``draws_of(drops)`` -> the draws of
+    each, by default on ``workers`` processes); the lines whose drop is drawn again now are removed, so the
+    evaluation runs them again, and the others are kept with ``drop_draws`` 1. Knot-task lines are kept:
+    their start is whatever in-air stage the expert reaches from its sub-seeds, drawn again or not.
+    Returns the lines removed per row."""
+    lines = {}
+    for row in rows:
+        path = out / "eval" / f"{row}.jsonl"
+        if path.is_file():
+            lines[row] = [json.loads(ln) for ln in path.read_text().splitlines()]
+    drops = sorted({(e["bag"], e["seed"]) for ls in lines.values() for e in ls
+                    if e["task"] == "full" and "drop_draws" not in e})  # fmt: skip
+    if not drops:
+        return {}
+    draws = dict(zip(drops, (draws_of or (lambda d: _pooled_draws(d, workers)))(drops), strict=True))
+    removed = {}
+    for row, ls in lines.items():
+        keep = []
+        for e in ls:
+            if e["task"] == "full" and "drop_draws" not in e:
+                if draws[e["bag"], e["seed"]] > 1:
+                    continue
+                e = {**e, "drop_draws": 1}
+            keep.append(e)
+        if len(keep) < len(ls):
+            removed[row] = len(ls) - len(keep)
+        (out / "eval" / f"{row}.jsonl").write_text("".join(json.dumps(e) + "\n" for e in keep))
+    return removed
+
+
 def episode_line(e: dict) -> str:
     """One finished episode as the run prints it: row, task, bag, seed, and its outcome or failure."""
     what = outcome(e["success"], e["failure"]) + (f", {e['grasps']} grasps" if e["task"] == "full" else "")
@@ -161,6 +220,8 @@ def stage_evaluate(
     if workers < 1:
         raise ValueError(f"stage_evaluate needs workers >= 1, got workers={workers}")
     (out / "eval").mkdir(parents=True, exist_ok=True)
+    for row, n in check_drops(out, rows, workers).items():
+        print(f"[evaluate] {row}: {n} whole-task lines ran a drop the world now draws again: dropped")
     done = set()
     for row in rows:
         path = out / "eval" / f"{row}.jsonl"
