@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import multiprocessing
+from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 from typing import Any
@@ -118,14 +119,20 @@ def drop_draws_now(bag: str, seed: int) -> int:
 
 def _pooled_draws(drops: list[tuple[str, int]], workers: int) -> list[int]:
     if workers == 1 or len(drops) <= 1:
-        return [drop_draws_now(*d) for d in drops]
+        draws = [drop_draws_now(*d) for d in drops]
+        while _WORLDS:  # this process goes on to the episodes: no world kept for nothing
+            _WORLDS.popitem()[1].close()
+        return draws
     ctx = multiprocessing.get_context("spawn")
     with ProcessPoolExecutor(workers, mp_context=ctx) as pool:
         return list(pool.map(drop_draws_now, *zip(*drops, strict=True)))
 
 
 def check_drops(
-    out: Path, rows: tuple[str, ...] = ROWS, workers: int = 1, draws_of: Any = None
+    out: Path,
+    rows: tuple[str, ...] = ROWS,
+    workers: int = 1,
+    draws_of: Callable[[list[tuple[str, int]]], list[int]] | None = None,
 ) -> dict[str, int]:
     """Whole-task lines of ``eval/<row>.jsonl`` logged without ``drop_draws`` may have run a drop the world
     no longer gives: since a drop that spills the filler is drawn again (``BagWorld.reset``), such a seed
