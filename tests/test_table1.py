@@ -242,6 +242,41 @@ def test_knot_demonstrations_added_train_the_knot_primitive_again_and_drop_only_
     assert "[train] done before" in capsys.readouterr().out
 
 
+def test_more_demonstrations_train_every_part_again_from_scratch_and_drop_the_lines_that_ran_them(
+    quick_run: Path, capsys
+) -> None:
+    parts, evals = quick_run / "parts", quick_run / "eval"
+    trained = [p.name for p in parts.iterdir() if p.name != "keypoint" and (p / "model.safetensors").exists()]
+    assert set(trained) >= {"gcn", "sam", "primitive"}
+    weights = {p: (parts / p / "model.safetensors").read_bytes() for p in trained}
+    before = json.loads((quick_run / "stages.json").read_text())["train"]
+    oracle = (evals / "oracle.jsonl").read_text()
+    demos = table1.SIZES["quick"].demos
+    no_episodes = ["--episodes", "0", "--grey-episodes", "0", "--knot-episodes", "0"]
+    argv = ["--quick", "--output-dir", str(quick_run), "--rows", *ROWS, "VBE-T", "--eval-bags", *BAGS,
+            *no_episodes, "--demos", str(demos + 1)]  # fmt: skip
+    assert table1.main(argv) == 0
+    printed = capsys.readouterr().out
+    assert "[train] done before" not in printed
+    stages = json.loads((quick_run / "stages.json").read_text())
+    assert stages["train"]["covers"]["demos"] == demos + 1
+    for bag in ("white", "red", "black"):
+        assert table1.recorded_episodes(quick_run / "demos_kp" / bag) == demos + 1
+    frames, frames_before = stages["train"]["frames_by_kind"], before["frames_by_kind"]
+    assert sum(frames.values()) > sum(frames_before.values())
+    for p in trained:
+        assert (parts / p / "model.safetensors").read_bytes() != weights[p], f"{p} was not trained again"
+        assert "continued_from" not in stages["train"][p], f"{p} went on from weights of other demonstrations"
+    # G and φ train on the frames of the kinds they decide, now more of them
+    assert stages["train"]["gcn"]["frames"] == sum(frames[k] for k in ("0", "1", "2"))
+    assert stages["train"]["sam"]["frames"] >= before["sam"]["frames"]
+    # every line that ran a learned part goes; the oracle runs none and keeps its lines
+    assert _episodes(quick_run, "IIM") == [] and _episodes(quick_run, "DI") == []
+    assert (evals / "oracle.jsonl").read_text() == oracle
+    assert table1.main(argv) == 0  # the same demonstrations again: nothing to train
+    assert "[train] done before" in capsys.readouterr().out
+
+
 def test_lerobot_eval_runs_a_bundle_of_the_trained_parts(quick_run: Path, tmp_path: Path) -> None:
     from lerobot_policy_iim.iim.configuration_iim import IIMConfig
     from lerobot_policy_iim.iim.modeling_iim import IIMPolicy, save_bundle

@@ -134,7 +134,9 @@ def stage_train(
     other part is trained from scratch. ``iim_primitive`` also trains on the knot-task episodes under
     ``knot_demos/<bag>`` when every trained bag has them; its report names their count per bag
     (``knot_episodes``), and a primitive trained on other knot episodes than the folders hold now is trained
-    again from scratch."""
+    again from scratch. Every part is trained again from scratch when the demonstrations differ from those
+    of the earlier training (the frames of each action kind, ``frames_by_kind`` in ``reports``): a rerun
+    with more demonstrations trains on them."""
     import torch
     from lerobot_policy_iim.gcn.configuration_iim_gcn import IIMGcnConfig
     from lerobot_policy_iim.gcn.modeling_iim_gcn import IIMGcnPolicy
@@ -164,6 +166,8 @@ def stage_train(
     ]
     need = parts_for(rows)
     reports, released = reports or {}, released or {}
+    trained_on = reports.get("frames_by_kind")
+    other_demos = trained_on is not None and trained_on != report["frames_by_kind"]
     knot_roots = [out / "knot_demos" / bag for bag in TRAINED_BAGS]
     knot_episodes = (
         {bag: recorded_episodes(r) for bag, r in zip(TRAINED_BAGS, knot_roots, strict=True)}
@@ -180,6 +184,8 @@ def stage_train(
         done = int(reports.get(name, {}).get("steps", n_steps)) if source is not None else 0
         if name == "primitive" and reports.get(name, {}).get("knot_episodes", {}) != knot_episodes:
             done = 0  # its knot frames are not the ones there now
+        if other_demos:
+            done = 0  # trained on other demonstrations than demos_kp holds now
         if source is not None and done >= n_steps:  # (a part there without a report counts as done)
             continue
         torch.manual_seed(seed)

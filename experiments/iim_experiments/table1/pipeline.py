@@ -2,7 +2,8 @@
 
 Stages, each skipped when its result is already in ``--output-dir`` and covers what the run asks for
 (``stages.json`` records what ran, what it covered and its wall time; a rerun with more rows trains the
-parts they add, one with more demonstrations records them; delete a part's or a bag's folder to redo it):
+parts they add, one with more demonstrations records them and trains the parts on them again; delete a
+part's or a bag's folder to redo it):
 
 1. ``keypoint``: generate a PBPose dataset of the trained bags and train the RLE detector f (or take
    ``--keypoint-path``).
@@ -183,8 +184,9 @@ def training_stages(
         return report
 
     steps = {"part_steps": size.part_steps, "sam_steps": size.sam_steps}
-    # the knot demonstrations count too: more of them train the knot primitive again (stage_train)
-    run("train", train, {"parts": sorted(parts_for(rows)), **steps, "knot_demos": size.knot_demos})
+    # the demonstrations count too: more of them train the parts again, more knot ones the knot primitive
+    covers = {"parts": sorted(parts_for(rows)), **steps, "demos": size.demos, "knot_demos": size.knot_demos}
+    run("train", train, covers)
     if trained:  # an episode line stands only for the parts it ran
         for row, n in drop_stale_episodes(out, set(trained)).items():
             print(f"[train] {row}: {n} episode lines ran a part trained now ({', '.join(trained)}): dropped")

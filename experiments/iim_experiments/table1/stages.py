@@ -53,8 +53,8 @@ class Stages:
 
     A stage records what it covered (``covers``: counts such as the demonstrations per bag, or the set of
     parts trained). A rerun skips it only when that covers the rerun's own needs, so a rerun with more rows
-    trains the parts they add and one with more demonstrations records them. The stages themselves skip
-    the bags and parts already on disk, so a redone stage costs only what is new."""
+    trains the parts they add and one with more demonstrations records them and trains the parts again. The
+    stages themselves skip the bags and parts already on disk, so a redone stage costs only what is new."""
 
     def __init__(self, out: Path):
         self.path = out / "stages.json"
