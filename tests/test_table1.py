@@ -269,6 +269,7 @@ def test_more_demonstrations_train_every_part_again_from_scratch_and_drop_the_li
         assert "continued_from" not in stages["train"][p], f"{p} went on from weights of other demonstrations"
     # G and φ train on the frames of the kinds they decide, now more of them
     assert stages["train"]["gcn"]["frames"] == sum(frames[k] for k in ("0", "1", "2"))
+    assert stages["train"]["sam"]["demo_frames"] == {k: frames[k] for k in ("0", "1")}
     assert stages["train"]["sam"]["frames"] >= before["sam"]["frames"]
     # every line that ran a learned part goes; the oracle runs none and keeps its lines
     assert _episodes(quick_run, "IIM") == [] and _episodes(quick_run, "DI") == []

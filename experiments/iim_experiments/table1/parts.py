@@ -134,9 +134,9 @@ def stage_train(
     other part is trained from scratch. ``iim_primitive`` also trains on the knot-task episodes under
     ``knot_demos/<bag>`` when every trained bag has them; its report names their count per bag
     (``knot_episodes``), and a primitive trained on other knot episodes than the folders hold now is trained
-    again from scratch. Every part is trained again from scratch when the demonstrations differ from those
-    of the earlier training (the frames of each action kind, ``frames_by_kind`` in ``reports``): a rerun
-    with more demonstrations trains on them."""
+    again from scratch. A part is trained again from scratch when the demonstrations differ from those of
+    its earlier training (the frames of each action kind it trains on, its report's ``demo_frames``; for a
+    report without them, the stage's ``frames_by_kind``): a rerun with more demonstrations trains on them."""
     import torch
     from lerobot_policy_iim.gcn.configuration_iim_gcn import IIMGcnConfig
     from lerobot_policy_iim.gcn.modeling_iim_gcn import IIMGcnPolicy
@@ -158,38 +158,42 @@ def stage_train(
     )
     steps = size.part_steps
     jobs = [
-        ("gcn", IIMGcnPolicy, IIMGcnConfig(), ["observation.keypoints", "action"], kind <= 2, steps),
-        ("sam", IIMSamPolicy, IIMSamConfig(), [top, "action"], kind <= 1, size.sam_steps),
-        ("primitive", IIMPrimitivePolicy, IIMPrimitiveConfig(), [*wrists, "action"], kind >= 3, steps),
-        ("vbe_t", IIMVbePolicy, IIMVbeConfig(view="top"), [top, "action"], kind <= 2, steps),
-        ("vbe_s", IIMVbePolicy, IIMVbeConfig(view="side"), [*side, "action"], kind <= 2, steps),
+        ("gcn", IIMGcnPolicy, IIMGcnConfig(), ["observation.keypoints", "action"], (0, 1, 2), steps),
+        ("sam", IIMSamPolicy, IIMSamConfig(), [top, "action"], (0, 1), size.sam_steps),
+        ("primitive", IIMPrimitivePolicy, IIMPrimitiveConfig(), [*wrists, "action"], (3, 4), steps),
+        ("vbe_t", IIMVbePolicy, IIMVbeConfig(view="top"), [top, "action"], (0, 1, 2), steps),
+        ("vbe_s", IIMVbePolicy, IIMVbeConfig(view="side"), [*side, "action"], (0, 1, 2), steps),
     ]
     need = parts_for(rows)
     reports, released = reports or {}, released or {}
-    trained_on = reports.get("frames_by_kind")
-    other_demos = trained_on is not None and trained_on != report["frames_by_kind"]
+    trained_on = reports.get("frames_by_kind")  # the stage's, for reports that name no demo_frames
     knot_roots = [out / "knot_demos" / bag for bag in TRAINED_BAGS]
     knot_episodes = (
         {bag: recorded_episodes(r) for bag, r in zip(TRAINED_BAGS, knot_roots, strict=True)}
         if all((r / "meta" / "info.json").exists() for r in knot_roots)
         else {}
     )
-    for name, cls, cfg, keys, keep, n_steps in jobs:
+    for name, cls, cfg, keys, kinds, n_steps in jobs:
         path = out / "parts" / name
         if name not in need:
             continue
+        demo_frames = {str(k): report["frames_by_kind"][str(k)] for k in kinds}
+        earlier = reports.get(name, {}).get("demo_frames")
+        if earlier is None and trained_on is not None and name in reports:
+            earlier = {str(k): trained_on[str(k)] for k in kinds}
         source = path if (path / "model.safetensors").exists() else None
         if source is None and name in released and (Path(released[name]) / "model.safetensors").exists():
             source = Path(released[name])
         done = int(reports.get(name, {}).get("steps", n_steps)) if source is not None else 0
         if name == "primitive" and reports.get(name, {}).get("knot_episodes", {}) != knot_episodes:
             done = 0  # its knot frames are not the ones there now
-        if other_demos:
+        if earlier is not None and earlier != demo_frames:
             done = 0  # trained on other demonstrations than demos_kp holds now
         if source is not None and done >= n_steps:  # (a part there without a report counts as done)
             continue
         torch.manual_seed(seed)
         shrink = cfg.resolved_resize if name == "vbe_s" else None  # VBE-S shrinks its 15 views to 60x80
+        keep = np.isin(kind, kinds)
         cols = {k: v[keep] for k, v in load_columns(roots, keys, shrink).items()}
         if name == "primitive" and knot_episodes:
             extra = load_columns(knot_roots, keys)
@@ -209,6 +213,7 @@ def stage_train(
         # a continued part draws other batches than its first run did (seed + the steps done)
         report[name] = train_part(policy, cols, n_steps - done, batch, seed + done)
         report[name]["cpu_s"] = round(cpu_seconds() - c0, 1)
+        report[name]["demo_frames"] = demo_frames
         if name == "primitive":
             report[name]["knot_episodes"] = knot_episodes
         if done:  # one report of both runs: loss_first is the first run's, loss_last this run's
