@@ -246,16 +246,22 @@ def test_more_demonstrations_train_every_part_again_from_scratch_and_drop_the_li
     quick_run: Path, capsys
 ) -> None:
     parts, evals = quick_run / "parts", quick_run / "eval"
+    no_episodes = ["--episodes", "0", "--grey-episodes", "0", "--knot-episodes", "0"]
+    common = ["--quick", "--output-dir", str(quick_run), "--eval-bags", *BAGS, *no_episodes]
+    assert table1.main([*common, "--rows", *ROWS, "VBE-T"]) == 0  # VBE-T's part there too
     trained = [p.name for p in parts.iterdir() if p.name != "keypoint" and (p / "model.safetensors").exists()]
-    assert set(trained) >= {"gcn", "sam", "primitive"}
+    assert set(trained) >= {"gcn", "sam", "primitive", "vbe_t"}
     weights = {p: (parts / p / "model.safetensors").read_bytes() for p in trained}
-    before = json.loads((quick_run / "stages.json").read_text())["train"]
+    # reports as written before each part named its own demonstration frames: the stage's stand for them
+    stages = json.loads((quick_run / "stages.json").read_text())
+    for p in trained:
+        stages["train"][p].pop("demo_frames", None)
+    (quick_run / "stages.json").write_text(json.dumps(stages))
+    before = stages["train"]
     oracle = (evals / "oracle.jsonl").read_text()
     demos = table1.SIZES["quick"].demos
-    no_episodes = ["--episodes", "0", "--grey-episodes", "0", "--knot-episodes", "0"]
-    argv = ["--quick", "--output-dir", str(quick_run), "--rows", *ROWS, "VBE-T", "--eval-bags", *BAGS,
-            *no_episodes, "--demos", str(demos + 1)]  # fmt: skip
-    assert table1.main(argv) == 0
+    capsys.readouterr()
+    assert table1.main([*common, "--rows", *ROWS, "--demos", str(demos + 1)]) == 0  # IIM's parts only
     printed = capsys.readouterr().out
     assert "[train] done before" not in printed
     stages = json.loads((quick_run / "stages.json").read_text())
@@ -264,16 +270,29 @@ def test_more_demonstrations_train_every_part_again_from_scratch_and_drop_the_li
         assert table1.recorded_episodes(quick_run / "demos_kp" / bag) == demos + 1
     frames, frames_before = stages["train"]["frames_by_kind"], before["frames_by_kind"]
     assert sum(frames.values()) > sum(frames_before.values())
-    for p in trained:
+    iim_parts = [p for p in trained if p != "vbe_t"]
+    for p in iim_parts:
         assert (parts / p / "model.safetensors").read_bytes() != weights[p], f"{p} was not trained again"
         assert "continued_from" not in stages["train"][p], f"{p} went on from weights of other demonstrations"
     # G and φ train on the frames of the kinds they decide, now more of them
     assert stages["train"]["gcn"]["frames"] == sum(frames[k] for k in ("0", "1", "2"))
     assert stages["train"]["sam"]["demo_frames"] == {k: frames[k] for k in ("0", "1")}
     assert stages["train"]["sam"]["frames"] >= before["sam"]["frames"]
+    # VBE-T's part, not asked for, keeps its weights and the record of the demonstrations it trained on
+    assert (parts / "vbe_t" / "model.safetensors").read_bytes() == weights["vbe_t"]
+    assert stages["train"]["vbe_t"]["demo_frames"] == {k: frames_before[k] for k in ("0", "1", "2")}
     # every line that ran a learned part goes; the oracle runs none and keeps its lines
     assert _episodes(quick_run, "IIM") == [] and _episodes(quick_run, "DI") == []
     assert (evals / "oracle.jsonl").read_text() == oracle
+    retrained = {p: (parts / p / "model.safetensors").read_bytes() for p in iim_parts}
+    argv = [*common, "--rows", *ROWS, "VBE-T", "--demos", str(demos + 1)]
+    assert table1.main(argv) == 0  # VBE-T asked for now: its part trains on the new demonstrations
+    stages = json.loads((quick_run / "stages.json").read_text())
+    assert (parts / "vbe_t" / "model.safetensors").read_bytes() != weights["vbe_t"]
+    assert "continued_from" not in stages["train"]["vbe_t"]
+    assert stages["train"]["vbe_t"]["demo_frames"] == {k: frames[k] for k in ("0", "1", "2")}
+    assert {p: (parts / p / "model.safetensors").read_bytes() for p in iim_parts} == retrained
+    capsys.readouterr()
     assert table1.main(argv) == 0  # the same demonstrations again: nothing to train
     assert "[train] done before" in capsys.readouterr().out
 

@@ -116,6 +116,29 @@ def parts_for(rows: tuple[str, ...]) -> set[str]:
     return need
 
 
+# the action kinds (``action[0]``) each part decides and trains on
+PART_KINDS: dict[str, tuple[int, ...]] = {
+    "gcn": (0, 1, 2),
+    "sam": (0, 1),
+    "primitive": (3, 4),
+    "vbe_t": (0, 1, 2),
+    "vbe_s": (0, 1, 2),
+}
+
+
+def with_demo_frames(reports: dict[str, Any]) -> dict[str, dict]:
+    """The part reports among ``reports`` (``stages.json``'s train stage) that name no ``demo_frames``,
+    each given those of the stage's ``frames_by_kind``: a report written before parts named their own
+    frames was trained on the stage's, and a later training run replaces the stage's with its own, so the
+    pipeline writes these back before anything trains."""
+    stage = reports.get("frames_by_kind")
+    if stage is None:
+        return {}
+    return {name: {**rep, "demo_frames": {str(k): stage[str(k)] for k in PART_KINDS[name]}}
+            for name, rep in reports.items()
+            if name in PART_KINDS and isinstance(rep, dict) and "demo_frames" not in rep}  # fmt: skip
+
+
 def stage_train(
     out: Path,
     size: Size,
@@ -135,8 +158,8 @@ def stage_train(
     ``knot_demos/<bag>`` when every trained bag has them; its report names their count per bag
     (``knot_episodes``), and a primitive trained on other knot episodes than the folders hold now is trained
     again from scratch. A part is trained again from scratch when the demonstrations differ from those of
-    its earlier training (the frames of each action kind it trains on, its report's ``demo_frames``; for a
-    report without them, the stage's ``frames_by_kind``): a rerun with more demonstrations trains on them."""
+    its earlier training (the frames of each action kind it trains on, its report's ``demo_frames``; see
+    ``with_demo_frames`` for a report without them): a rerun with more demonstrations trains on them."""
     import torch
     from lerobot_policy_iim.gcn.configuration_iim_gcn import IIMGcnConfig
     from lerobot_policy_iim.gcn.modeling_iim_gcn import IIMGcnPolicy
@@ -158,29 +181,28 @@ def stage_train(
     )
     steps = size.part_steps
     jobs = [
-        ("gcn", IIMGcnPolicy, IIMGcnConfig(), ["observation.keypoints", "action"], (0, 1, 2), steps),
-        ("sam", IIMSamPolicy, IIMSamConfig(), [top, "action"], (0, 1), size.sam_steps),
-        ("primitive", IIMPrimitivePolicy, IIMPrimitiveConfig(), [*wrists, "action"], (3, 4), steps),
-        ("vbe_t", IIMVbePolicy, IIMVbeConfig(view="top"), [top, "action"], (0, 1, 2), steps),
-        ("vbe_s", IIMVbePolicy, IIMVbeConfig(view="side"), [*side, "action"], (0, 1, 2), steps),
+        ("gcn", IIMGcnPolicy, IIMGcnConfig(), ["observation.keypoints", "action"], steps),
+        ("sam", IIMSamPolicy, IIMSamConfig(), [top, "action"], size.sam_steps),
+        ("primitive", IIMPrimitivePolicy, IIMPrimitiveConfig(), [*wrists, "action"], steps),
+        ("vbe_t", IIMVbePolicy, IIMVbeConfig(view="top"), [top, "action"], steps),
+        ("vbe_s", IIMVbePolicy, IIMVbeConfig(view="side"), [*side, "action"], steps),
     ]
     need = parts_for(rows)
     reports, released = reports or {}, released or {}
-    trained_on = reports.get("frames_by_kind")  # the stage's, for reports that name no demo_frames
+    reports = {**reports, **with_demo_frames(reports)}
     knot_roots = [out / "knot_demos" / bag for bag in TRAINED_BAGS]
     knot_episodes = (
         {bag: recorded_episodes(r) for bag, r in zip(TRAINED_BAGS, knot_roots, strict=True)}
         if all((r / "meta" / "info.json").exists() for r in knot_roots)
         else {}
     )
-    for name, cls, cfg, keys, kinds, n_steps in jobs:
+    for name, cls, cfg, keys, n_steps in jobs:
         path = out / "parts" / name
         if name not in need:
             continue
+        kinds = PART_KINDS[name]
         demo_frames = {str(k): report["frames_by_kind"][str(k)] for k in kinds}
         earlier = reports.get(name, {}).get("demo_frames")
-        if earlier is None and trained_on is not None and name in reports:
-            earlier = {str(k): trained_on[str(k)] for k in kinds}
         source = path if (path / "model.safetensors").exists() else None
         if source is None and name in released and (Path(released[name]) / "model.safetensors").exists():
             source = Path(released[name])

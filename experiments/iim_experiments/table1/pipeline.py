@@ -48,7 +48,12 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 from iim_experiments.table1.evaluation import drop_stale_episodes, stage_evaluate  # noqa: E402
-from iim_experiments.table1.parts import parts_for, stage_keypoint, stage_train  # noqa: E402
+from iim_experiments.table1.parts import (  # noqa: E402
+    parts_for,
+    stage_keypoint,
+    stage_train,
+    with_demo_frames,
+)
 from iim_experiments.table1.record import Recording, first_seed, record_all  # noqa: E402
 from iim_experiments.table1.report import write_report  # noqa: E402
 from iim_experiments.table1.stages import (  # noqa: E402
@@ -178,10 +183,11 @@ def training_stages(
 
     def train() -> dict:
         reports = {k: v for k, v in stages.data.get("train", {}).items() if isinstance(v, dict)}
+        kept = with_demo_frames(reports)  # written back: this run's frames_by_kind replaces the stage's
         released = stages.data.get("release", {}).get("paths", {})
         report = stage_train(out, size, args.seed, rows, reports, released)
         trained.extend(k for k in report if k in parts_for(ROWS))
-        return report
+        return {**kept, **report}
 
     steps = {"part_steps": size.part_steps, "sam_steps": size.sam_steps}
     # the demonstrations count too: more of them train the parts again, more knot ones the knot primitive
