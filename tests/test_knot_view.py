@@ -2,7 +2,7 @@
 
 import numpy as np
 import pytest
-from iim_experiments.knot_view import blind_goals, judge, split_episodes
+from iim_experiments.knot_view import blind_goals, first_episodes, judge, split_episodes
 
 from iim_lerobot.sim.bag import build_bag_mesh, layer_surface, layer_triangles
 from iim_lerobot.sim.primitives import KNOT_TOLERANCE
@@ -19,6 +19,17 @@ def test_split_holds_out_the_last_episodes_of_a_dataset():
         split_episodes(ep, 1.0)
     with pytest.raises(ValueError, match="none to train"):
         split_episodes(np.zeros(3, dtype=int), 0.9)
+
+
+def test_fewer_training_episodes_keep_the_first_ones_and_the_held_out_set():
+    ep = np.repeat(np.arange(10), 2)
+    train = ~split_episodes(ep, 0.2)
+    few = first_episodes(ep, train, 3)
+    assert set(ep[few]) == {0, 1, 2} and few.sum() == 6
+    assert not (few & ~train).any()  # no held-out frame is trained on
+    assert first_episodes(ep, train, 8).sum() == train.sum()
+    with pytest.raises(ValueError, match="train-episodes 9"):
+        first_episodes(ep, train, 9)
 
 
 @pytest.fixture(scope="module")

@@ -416,6 +416,37 @@ def test_the_release_writes_again_only_a_part_trained_since(tmp_path: Path, monk
     assert not marker.exists()  # trained in this run (same steps, other weights): released again
 
 
+def test_a_part_trained_since_its_release_runs_from_parts_and_is_released_again(
+    tmp_path: Path, monkeypatch
+) -> None:
+    import iim_experiments.release as release
+    from iim_experiments.table1.evaluation import part_paths
+    from iim_experiments.table1.pipeline import release_parts, stale_releases
+    from iim_experiments.training import save_policy
+    from lerobot_policy_iim.primitive.configuration_iim_primitive import IIMPrimitiveConfig
+    from lerobot_policy_iim.primitive.modeling_iim_primitive import IIMPrimitivePolicy
+
+    monkeypatch.setattr(release, "RELEASE_ROOT", tmp_path / "checkpoints")
+    local = tmp_path / "parts" / "primitive"
+    save_policy(IIMPrimitivePolicy(IIMPrimitiveConfig()), local)
+    stages = table1.Stages(tmp_path)
+    stages.mark("keypoint", 0.0, source="checkpoints/keypoint")
+    first = {"frames": 600, "steps": 7, "wall_s": 2.0, "loss_first": 1.1, "loss_last": 0.5, "cpu_s": 3.6}
+    stages.mark("train", 1.0, primitive=first)
+    assert stale_releases(stages, ("DI",)) == ["primitive"]  # never released
+    paths = release_parts(tmp_path, ("DI",), table1.SIZES["quick"], 0, stages, "test", ())["paths"]
+    stages.mark("release", 0.0, paths=paths)
+    assert stale_releases(stages, ("DI",)) == []
+    assert part_paths(tmp_path)["primitive"] == paths["primitive"]  # what ships runs
+    # trained again on more demonstrations by a run without --release: the same steps, another training
+    stages.mark("train", 1.0, primitive={**first, "frames": 1200, "wall_s": 3.9, "loss_last": 0.8})
+    assert part_paths(tmp_path)["primitive"] == str(local)
+    assert stale_releases(stages, ("DI",)) == ["primitive"]
+    # a report that only gained the names of its demonstration frames is still the released training
+    stages.mark("train", 1.0, primitive={**first, "demo_frames": {"3": 300, "4": 300}})
+    assert stale_releases(stages, ("DI",)) == [] and part_paths(tmp_path)["primitive"] == paths["primitive"]
+
+
 def test_lines_of_a_drop_the_world_now_draws_again_are_run_again_and_the_others_kept(tmp_path: Path) -> None:
     from iim_experiments.table1.evaluation import check_drops
 

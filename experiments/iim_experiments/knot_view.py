@@ -17,6 +17,7 @@ each action is judged on its own; the knot-task KSR also needs the bag to stay h
 
     iim-benchmark knot-view --demos results/table1/demos_kp --views wrist top --steps 1500
     iim-benchmark knot-view --knot-demos 100    # 100 more expert knot episodes per bag to train on
+    iim-benchmark knot-view --test-frac 0.1 --train-episodes 90    # fewer demonstrations, same held out
 
 Views (action 1's image, action 2's image) are named in ``VIEW_PAIRS``; each must be recorded at the
 primitive's ``image_size`` (the wrist and top views both are 120 x 160).
@@ -60,6 +61,16 @@ def split_episodes(episode_index: np.ndarray, test_frac: float) -> np.ndarray:
             f"knot-view: {len(episodes)} episodes leave none to train on at --test-frac {test_frac}"
         )
     return np.isin(episode_index, episodes[-n_test:])
+
+
+def first_episodes(episode_index: np.ndarray, train: np.ndarray, n: int) -> np.ndarray:
+    """The frames of ``train`` (one dataset's) that belong to its first ``n`` training episodes (by index):
+    a smaller training set drawn from the same drops, judged on the same held-out episodes."""
+    episodes = np.unique(episode_index[train])
+    if not 1 <= n <= len(episodes):
+        raise ValueError(f"knot-view: --train-episodes {n} must lie in [1, {len(episodes)}], the training "
+                         f"episodes of the dataset")  # fmt: skip
+    return train & np.isin(episode_index, episodes[:n])
 
 
 def judge(goals: np.ndarray, frames: dict[str, np.ndarray], meshes: dict[str, Any]) -> dict[str, Any]:
@@ -175,6 +186,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--views", nargs="+", default=list(VIEW_PAIRS), choices=list(VIEW_PAIRS),
                     help="view pairs to train on (VIEW_PAIRS)")  # fmt: skip
     ap.add_argument("--test-frac", type=float, default=0.2, help="held-out share of each bag's episodes")
+    ap.add_argument("--train-episodes", type=int, default=None,
+                    help="train on each bag's first N training episodes (default: all)")  # fmt: skip
     ap.add_argument("--steps", type=int, default=1500, help="training steps per view pair (table1's 1500)")
     ap.add_argument("--batch-size", type=int, default=32)
     ap.add_argument("--seed", type=int, default=0)
@@ -205,12 +218,16 @@ def main(argv: list[str] | None = None) -> int:
         sel = frames["bag"] == bag
         test[sel] = split_episodes(frames["episode_index"][sel], args.test_frac)
     train = ~test
+    if args.train_episodes is not None:
+        for bag in bags:
+            sel = frames["bag"] == bag
+            train[sel] = first_episodes(frames["episode_index"][sel], train[sel], args.train_episodes)
     if args.knot_demos:
         extra = knot_task_frames(args, bags, keys)
         n_knot = {bag: len(np.unique(extra["episode_index"][extra["bag"] == bag])) for bag in bags}
         frames = {k: np.concatenate([v, extra[k]]) for k, v in frames.items()}
         test = np.concatenate([test, np.zeros(len(extra["bag"]), dtype=bool)])
-        train = ~test
+        train = np.concatenate([train, np.ones(len(extra["bag"]), dtype=bool)])
     meshes = {bag: build_bag_mesh(resolve_bag(bag)) for bag in bags}
     held = {k: v[test] for k, v in frames.items()}
 
@@ -227,6 +244,8 @@ def main(argv: list[str] | None = None) -> int:
         }
 
     more = f" and knot-task episodes {n_knot}" if args.knot_demos else ""
+    if args.train_episodes is not None:
+        more += f", the first {args.train_episodes} of each bag's trained on"
     print(f"knot frames of {args.demos}: {n_ep} episodes{more}; {int(train.sum())} training frames, "
           f"{int(test.sum())} held out (the last {args.test_frac:.0%} of each bag's episodes)\n")  # fmt: skip
     print("| goal from | action 1 holds its layer | action 2 | median mm to the film (1 / 2) | "

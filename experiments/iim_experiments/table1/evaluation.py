@@ -21,19 +21,34 @@ from iim_experiments.rollout import (
     write_strip,
 )
 from iim_experiments.table1.parts import parts_for
-from iim_experiments.table1.stages import EVAL_SEED, HELD_OUT_BAG, KNOT_ROWS, ROW_BASELINE, ROWS, Size, Stages
+from iim_experiments.table1.stages import (
+    EVAL_SEED,
+    HELD_OUT_BAG,
+    KNOT_ROWS,
+    ROW_BASELINE,
+    ROWS,
+    Size,
+    Stages,
+    release_holds,
+)
 
 
 def part_paths(out: Path) -> dict[str, str]:
     """Where the run's parts are, by part folder name (``keypoint``, ``gcn``, ``sam``, ``primitive``,
     ``vbe_s``, ``vbe_t``): the released checkpoints ``stages.json`` records (``--release``, or f taken from
     ``--keypoint-path``) where there are any, so a fresh clone evaluates the shipped parts, else
-    ``out/parts/<part>``."""
+    ``out/parts/<part>``; but a part trained again since its release (``release_holds`` says the release
+    holds another training than the train stage's report) runs from ``out/parts/<part>``."""
     stages = Stages(out).data
-    paths = {p.name: str(p) for p in sorted((out / "parts").glob("*")) if p.is_dir()}
+    local = {p.name: str(p) for p in sorted((out / "parts").glob("*")) if p.is_dir()}
+    paths = dict(local)
     if "source" in stages.get("keypoint", {}):
         paths["keypoint"] = stages["keypoint"]["source"]
-    paths.update(stages.get("release", {}).get("paths", {}))
+    reports = stages.get("train", {})
+    for part, path in stages.get("release", {}).get("paths", {}).items():
+        if part in local and part in reports and not release_holds(path, reports[part]):
+            continue  # released before its last training: the trained weights are the run's
+        paths[part] = path
     return paths
 
 

@@ -36,7 +36,6 @@ part's or a bag's folder to redo it):
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import time
@@ -66,16 +65,18 @@ from iim_experiments.table1.stages import (  # noqa: E402
     cpu_seconds,
     needs_recording,
     recorded_episodes,
+    release_holds,
 )
 from iim_experiments.training import save_policy  # noqa: E402
 
 
-def _released_steps(path: str | None) -> int | None:
-    """The training steps a release holds (its config's ``schedule_start_step``), None where there is none."""
-    config = Path(path) / "config.json" if path else None
-    if config is None or not config.is_file():
-        return None
-    return json.loads(config.read_text()).get("schedule_start_step")
+def stale_releases(stages: Stages, rows: tuple[str, ...]) -> list[str]:
+    """The trained parts the rows run whose release ``stages.json`` names does not hold the training its
+    train stage reports (``release_holds``): trained since, in this run or in one without ``--release``,
+    or never released. ``--release`` releases them whatever the release stage covered before."""
+    paths, reports = stages.data.get("release", {}).get("paths", {}), stages.data.get("train", {})
+    need = sorted(parts_for(rows) - {"keypoint"})
+    return [p for p in need if not release_holds(paths.get(p), reports.get(p))]
 
 
 def release_parts(
@@ -89,8 +90,8 @@ def release_parts(
 ) -> dict[str, dict[str, str]]:
     """Release every part the rows run from ``out/parts`` into ``checkpoints/<part>`` with its model card
     (the command, the demonstrations, the seed, the steps and CPU-hours of its training), but a part this
-    run did not train (``trained``) whose release already holds the steps of its training report; returns
-    the released paths, which the evaluation then loads (``evaluation.part_paths``)."""
+    run did not train (``trained``) whose release already holds its training report (``release_holds``);
+    returns the released paths, which the evaluation then loads (``evaluation.part_paths``)."""
     import subprocess
 
     from iim_experiments.release import RELEASE_ROOT, release_part
@@ -106,8 +107,8 @@ def release_parts(
             f"f ({kp}); each part on the frames of the action kinds it decides")  # fmt: skip
     paths = dict(stages.data.get("release", {}).get("paths", {}))
     for name in sorted(parts_for(rows)):
-        report_steps = stages.data.get("train", {}).get(name, {}).get("steps")
-        if name != "keypoint" and name not in trained and _released_steps(paths.get(name)) == report_steps:
+        held = release_holds(paths.get(name), stages.data.get("train", {}).get(name))
+        if name != "keypoint" and name not in trained and held:
             continue  # released after the training it holds: the same weights again would change nothing
         if name == "keypoint" and "source" in stages.data.get("keypoint", {}):
             paths[name] = kp  # f came released (--keypoint-path): nothing to release
@@ -199,7 +200,7 @@ def training_stages(
     if args.release:
         command = " ".join(["iim-benchmark table1", *(sys.argv[1:] if argv is None else argv)])
         run("release", lambda: release_parts(out, rows, size, args.seed, stages, command, tuple(trained)),
-            {"parts": sorted(parts_for(rows)), **steps})  # fmt: skip
+            {"parts": sorted(parts_for(rows)), **steps}, redo=bool(stale_releases(stages, rows)))  # fmt: skip
 
 
 # ----------------------------------------------------------------------------------------- main
@@ -273,8 +274,8 @@ def main(argv: list[str] | None = None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     stages = Stages(out)
 
-    def run(name: str, fn: Any, covers: dict[str, Any] | None = None) -> None:
-        if stages.done(name, covers):
+    def run(name: str, fn: Any, covers: dict[str, Any] | None = None, redo: bool = False) -> None:
+        if not redo and stages.done(name, covers):
             print(f"[{name}] done before ({stages.data[name]['wall_s']} s), skipped")
             return
         t0, c0 = time.perf_counter(), cpu_seconds()

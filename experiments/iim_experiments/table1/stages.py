@@ -95,6 +95,25 @@ class Stages:
         self.path.write_text(json.dumps(self.data, indent=2))
 
 
+# the fields of a part's training report that tell one training run from another
+TRAINING_IDENTITY = ("steps", "frames", "loss_first", "loss_last", "wall_s")
+
+
+def release_holds(path: str | None, report: dict[str, Any] | None) -> bool:
+    """Whether the release at ``path`` holds the training ``report`` (``stages.json``'s train stage) names:
+    its model card's training figures are that report's. A part trained again after its release (more
+    demonstrations, more steps, other knot episodes) is not held by it."""
+    from iim_experiments.release import CARD_DATA
+
+    card = Path(path) / CARD_DATA if path else None
+    if card is None or not card.is_file() or report is None:
+        return False
+    training = json.loads(card.read_text()).get("figures", {}).get("training", {})
+    if not isinstance(training, dict):
+        return False
+    return all(training.get(k) == report.get(k) for k in TRAINING_IDENTITY)
+
+
 def cpu_seconds() -> float:
     """CPU time of this process and of its finished child processes (user + system): a stage's difference
     of it is the stage's CPU cost, its worker pool's included once the pool has shut down."""
