@@ -158,8 +158,9 @@ def stage_train(
     ``knot_demos/<bag>`` when every trained bag has them; its report names their count per bag
     (``knot_episodes``), and a primitive trained on other knot episodes than the folders hold now is trained
     again from scratch. A part is trained again from scratch when the demonstrations differ from those of
-    its earlier training (the frames of each action kind it trains on, its report's ``demo_frames``; see
-    ``with_demo_frames`` for a report without them): a rerun with more demonstrations trains on them."""
+    its earlier training (the frames of each action kind it trains on, its report's ``demo_frames``; the
+    pipeline gives a report without them those of ``with_demo_frames``): a rerun with more demonstrations
+    trains on them."""
     import torch
     from lerobot_policy_iim.gcn.configuration_iim_gcn import IIMGcnConfig
     from lerobot_policy_iim.gcn.modeling_iim_gcn import IIMGcnPolicy
@@ -189,7 +190,6 @@ def stage_train(
     ]
     need = parts_for(rows)
     reports, released = reports or {}, released or {}
-    reports = {**reports, **with_demo_frames(reports)}
     knot_roots = [out / "knot_demos" / bag for bag in TRAINED_BAGS]
     knot_episodes = (
         {bag: recorded_episodes(r) for bag, r in zip(TRAINED_BAGS, knot_roots, strict=True)}

@@ -186,7 +186,7 @@ def training_stages(
         reports = {k: v for k, v in stages.data.get("train", {}).items() if isinstance(v, dict)}
         kept = with_demo_frames(reports)  # written back: this run's frames_by_kind replaces the stage's
         released = stages.data.get("release", {}).get("paths", {})
-        report = stage_train(out, size, args.seed, rows, reports, released)
+        report = stage_train(out, size, args.seed, rows, {**reports, **kept}, released)
         trained.extend(k for k in report if k in parts_for(ROWS))
         return {**kept, **report}
 
