@@ -7,6 +7,7 @@ import pytest
 import iim_lerobot.envs  # noqa: F401  (registers the envs)
 from iim_lerobot.envs.plastic_bag import PlasticBagEnv
 from iim_lerobot.expert import expert_action_from_state
+from iim_lerobot.sim.state import decode_world_state
 from iim_lerobot.sim.variants import resolve_bag
 from iim_lerobot.task import actions as A
 from iim_lerobot.task.state import decode_state
@@ -238,9 +239,21 @@ def test_expert_actions_are_accepted_by_the_env():
                 kind = A.decode(action).kind
                 kinds.append(kind.name)
                 grasps = info["grasps"]
+                film = decode_world_state(obs["environment_state"]).vertices
                 obs, _, terminated, truncated, info = env.step(action)
                 refusal = info.get("invalid_action")
                 assert refusal is None, f"seed {seed} step {step}: the env refused {kind.name}: {refusal}"
+                if kind in (A.Primitive.P1, A.Primitive.P2):
+                    # what the view showed, against the scene's own top camera on the state the pick saw
+                    cal = env.unwrapped.world.calibration("top")
+                    uv, _ = cal.project(film)
+                    u, v = uv[:, 0], uv[:, 1]
+                    seen = (u >= 0) & (u < cal.width) & (v >= 0) & (v < cal.height)
+                    assert info["top_view"]["film"] == pytest.approx(seen.mean(), abs=2e-3)
+                    mesh = env.unwrapped.world.mesh
+                    assert info["top_view"]["handles"] == {side: bool(seen[i].all()) for side, i in
+                                                           mesh.handle_vertices.items()}  # fmt: skip
+                    assert not any(info["held_bottom"].values()), "the expert closed on the bottom seal"
                 assert info["primitive"] == kind.name
                 assert info["grasps"] == grasps + (kind in (A.Primitive.P1, A.Primitive.P2)), kinds
                 if terminated or truncated:

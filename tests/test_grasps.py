@@ -3,7 +3,14 @@ judge."""
 
 import numpy as np
 import pytest
-from iim_experiments.grasps import GRASP_CLASSES, exact_depth, grasp_class, grasps_of, judge
+from iim_experiments.grasps import (
+    GRASP_CLASSES,
+    exact_depth,
+    grasp_class,
+    grasps_of,
+    handles_in_view,
+    judge,
+)
 
 from iim_lerobot.sim.bag import build_bag_mesh
 from iim_lerobot.sim.variants import resolve_bag
@@ -68,7 +75,36 @@ def test_the_judge_counts_each_arms_grasp_and_the_distance_from_the_expert(stand
     other[:, A.R] = bottom  # both right-arm grasps on the bottom seal
     r = judge(other, frames)
     assert r["classes"]["bottom"]["k"] == 2 and r["classes"]["handle"]["k"] == 1
+    # the standing bag at the table's centre lies wholly in C_right's view: every grasp counts as in view
+    assert r["frames_handles_in_view"] == 2 and r["by_view"]["out of view"] == dict.fromkeys(GRASP_CLASSES, 0)
+    assert r["by_view"]["in view"]["bottom"] == 2
+
     want = np.linalg.norm(bottom[:2] - apex_r[:2]) * 1000
     assert r["median_mm_from_expert"] == pytest.approx(want, abs=0.1)
     lo, hi = r["classes"]["bottom"]["interval"]
     assert lo < 2 / 3 < hi
+
+
+def test_a_frame_whose_handle_lies_beyond_the_top_views_edge_counts_out_of_view(standing):
+    from iim_lerobot.task.cameras import TOP_FIELD, TOP_HEIGHT
+
+    mesh, v = standing
+
+    def state(verts: np.ndarray) -> np.ndarray:
+        zeros = np.zeros(3)
+        return encode_state(EnvState(0, 0, zeros, zeros, np.zeros(7), np.zeros((19, 3)), verts, {}))
+
+    # shifted along +x until the right handle's farthest point sits on the view's edge, by the pinhole's
+    # geometry alone: a point at height z over table x projects to x * H / (H - z) on the table plane,
+    # which the view shows up to half its field; then 2 cm further (out) or 2 cm back (inside)
+    right = v[mesh.handle_vertices["right"]]
+    lo, hi = -1.0, 1.0
+    for _ in range(60):
+        d = (lo + hi) / 2
+        reach = np.max((right[:, 0] + d) * TOP_HEIGHT / (TOP_HEIGHT - right[:, 2]))
+        lo, hi = (d, hi) if reach < TOP_FIELD[0] / 2 else (lo, d)
+    out = v + np.array([d + 0.02, 0.0, 0.0])
+    inside = v + np.array([d - 0.02, 0.0, 0.0])
+    frames = {"action": np.zeros((3, A.ACTION_DIM)), "bag": np.array(["white"] * 3),
+              "observation.environment_state": np.stack([state(v), state(out), state(inside)])}  # fmt: skip
+    assert handles_in_view(frames).tolist() == [True, False, True]

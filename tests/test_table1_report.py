@@ -7,7 +7,7 @@ import json
 from pathlib import Path
 
 import pytest
-from iim_experiments.rollout import failure_reason
+from iim_experiments.rollout import failure_reason, pick_record
 from iim_experiments.table1.report import rate_text, summarize, wilson_interval, write_report
 from iim_experiments.table1.stages import Stages
 
@@ -121,6 +121,57 @@ def test_failure_reasons_name_the_stage_from_the_envs_info() -> None:
     assert failure_reason(broken, stood=True) == "health: solver diverged"
     refused = {**base, "primitive": "KNOT1", "invalid_action": "action kind KNOT1 is not allowed here"}
     assert failure_reason(refused, stood=False).startswith("invalid action: action kind KNOT1")
+
+
+def _pick_info(held: dict[str, str], handles: dict[str, bool], film: float = 0.9) -> dict:
+    """A pick-and-place step's info as the env gives it: what each arm's jaws held, what the view showed."""
+    return {"missed": {a: c == "nothing" for a, c in held.items()},
+            "held_bottom": {a: c == "bottom" for a, c in held.items()},
+            "held_body": {a: c in ("body", "bottom") for a, c in held.items()},
+            "top_view": {"film": film, "handles": handles}}  # fmt: skip
+
+
+def test_each_pick_is_logged_with_what_it_held_and_what_the_view_showed() -> None:
+    both = {"left": True, "right": True}
+    assert pick_record(_pick_info({"right": "handle"}, both, 1.0)) == {
+        "held": ["handle"], "film_in_view": 1.0, "handles_in_view": 2}  # fmt: skip
+    # the bottom seal counts as bottom though body film comes with it; the right arm is listed first
+    r = pick_record(_pick_info({"left": "nothing", "right": "bottom"}, {"left": False, "right": True}, 0.4))
+    assert r == {"held": ["bottom", "nothing"], "film_in_view": 0.4, "handles_in_view": 1}
+    assert pick_record(_pick_info({"right": "body"}, both))["held"] == ["body"]
+
+
+def test_the_picks_are_counted_by_what_they_held_and_by_the_view(tmp_path: Path) -> None:
+    (tmp_path / "eval").mkdir()
+    in_view, cut = 2, 1
+    picks = {  # seed -> (held, handles in view) per pick
+        1: [(["handle"], in_view), (["bottom"], cut)],  # health failure after a bottom grasp
+        2: [(["nothing"], cut), (["handle", "body"], in_view)],  # a p2: two grasps
+        3: [(["handle"], in_view)],  # health failure with no bottom grasp
+        4: [(["bottom"], in_view), (["handle"], cut)],  # a bottom grasp, and knotted anyway
+    }
+    eps = []
+    for seed, ps in picks.items():
+        ok = seed == 4
+        e = _episode("IIM", "full", "white", seed, ok, ok, len(ps), ok, None if ok else
+                     "health: filler left the bag" if seed in (1, 3) else "never stood: 10")  # fmt: skip
+        e["picks"] = [{"held": h, "film_in_view": 0.9, "handles_in_view": v} for h, v in ps]
+        eps.append(e)
+    eps.append(_episode("IIM", "full", "grey", 9, False, False, 10, False, "never stood: 10"))  # no picks
+    (tmp_path / "eval" / "IIM.jsonl").write_text("".join(json.dumps(e) + "\n" for e in eps))
+
+    c = summarize(tmp_path, ("IIM",))["IIM"]
+    p = c["trained"]["picks"]
+    assert p["all"] == {"handle": 4, "body": 1, "bottom": 2, "nothing": 1}
+    assert p["in view"] == {"handle": 3, "body": 1, "bottom": 1, "nothing": 0}
+    assert p["out of view"] == {"handle": 1, "body": 0, "bottom": 1, "nothing": 1}
+    assert (p["health"], p["health after a bottom pick"]) == (2, 1)
+    assert c["grey"]["picks"] is None  # a line logged without its picks is not counted as picking nothing
+
+    lines = write_report(tmp_path, ("IIM",), Stages(tmp_path)).splitlines()
+    assert ("| IIM | white | 8: handle 4, body 1, bottom 2, nothing 1 "
+            "| 5: handle 3, body 1, bottom 1, nothing 0 "
+            "| 3: handle 1, body 0, bottom 1, nothing 1 | 1/2 |") in lines  # fmt: skip
 
 
 def test_an_episode_prints_its_outcome_or_the_stage_it_failed_in() -> None:

@@ -192,6 +192,22 @@ def test_jaw_capture_misses_above_film_and_catches_below_a_vertex(white_world):
         assert np.linalg.norm(v[got, :2] - v[k, :2], axis=1).max() < 0.15
 
 
+def test_a_pick_says_whether_its_jaws_held_the_bottom_seal(white_world):
+    """``held_bottom``: a pick on the bottom seal lifts the bag upside down (the filler falls out of the
+    mouth); one on a handle's sealed top does not hold the seal."""
+    w = white_world
+    for where, bottom in (("apex", False), ("bottom", True)):
+        w.reset(0, pose="upright")
+        v = w.vertices
+        verts = w.mesh.apex["right"] if where == "apex" else w.mesh.bottom
+        k = verts[np.argmin(np.abs(v[verts, 0] - v[verts, 0].mean()))]  # the middle of the seal
+        point = v[k] - np.array([0.0, 0.0, 0.01 if where == "apex" else 0.0])  # as jaw_capture expects
+        res = w.pick_and_place({"right": (point, np.pi / 2)}, 0)
+        assert not res["missed"]["right"], f"the {where} pick held nothing"
+        assert res["held_bottom"]["right"] is bottom, where
+        assert res["held_handle"]["right"] is (where == "apex")
+
+
 def test_insert_and_lift_needs_an_opening_that_admits_the_finger(white_world):
     """A standing loop is entered at its deepest point and refused at a crossing 6 mm inside its rim,
     which the closed finger (radius 8 mm) cannot pass without pushing the loop aside. The refusal holds on

@@ -142,6 +142,19 @@ def frame_classes(actions: np.ndarray, frames: dict[str, np.ndarray]) -> list[li
     return out
 
 
+def handles_in_view(frames: dict[str, np.ndarray]) -> np.ndarray:
+    """(N,) bool: both handles of frame i's state wholly inside C_right's image (``cameras.in_top_view``).
+    Where one is not, φ cannot see the grasp the expert takes; the expert, reading the state, still can."""
+    from iim_lerobot.task.cameras import in_top_view
+
+    out = np.zeros(len(frames["action"]), bool)
+    for i in range(len(out)):
+        mesh, vertices = frame_vertices(frames, i)
+        seen = in_top_view(vertices)
+        out[i] = all(seen[v].all() for v in mesh.handle_vertices.values())
+    return out
+
+
 def judge(
     actions: np.ndarray, frames: dict[str, np.ndarray], classes: list[list[str]] | None = None
 ) -> dict[str, Any]:
@@ -155,6 +168,11 @@ def judge(
     counts = dict.fromkeys(GRASP_CLASSES, 0)
     for c in (c for per_frame in classes for c in per_frame):
         counts[c] += 1
+    in_view = frames["handles_in_view"] if "handles_in_view" in frames else handles_in_view(frames)
+    by_view = {k: dict.fromkeys(GRASP_CLASSES, 0) for k in ("in view", "out of view")}
+    for seen, per_frame in zip(in_view, classes, strict=True):
+        for c in per_frame:
+            by_view["in view" if seen else "out of view"][c] += 1
     n = sum(counts.values())
     dist = np.linalg.norm(actions[:, R][:, :2] - frames["action"][:, R][:, :2], axis=1)
     asked = np.round(frames["action"][:, KIND]).astype(int) == int(Primitive.P2)
@@ -167,6 +185,9 @@ def judge(
             c: {"k": k, "interval": [round(v, 3) for v in wilson_interval(k, n)]} for c, k in counts.items()
         },
         "median_mm_from_expert": round(float(np.median(dist)) * 1000, 1),
+        # the grasps of frames with both handles wholly in C_right's image, and of those with one out of it
+        "frames_handles_in_view": int(np.sum(in_view)),
+        "by_view": by_view,
     }
 
 
@@ -210,6 +231,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.record:
         record_held_out(args.demos, bags, args.record, args.workers)
     frames = load_pick_frames(args.demos, bags)
+    frames["handles_in_view"] = handles_in_view(frames)
     results: dict[str, Any] = {bag: {} for bag in (*bags, "all")}
     pickers: list[tuple[str, str, Any]] = [("expert", "expert", None), ("RP", "random", None)]
     for path in args.sam_path:
@@ -240,6 +262,15 @@ def main(argv: list[str] | None = None) -> int:
                 cells.append(f"{k} [{lo * 100:.0f}-{hi * 100:.0f}]")
             print(f"| {bag} | {name} | {r['grasps']} | {' | '.join(cells)} | {r['median_mm_from_expert']} "
                   f"| {r['p2_made']}/{r['p2_asked']} |")  # fmt: skip
+    print(f"\nAll bags, by what C_right's image showed ({int(frames['handles_in_view'].sum())} of "
+          f"{len(frames['action'])} frames with both handles wholly in view):\n")  # fmt: skip
+    print("| grasps from | both handles in view: " + ", ".join(GRASP_CLASSES)
+          + " | a handle out of view: " + ", ".join(GRASP_CLASSES) + " |")  # fmt: skip
+    print("|---|---|---|")
+    for name, r in results["all"].items():
+        views = ("in view", "out of view")
+        cells = [" / ".join(str(r["by_view"][v][c]) for c in GRASP_CLASSES) for v in views]
+        print(f"| {name} | {cells[0]} | {cells[1]} |")
     if args.output is not None:
         args.output.parent.mkdir(parents=True, exist_ok=True)
         run = {**vars(args), "demos": str(args.demos), "output": str(args.output)}

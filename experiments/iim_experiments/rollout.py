@@ -15,6 +15,7 @@ from typing import Any, Protocol
 import cv2
 import numpy as np
 
+from iim_lerobot.task.primitives import ARMS
 from iim_lerobot.task.skeleton import EDGES
 
 
@@ -35,6 +36,7 @@ class Episode:
     stood: bool = False  # the bag was in the standing pose at some point of the adjusting stage
     failure: str = ""  # why the episode failed, "<stage>: <detail>" (``failure_reason``); "" on success
     drop_draws: int = 1  # draws of the start's drop (``BagWorld.reset``: a drop that spills is drawn again)
+    picks: list[dict[str, Any]] = field(default_factory=list)  # per pick-and-place: ``pick_record``
 
     def log(self) -> dict[str, Any]:
         """The episode's record in ``eval/<row>.jsonl`` (without frames)."""
@@ -50,6 +52,7 @@ class Episode:
             "stood": self.stood,
             "failure": self.failure,
             "drop_draws": self.drop_draws,
+            "picks": self.picks,
         }
 
 
@@ -133,6 +136,7 @@ def run_episode(
         ep.steps.append(info["primitive"] + ("!" if info.get("invalid_action") else ""))
         if info["primitive"] in ("P1", "P2") and not info.get("invalid_action"):
             ep.stood |= bool(info["standing"])
+            ep.picks.append(pick_record(info))
         if "insert_and_lift" in info:
             ep.adjusted = bool(info["insert_and_lift"]["success"])
         if snapshot is not None:
@@ -145,6 +149,32 @@ def run_episode(
     ep.filler_outside = float(info.get("filler_outside_m", 0.0))
     ep.failure = "" if ep.success else failure_reason(info, ep.stood)
     return ep
+
+
+PICK_CLASSES = ("handle", "body", "bottom", "nothing")  # as ``iim-benchmark grasps`` sorts grasps
+
+
+def pick_class(info: dict[str, Any], arm: str) -> str:
+    """What ``arm``'s jaws held in a pick-and-place (its step's info): one of ``PICK_CLASSES``, the bottom
+    seal first (it tips the filler out whatever else is held)."""
+    if info["missed"][arm]:
+        return "nothing"
+    if info["held_bottom"][arm]:
+        return "bottom"
+    return "body" if info["held_body"][arm] else "handle"
+
+
+def pick_record(info: dict[str, Any]) -> dict[str, Any]:
+    """One pick-and-place of an episode line: what each arm held (``pick_class``, the right arm's first) and
+    what C_right's image showed of the bag when the pick was chosen (``PlasticBagEnv._top_view_coverage``):
+    the share of the film, and how many handles wholly."""
+    arms = [a for a in ARMS if a in info["missed"]]
+    view = info["top_view"]
+    return {
+        "held": [pick_class(info, a) for a in arms],
+        "film_in_view": view["film"],
+        "handles_in_view": int(sum(view["handles"].values())),
+    }
 
 
 FAILURE_STAGES = ("invalid action", "health", "never stood", "no end", "lift", "knot 1", "knot 2")

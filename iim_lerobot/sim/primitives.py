@@ -260,6 +260,8 @@ class WorldPrimitives:
             "missed": {a: bool(len(v) == 0) for a, v in held.items()},
             "held_handle": {a: bool(len(set(v) & handle) > 0) for a, v in held.items()},
             "held_body": {a: bool(len(set(v) - handle) > 2) for a, v in held.items()},
+            # the bag goes up upside down: the filler falls out of the open mouth
+            "held_bottom": {a: bool(np.isin(v, self.mesh.bottom).any()) for a, v in held.items()},
             "settle_time": settle,
             "released": released,
         }

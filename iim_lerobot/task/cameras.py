@@ -34,6 +34,16 @@ def top_calibration(size: tuple[int, int] = TOP_SIZE) -> CameraCalibration:
     return from_mujoco_camera("top", w, h, TOP_FOVY_DEG, np.array([0.0, 0.0, TOP_HEIGHT]), xmat)
 
 
+def in_top_view(points: np.ndarray, size: tuple[int, int] = TOP_SIZE) -> np.ndarray:
+    """(N,) bool: which points (N, 3), table frame, C_right's image shows (their pixel inside the image, in
+    front of the camera). A grasp φ cannot see is one it cannot choose: a handle outside this view is out of
+    the learned loop's reach, though not of the privileged expert's."""
+    calib = top_calibration(size)
+    uv, depth = calib.project(np.asarray(points, dtype=np.float64).reshape(-1, 3))
+    h, w = size
+    return (depth > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
+
+
 def side_calibrations(
     size: tuple[int, int] = SIDE_SIZE, h: int = NUM_SIDE_VIEWS
 ) -> dict[str, CameraCalibration]:

@@ -9,7 +9,7 @@ from typing import Any
 
 import numpy as np
 
-from iim_experiments.rollout import FAILURE_STAGES
+from iim_experiments.rollout import FAILURE_STAGES, PICK_CLASSES
 from iim_experiments.table1.stages import HELD_OUT_BAG, TRAINED_BAGS, Stages
 
 # Table 1 of the paper (real robot): (successes, attempts) on the three trained bags and on grey.
@@ -60,6 +60,29 @@ def failure_counts(episodes: list[dict]) -> dict[str, int]:
     return counts
 
 
+def pick_counts(episodes: list[dict]) -> dict[str, Any] | None:
+    """The grasps of the whole-task episodes' pick-and-places (``rollout.pick_record``, one per arm) by what
+    they held (``PICK_CLASSES``), all of them and split by what C_right's image showed when the pick was
+    chosen (``in view``: both handles wholly in the image; ``out of view``: a handle at least partly
+    outside); and the health failures of episodes that picked the bottom seal. None where no line records
+    its picks."""
+    if not any("picks" in e for e in episodes):
+        return None
+    out: dict[str, Any] = {k: dict.fromkeys(PICK_CLASSES, 0) for k in ("all", "in view", "out of view")}
+    for e in episodes:
+        for p in e.get("picks", []):
+            view = "in view" if p["handles_in_view"] == 2 else "out of view"
+            for held in p["held"]:
+                out["all"][held] += 1
+                out[view][held] += 1
+    health = [e for e in episodes if not e["success"] and e["failure"].startswith("health")]
+    out["health"] = len(health)
+    out["health after a bottom pick"] = sum(
+        any("bottom" in p["held"] for p in e.get("picks", [])) for e in health
+    )
+    return out
+
+
 def summarize(out: Path, rows: tuple[str, ...]) -> dict:
     """Per row and bag group (``trained``, ``grey``), counted from ``eval/<row>.jsonl``: the bags its
     episodes ran; (successes, episodes) of ASR, KSR and FSR; the whole task decomposed into its stages
@@ -87,6 +110,7 @@ def summarize(out: Path, rows: tuple[str, ...]) -> dict:
                 "failures": failure_counts(full),
                 "knot_failures": failure_counts(knot),
                 "grasps": float(np.mean([e["grasps"] for e in full])) if full else None,
+                "picks": pick_counts(full),
             }
         table[row] = cell
     return table
@@ -108,6 +132,9 @@ def write_report(out: Path, rows: tuple[str, ...], stages: Stages) -> str:
     lines.append("")
     lines.append("Each rate: (successes/episodes) [Wilson 95 % interval, in percent].")
     lines += ["", *stage_table(table, rows)]
+    picks = pick_table(table, rows)
+    if picks:
+        lines += ["", *picks]
     text = "\n".join(lines)
     (out / "table1.md").write_text(text + "\n")
     (out / "table1.json").write_text(
@@ -137,6 +164,37 @@ def stage_table(table: dict, rows: tuple[str, ...]) -> list[str]:
             lines.append(f"| {r} | {group_label(c['bags'], group)} | " + " | ".join(stages)
                          + f" | {', '.join(fails) or 'none'} |")  # fmt: skip
     return lines
+
+
+def pick_table(table: dict, rows: tuple[str, ...]) -> list[str]:
+    """What the whole task's grasps held, per row and group whose lines record their picks (Markdown
+    lines, empty where none do): every grasp by class, and the grasps chosen while a handle was out of
+    C_right's view against those chosen with both in view."""
+    lines = []
+    for r in rows:
+        for group in ("trained", "grey"):
+            c = table[r][group]["picks"]
+            if c is None:
+                continue
+
+            def cls(split: str, c: dict = c) -> str:
+                n = sum(c[split].values())
+                return f"{n}: " + ", ".join(f"{k} {c[split][k]}" for k in PICK_CLASSES)
+
+            bags = group_label(table[r][group]["bags"], group)
+            lines.append(f"| {r} | {bags} | {cls('all')} | {cls('in view')} | {cls('out of view')} | "
+                         f"{c['health after a bottom pick']}/{c['health']} |")  # fmt: skip
+    if not lines:
+        return []
+    head = [
+        "What the whole task's grasps held (one per arm; in view: both handles wholly inside C_right's image "
+        "when the pick was chosen):",
+        "",
+        "| row | bags | grasps | both handles in view | a handle out of view "
+        "| health failures after a bottom grasp |",
+        "|---|---|---|---|---|---|",
+    ]
+    return head + lines
 
 
 def fig7(out: Path) -> None:
