@@ -77,7 +77,7 @@ def test_the_judge_counts_each_arms_grasp_and_the_distance_from_the_expert(stand
     assert r["classes"]["bottom"]["k"] == 2 and r["classes"]["handle"]["k"] == 1
     # the standing bag at the table's centre lies wholly in C_right's view: every grasp counts as in view
     assert r["frames_handles_in_view"] == 2 and r["by_view"]["out of view"] == dict.fromkeys(GRASP_CLASSES, 0)
-    assert r["by_view"]["in view"]["bottom"] == 2
+    assert r["by_view"]["in view"]["bottom"] == 2 and r["points_in_view"] == 3
 
     want = np.linalg.norm(bottom[:2] - apex_r[:2]) * 1000
     assert r["median_mm_from_expert"] == pytest.approx(want, abs=0.1)
@@ -108,3 +108,9 @@ def test_a_frame_whose_handle_lies_beyond_the_top_views_edge_counts_out_of_view(
     frames = {"action": np.zeros((3, A.ACTION_DIM)), "bag": np.array(["white"] * 3),
               "observation.environment_state": np.stack([state(v), state(out), state(inside)])}  # fmt: skip
     assert handles_in_view(frames).tolist() == [True, False, True]
+    # the expert's grasp at the shifted right handle's farthest point: outside the image, not a φ choice
+    far = right[np.argmax((right[:, 0] + d) / (TOP_HEIGHT - right[:, 2]))] + np.array([d + 0.02, 0.0, 0.0])
+    frames["action"][:, A.KIND], frames["action"][:, A.R] = int(A.Primitive.P1), far
+    assert judge(frames["action"], frames)["points_in_view"] == 0
+    frames["action"][:, A.R] = far - np.array([0.04, 0.0, 0.0])
+    assert judge(frames["action"], frames)["points_in_view"] == 3

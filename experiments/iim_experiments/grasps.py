@@ -168,6 +168,11 @@ def judge(
     counts = dict.fromkeys(GRASP_CLASSES, 0)
     for c in (c for per_frame in classes for c in per_frame):
         counts[c] += 1
+    from iim_lerobot.task.cameras import in_top_view
+
+    # a grasp point outside the image is one φ cannot choose, and its frame trains φ on nothing there
+    points = [point for a in actions for point, _ in grasps_of(a)]
+    points_in_view = int(in_top_view(np.array(points)).sum()) if points else 0
     in_view = frames["handles_in_view"] if "handles_in_view" in frames else handles_in_view(frames)
     by_view = {k: dict.fromkeys(GRASP_CLASSES, 0) for k in ("in view", "out of view")}
     for seen, per_frame in zip(in_view, classes, strict=True):
@@ -188,6 +193,7 @@ def judge(
         # the grasps of frames with both handles wholly in C_right's image, and of those with one out of it
         "frames_handles_in_view": int(np.sum(in_view)),
         "by_view": by_view,
+        "points_in_view": points_in_view,  # grasp points (one per arm) inside C_right's image
     }
 
 
@@ -264,13 +270,14 @@ def main(argv: list[str] | None = None) -> int:
                   f"| {r['p2_made']}/{r['p2_asked']} |")  # fmt: skip
     print(f"\nAll bags, by what C_right's image showed ({int(frames['handles_in_view'].sum())} of "
           f"{len(frames['action'])} frames with both handles wholly in view):\n")  # fmt: skip
-    print("| grasps from | both handles in view: " + ", ".join(GRASP_CLASSES)
-          + " | a handle out of view: " + ", ".join(GRASP_CLASSES) + " |")  # fmt: skip
-    print("|---|---|---|")
+    classes = ", ".join(GRASP_CLASSES)
+    print(f"| grasps from | both handles in view: {classes} | a handle out of view: {classes} "
+          "| grasp points in the image |")  # fmt: skip
+    print("|---|---|---|---|")
     for name, r in results["all"].items():
         views = ("in view", "out of view")
         cells = [" / ".join(str(r["by_view"][v][c]) for c in GRASP_CLASSES) for v in views]
-        print(f"| {name} | {cells[0]} | {cells[1]} |")
+        print(f"| {name} | {cells[0]} | {cells[1]} | {r['points_in_view']}/{r['grasps']} |")
     if args.output is not None:
         args.output.parent.mkdir(parents=True, exist_ok=True)
         run = {**vars(args), "demos": str(args.demos), "output": str(args.output)}
