@@ -153,6 +153,35 @@ def test_report_only_rebuilds_the_table_from_the_episode_lines_alone(quick_run: 
         table1.main(["--report-only", "--output-dir", str(tmp_path / "empty"), "--rows", *ROWS])
 
 
+def test_a_fresh_clone_without_the_demonstrations_keeps_the_parts_or_says_what_it_lacks(
+    quick_run: Path, tmp_path: Path, capsys
+) -> None:
+    # what a clone of a results folder holds: stages.json, the parts and the episode lines, no demonstrations;
+    # its train record from before the stage counted demonstrations in its covers
+    clone = tmp_path / "clone"
+    for name in ("parts", "eval"):
+        shutil.copytree(quick_run / name, clone / name)
+    stages = json.loads((quick_run / "stages.json").read_text())
+    del stages["train"]["covers"]["demos"]
+    (clone / "stages.json").write_text(json.dumps(stages))
+    weights = {p: (clone / "parts" / p / "model.safetensors").read_bytes() for p in ("gcn", "sam")}
+    episodes = (clone / "eval" / "IIM.jsonl").read_text()
+
+    def argv(rows: tuple[str, ...]) -> list[str]:
+        return ["--quick", "--output-dir", str(clone), "--rows", *rows, "--eval-bags", *BAGS,
+                "--episodes", "0", "--grey-episodes", "0", "--knot-episodes", "0"]  # fmt: skip
+
+    assert table1.main(argv(ROWS)) == 0
+    assert "[train] no demonstrations under" in capsys.readouterr().out
+    for p, w in weights.items():
+        assert (clone / "parts" / p / "model.safetensors").read_bytes() == w, f"{p} changed"
+    assert (clone / "eval" / "IIM.jsonl").read_text() == episodes  # no line dropped as stale
+    assert not (clone / "demos").exists()  # nothing was recorded
+    # a row whose part was never trained cannot be trained here: the error names it and what to do
+    with pytest.raises(SystemExit, match=r"vbe_s must be trained .*demos_kp.*Remove 'record' and 'annotate'"):
+        table1.main(argv((*ROWS, "VBE-S")))
+
+
 def test_a_rerun_with_another_row_trains_only_the_part_it_adds(quick_run: Path, capsys) -> None:
     parts = quick_run / "parts"
     before = {p: (parts / p / "model.safetensors").read_bytes() for p in ("gcn", "sam", "primitive")}

@@ -46,7 +46,7 @@ from typing import Any
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
-from iim_experiments.table1.evaluation import drop_stale_episodes, stage_evaluate  # noqa: E402
+from iim_experiments.table1.evaluation import drop_stale_episodes, part_paths, stage_evaluate  # noqa: E402
 from iim_experiments.table1.parts import (  # noqa: E402
     parts_for,
     stage_keypoint,
@@ -185,10 +185,33 @@ def training_stages(
     def train() -> dict:
         reports = {k: v for k, v in stages.data.get("train", {}).items() if isinstance(v, dict)}
         kept = with_demo_frames(reports)  # written back: this run's frames_by_kind replaces the stage's
+        if not all((out / "demos_kp" / bag / "meta" / "info.json").is_file() for bag in TRAINED_BAGS):
+            return without_demonstrations(kept)
         released = stages.data.get("release", {}).get("paths", {})
         report = stage_train(out, size, args.seed, rows, {**reports, **kept}, released)
         trained.extend(k for k in report if k in parts_for(ROWS))
         return {**kept, **report}
+
+    def without_demonstrations(kept: dict) -> dict:
+        # A fresh clone holds the parts and the episode lines but not the demonstrations (never committed).
+        # A train record from before the stage counted demonstrations in its covers asks for the stage again;
+        # what it trained is kept when it covered everything else, and nothing can be trained here.
+        earlier = {k: v for k, v in covers.items() if k not in ("demos", "knot_demos")}
+        have = set(part_paths(out))
+        need = sorted(parts_for(rows) - {"keypoint"})
+        if stages.done("train", earlier) and all(p in have for p in need):
+            print(f"[train] no demonstrations under {out / 'demos_kp'}: the parts trained before are kept")
+            return kept
+        missing = [p for p in need if p not in have]
+        what = (f"{', '.join(missing)} must be trained (rows {', '.join(rows)})" if missing else
+                f"the parts must be trained on: this run asks {earlier}, the train stage covered "
+                f"{stages.data.get('train', {}).get('covers')}")  # fmt: skip
+        raise SystemExit(
+            f"[train] {what}, but the demonstrations are not under {out / 'demos_kp'}: they are not "
+            f"committed, so a fresh clone lacks them. Remove "
+            f"'record' and 'annotate' from {out / 'stages.json'} and run again to record them (about 45 and "
+            f"10 min for 100 per bag on 2 cores)"
+        )
 
     steps = {"part_steps": size.part_steps, "sam_steps": size.sam_steps}
     # the demonstrations count too: more of them train the parts again, more knot ones the knot primitive
