@@ -253,7 +253,7 @@ def test_expert_actions_are_accepted_by_the_env():
                     mesh = env.unwrapped.world.mesh
                     assert info["top_view"]["handles"] == {side: bool(seen[i].all()) for side, i in
                                                            mesh.handle_vertices.items()}  # fmt: skip
-                    assert not any(info["held_bottom"].values()), "the expert closed on the bottom seal"
+                    assert "bottom" not in info["held"].values(), "the expert closed on the bottom seal"
                 assert info["primitive"] == kind.name
                 assert info["grasps"] == grasps + (kind in (A.Primitive.P1, A.Primitive.P2)), kinds
                 if terminated or truncated:

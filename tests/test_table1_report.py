@@ -125,9 +125,7 @@ def test_failure_reasons_name_the_stage_from_the_envs_info() -> None:
 
 def _pick_info(held: dict[str, str], handles: dict[str, bool], film: float = 0.9) -> dict:
     """A pick-and-place step's info as the env gives it: what each arm's jaws held, what the view showed."""
-    return {"missed": {a: c == "nothing" for a, c in held.items()},
-            "held_bottom": {a: c == "bottom" for a, c in held.items()},
-            "held_body": {a: c in ("body", "bottom") for a, c in held.items()},
+    return {"missed": {a: c == "nothing" for a, c in held.items()}, "held": held,
             "top_view": {"film": film, "handles": handles}}  # fmt: skip
 
 

@@ -193,7 +193,7 @@ def test_jaw_capture_misses_above_film_and_catches_below_a_vertex(white_world):
 
 
 def test_a_pick_says_whether_its_jaws_held_the_bottom_seal(white_world):
-    """``held_bottom``: a pick on the bottom seal lifts the bag upside down (the filler falls out of the
+    """``held``: a pick on the bottom seal lifts the bag upside down (the filler falls out of the
     mouth); one on a handle's sealed top does not hold the seal."""
     w = white_world
     for where, bottom in (("apex", False), ("bottom", True)):
@@ -204,7 +204,7 @@ def test_a_pick_says_whether_its_jaws_held_the_bottom_seal(white_world):
         point = v[k] - np.array([0.0, 0.0, 0.01 if where == "apex" else 0.0])  # as jaw_capture expects
         res = w.pick_and_place({"right": (point, np.pi / 2)}, 0)
         assert not res["missed"]["right"], f"the {where} pick held nothing"
-        assert res["held_bottom"]["right"] is bottom, where
+        assert res["held"]["right"] == ("bottom" if bottom else "handle"), where
         assert res["held_handle"]["right"] is (where == "apex")
 
 

@@ -37,8 +37,9 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 import numpy as np  # noqa: E402
 
+from iim_lerobot.task.primitives import HELD_CLASSES as GRASP_CLASSES  # noqa: E402
+
 TOP = "observation.images.top"
-GRASP_CLASSES = ("handle", "body", "bottom", "nothing")
 # Held-out expert episodes: 1000 seeds apart per bag, far from table1's demonstrations (seeds below 5000)
 # and its evaluation drops (from 100,000).
 HELD_OUT_SEED = 300_000
@@ -65,15 +66,9 @@ def frame_vertices(frames: dict[str, np.ndarray], i: int) -> tuple[Any, np.ndarr
 def grasp_class(mesh: Any, vertices: np.ndarray, point: np.ndarray, yaw: float) -> str:
     """What a top-down grasp at ``point`` with ``yaw`` holds in the state ``vertices``: one of
     ``GRASP_CLASSES`` (the capture rule's vertices against the mesh's handle and bottom-seal sets)."""
-    from iim_lerobot.sim.primitives import jaw_capture
+    from iim_lerobot.sim.primitives import held_class, jaw_capture
 
-    held = jaw_capture(vertices, mesh.triangles, point, yaw)
-    if not len(held):
-        return "nothing"
-    if np.isin(held, mesh.bottom).any():
-        return "bottom"
-    handles = np.concatenate([mesh.handle_vertices["left"], mesh.handle_vertices["right"]])
-    return "handle" if np.isin(held, handles).all() else "body"
+    return held_class(mesh, jaw_capture(vertices, mesh.triangles, point, yaw))
 
 
 def exact_depth(mesh: Any, vertices: np.ndarray):
@@ -163,13 +158,12 @@ def judge(
     (mm) of the right arm's grasp from the expert's, and p2 made where the expert took p2."""
     from iim_experiments.table1.report import wilson_interval
     from iim_lerobot.task.actions import KIND, Primitive, R
+    from iim_lerobot.task.cameras import in_top_view
 
     classes = frame_classes(actions, frames) if classes is None else classes
     counts = dict.fromkeys(GRASP_CLASSES, 0)
     for c in (c for per_frame in classes for c in per_frame):
         counts[c] += 1
-    from iim_lerobot.task.cameras import in_top_view
-
     # a grasp point outside the image is one φ cannot choose, and its frame trains φ on nothing there
     points = [point for a in actions for point, _ in grasps_of(a)]
     points_in_view = int(in_top_view(np.array(points)).sum()) if points else 0

@@ -151,27 +151,13 @@ def run_episode(
     return ep
 
 
-PICK_CLASSES = ("handle", "body", "bottom", "nothing")  # as ``iim-benchmark grasps`` sorts grasps
-
-
-def pick_class(info: dict[str, Any], arm: str) -> str:
-    """What ``arm``'s jaws held in a pick-and-place (its step's info): one of ``PICK_CLASSES``, the bottom
-    seal first (it tips the filler out whatever else is held)."""
-    if info["missed"][arm]:
-        return "nothing"
-    if info["held_bottom"][arm]:
-        return "bottom"
-    return "body" if info["held_body"][arm] else "handle"
-
-
 def pick_record(info: dict[str, Any]) -> dict[str, Any]:
-    """One pick-and-place of an episode line: what each arm held (``pick_class``, the right arm's first) and
-    what C_right's image showed of the bag when the pick was chosen (``PlasticBagEnv._top_view_coverage``):
-    the share of the film, and how many handles wholly."""
-    arms = [a for a in ARMS if a in info["missed"]]
+    """One pick-and-place of an episode line: what each arm held (``sim.primitives.held_class``, the right
+    arm's first) and what C_right's image showed of the bag when the pick was chosen
+    (``PlasticBagEnv._top_view_coverage``): the share of the film, and how many handles wholly."""
     view = info["top_view"]
     return {
-        "held": [pick_class(info, a) for a in arms],
+        "held": [info["held"][a] for a in ARMS if a in info["held"]],
         "film_in_view": view["film"],
         "handles_in_view": int(sum(view["handles"].values())),
     }

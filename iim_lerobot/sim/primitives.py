@@ -67,6 +67,18 @@ def jaw_capture(vertices: np.ndarray, triangles: np.ndarray, point: np.ndarray, 
     return np.unique(tri[inside.any(axis=1)])
 
 
+def held_class(mesh: BagMesh, held: np.ndarray) -> str:
+    """What a grasp holding the vertices ``held`` holds, one of ``HELD_CLASSES``: ``nothing``; ``bottom``,
+    the bottom seal among them (the bag goes up upside down and the filler falls out of the open mouth);
+    ``handle``, handle film only (what the expert takes); else ``body``."""
+    if not len(held):
+        return "nothing"
+    if np.isin(held, mesh.bottom).any():
+        return "bottom"
+    handles = np.concatenate([mesh.handle_vertices["left"], mesh.handle_vertices["right"]])
+    return "handle" if np.isin(held, handles).all() else "body"
+
+
 def knot_layer_vertices(mesh: BagMesh, handle: str, layer: str) -> np.ndarray:
     """The vertex indices of ``handle``'s ``layer`` ("back" or "front")."""
     return (mesh.handle_back if layer == "back" else mesh.handle_front)[handle]
@@ -260,8 +272,7 @@ class WorldPrimitives:
             "missed": {a: bool(len(v) == 0) for a, v in held.items()},
             "held_handle": {a: bool(len(set(v) & handle) > 0) for a, v in held.items()},
             "held_body": {a: bool(len(set(v) - handle) > 2) for a, v in held.items()},
-            # the bag goes up upside down: the filler falls out of the open mouth
-            "held_bottom": {a: bool(np.isin(v, self.mesh.bottom).any()) for a, v in held.items()},
+            "held": {a: held_class(self.mesh, v) for a, v in held.items()},
             "settle_time": settle,
             "released": released,
         }

@@ -14,6 +14,9 @@ import numpy as np
 ARMS: tuple[str, ...] = ("right", "left")
 
 MAX_GRASPS = 10  # the paper's budget of pick-and-place steps before the end step
+# What a top-down grasp holds (``sim.primitives.held_class``): handle film only, body film, the bottom seal
+# among it (the bag goes up upside down), or nothing.
+HELD_CLASSES: tuple[str, ...] = ("handle", "body", "bottom", "nothing")
 
 LIFT_HEIGHT = 0.55  # p1 / p2 lift height (paper)
 RELEASE_HEIGHT = 0.45  # gripper height at the place point before opening: the bag bottom just above the table

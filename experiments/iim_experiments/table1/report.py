@@ -9,8 +9,9 @@ from typing import Any
 
 import numpy as np
 
-from iim_experiments.rollout import FAILURE_STAGES, PICK_CLASSES
+from iim_experiments.rollout import FAILURE_STAGES
 from iim_experiments.table1.stages import HELD_OUT_BAG, TRAINED_BAGS, Stages
+from iim_lerobot.task.primitives import HELD_CLASSES
 
 # Table 1 of the paper (real robot): (successes, attempts) on the three trained bags and on grey.
 PAPER = {
@@ -62,13 +63,13 @@ def failure_counts(episodes: list[dict]) -> dict[str, int]:
 
 def pick_counts(episodes: list[dict]) -> dict[str, Any] | None:
     """The grasps of the whole-task episodes' pick-and-places (``rollout.pick_record``, one per arm) by what
-    they held (``PICK_CLASSES``), all of them and split by what C_right's image showed when the pick was
+    they held (``HELD_CLASSES``), all of them and split by what C_right's image showed when the pick was
     chosen (``in view``: both handles wholly in the image; ``out of view``: a handle at least partly
     outside); and the health failures of episodes that picked the bottom seal. None where no line records
     its picks."""
     if not any("picks" in e for e in episodes):
         return None
-    out: dict[str, Any] = {k: dict.fromkeys(PICK_CLASSES, 0) for k in ("all", "in view", "out of view")}
+    out: dict[str, Any] = {k: dict.fromkeys(HELD_CLASSES, 0) for k in ("all", "in view", "out of view")}
     for e in episodes:
         for p in e.get("picks", []):
             view = "in view" if p["handles_in_view"] == 2 else "out of view"
@@ -179,7 +180,7 @@ def pick_table(table: dict, rows: tuple[str, ...]) -> list[str]:
 
             def cls(split: str, c: dict = c) -> str:
                 n = sum(c[split].values())
-                return f"{n}: " + ", ".join(f"{k} {c[split][k]}" for k in PICK_CLASSES)
+                return f"{n}: " + ", ".join(f"{k} {c[split][k]}" for k in HELD_CLASSES)
 
             bags = group_label(table[r][group]["bags"], group)
             lines.append(f"| {r} | {bags} | {cls('all')} | {cls('in view')} | {cls('out of view')} | "
