@@ -138,15 +138,14 @@ def frame_classes(actions: np.ndarray, frames: dict[str, np.ndarray]) -> list[li
 
 
 def handles_in_view(frames: dict[str, np.ndarray]) -> np.ndarray:
-    """(N,) bool: both handles of frame i's state wholly inside C_right's image (``cameras.in_top_view``).
+    """(N,) bool: both handles of frame i's state wholly inside C_right's image (``top_view_coverage``).
     Where one is not, φ cannot see the grasp the expert takes; the expert, reading the state, still can."""
-    from iim_lerobot.task.cameras import in_top_view
+    from iim_lerobot.task.cameras import top_view_coverage
 
     out = np.zeros(len(frames["action"]), bool)
     for i in range(len(out)):
         mesh, vertices = frame_vertices(frames, i)
-        seen = in_top_view(vertices)
-        out[i] = all(seen[v].all() for v in mesh.handle_vertices.values())
+        out[i] = all(top_view_coverage(vertices, mesh.handle_vertices)["handles"].values())
     return out
 
 

@@ -154,7 +154,7 @@ def run_episode(
 def pick_record(info: dict[str, Any]) -> dict[str, Any]:
     """One pick-and-place of an episode line: what each arm held (``sim.primitives.held_class``, the right
     arm's first) and what C_right's image showed of the bag when the pick was chosen
-    (``PlasticBagEnv._top_view_coverage``): the share of the film, and how many handles wholly."""
+    (``cameras.top_view_coverage``): the share of the film, and how many handles wholly."""
     view = info["top_view"]
     return {
         "held": [info["held"][a] for a in ARMS if a in info["held"]],

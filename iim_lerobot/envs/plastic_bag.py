@@ -173,7 +173,8 @@ class PlasticBagEnv(gym.Env):
         success, terminated = False, False
         if self.stage == STAGE_ADJUST:
             if a.kind in (A.Primitive.P1, A.Primitive.P2):
-                extra["top_view"] = self._top_view_coverage()
+                # what C_right's image showed when the pick was chosen (ground truth, for the picks)
+                extra["top_view"] = rig.top_view_coverage(w.vertices, w.mesh.handle_vertices)
                 extra.update(w.pick_and_place(a.grasps(), int(a.place)))
                 self.grasps += 1
                 if self.grasps >= MAX_GRASPS:
@@ -202,17 +203,6 @@ class PlasticBagEnv(gym.Env):
             self.stage = STAGE_DONE
         obs = self._obs()
         return obs, float(success), terminated, False, self._info(success, **extra)
-
-    def _top_view_coverage(self) -> dict:
-        """What C_right's image showed of the bag when the pick was chosen (ground truth, for the
-        breakdown of the picks): the share of film vertices in view and, per handle, whether all of it was
-        (``cameras.in_top_view``)."""
-        w = self.world
-        seen = rig.in_top_view(w.vertices)
-        return {
-            "film": round(float(seen.mean()), 3),
-            "handles": {side: bool(seen[v].all()) for side, v in w.mesh.handle_vertices.items()},
-        }
 
     def _refusal(self, a: A.MacroAction) -> str | None:
         """Why a well-formed action cannot run in the current stage, or None when it can."""

@@ -39,9 +39,18 @@ def in_top_view(points: np.ndarray, size: tuple[int, int] = TOP_SIZE) -> np.ndar
     front of the camera). A grasp φ cannot see is one it cannot choose: a handle outside this view is out of
     the learned loop's reach, though not of the privileged expert's."""
     calib = top_calibration(size)
-    uv, depth = calib.project(np.asarray(points, dtype=np.float64).reshape(-1, 3))
-    h, w = size
-    return (depth > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
+    uv, _ = calib.project(np.asarray(points, dtype=np.float64).reshape(-1, 3))
+    return calib.in_image(uv)  # a point behind the camera projects to NaN, outside
+
+
+def top_view_coverage(vertices: np.ndarray, handle_vertices: dict[str, np.ndarray]) -> dict:
+    """What C_right's image shows of a bag: the share of its film ``vertices`` in view (``film``) and, per
+    handle (``handle_vertices``: the mesh's index sets), whether all of it is (``handles``)."""
+    seen = in_top_view(vertices)
+    return {
+        "film": round(float(seen.mean()), 3),
+        "handles": {side: bool(seen[v].all()) for side, v in handle_vertices.items()},
+    }
 
 
 def side_calibrations(
