@@ -88,6 +88,29 @@ def test_heatmap_values_softmax_over_max_with_yaw_pairs_and_mask() -> None:
     np.testing.assert_allclose(gs.heatmap_values(lg, np.zeros((4, 5), bool)), v)  # empty mask: ignored
 
 
+def test_a_grasp_is_chosen_on_the_bag_in_reach_not_at_its_best_pixel_beyond_it() -> None:
+    """φ's best pixel lies on a handle beyond the workspace: the rule takes the best one in reach; with no
+    film in reach it takes the best pixel in reach, never one the arms would clip to the edge."""
+    from iim_lerobot.task.cameras import top_reach_mask
+
+    reach = top_reach_mask((H, W))
+    cols = np.flatnonzero(reach.any(axis=0))
+    bag = np.zeros((H, W), bool)
+    bag[50:70, cols[-1] - 5 : cols[-1] + 10] = True  # a bag across the workspace's right edge
+    lg = np.zeros((N, H, W))
+    lg[2, 60, cols[-1] + 5] = 5.0  # the best pixel: out of reach
+    lg[6, 55, cols[-1] - 2] = 3.0  # the best in reach
+    choice = gs.select_grasps(gs.heatmap_values(lg, gs.reachable_bag(bag, reach)), False)
+    assert (choice.R.row, choice.R.col, choice.R.k) == (55, cols[-1] - 2, 6)
+    outside = np.zeros((H, W), bool)
+    outside[50:70, cols[-1] + 3 :] = True  # all of the bag beyond reach
+    np.testing.assert_array_equal(gs.reachable_bag(outside, reach), reach)
+    choice = gs.select_grasps(gs.heatmap_values(lg, gs.reachable_bag(outside, reach)), False)
+    assert reach[choice.R.row, choice.R.col] and (choice.R.row, choice.R.col) == (55, cols[-1] - 2)
+    with pytest.raises(ValueError, match=r"bag mask shape \(4, 5\).*\(120, 160\)"):
+        gs.reachable_bag(np.zeros((4, 5), bool), reach)
+
+
 def test_assign_arms_gives_the_right_arm_the_grasp_on_the_right() -> None:
     v = maps_with([(0, 50, 30, 1.0), (4, 50, 130, 0.9)])
     c = gs.assign_arms(gs.select_grasps(v, want_p2=True))

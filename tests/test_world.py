@@ -148,10 +148,23 @@ def test_top_camera_field_of_view_at_table_height(white_world):
     corners = np.array([[0.0, 0.0], [cal.width, 0.0], [0.0, cal.height], [cal.width, cal.height]])
     P = cal.backproject(corners, np.full(4, height))
     np.testing.assert_allclose(P[:, 2], 0.0, atol=1e-9)  # depth = camera height lands on the table
-    np.testing.assert_allclose(np.abs(P[:, 0]), 0.377, atol=2e-3)
-    np.testing.assert_allclose(np.abs(P[:, 1]), 0.283, atol=2e-3)
-    assert P[:, 0].max() - P[:, 0].min() == pytest.approx(0.754, abs=2e-3)
-    assert P[:, 1].max() - P[:, 1].min() == pytest.approx(0.566, abs=2e-3)
+    np.testing.assert_allclose(np.abs(P[:, 0]), 0.55, atol=2e-3)  # 1.10 m x 0.825 m round the centre
+    np.testing.assert_allclose(np.abs(P[:, 1]), 0.4125, atol=2e-3)
+
+
+def test_grasp_candidates_are_the_pixels_over_the_workspace():
+    """The view is wider than the arms' reach: the reach mask is the pixels whose centre lies over the
+    paper's 75.4 x 56.6 cm workspace, by the pinhole's similar triangles alone (1.10 m over 160 pixels)."""
+    from iim_lerobot.task.actions import WORKSPACE_HIGH, WORKSPACE_LOW
+    from iim_lerobot.task.cameras import top_reach_mask
+
+    reach = top_reach_mask((120, 160))
+    x = (np.arange(160) + 0.5 - 80) * 1.10 / 160
+    y = (60 - np.arange(120) - 0.5) * 0.825 / 120  # image up = table +y
+    expect = (np.abs(x)[None, :] <= 0.377) & (np.abs(y)[:, None] <= 0.283)
+    np.testing.assert_array_equal(reach, expect)
+    assert 0.4 < reach.mean() < 0.5  # (0.754 * 0.566) / (1.10 * 0.825) = 0.47
+    assert np.allclose(WORKSPACE_HIGH[:2], [0.377, 0.283]) and np.allclose(WORKSPACE_LOW[:2], [-0.377, -0.283])
 
 
 def test_world_free_top_calibration_matches_the_scene_camera(white_world):

@@ -1,10 +1,11 @@
-"""``iim-benchmark reachability``: the reachability of the top-down image area by the two arms, printed and
-drawn as a PNG map, and the other poses the primitives need (the lift and place points of pick-and-place,
-the insert-and-lift end pose, the 15 side-view poses the left arm visits).
+"""``iim-benchmark reachability``: the reachability of the workspace (the top-down image's grasp candidates)
+by the two arms, printed and drawn as a PNG map, and the other poses the primitives need (the lift and
+place points of pick-and-place, the insert-and-lift end pose, the 15 side-view poses the left arm visits).
 
-The policy may pick any pixel of the top-down image as a grasp point, so which of them the right arm (p1),
-both arms (p2) or at least one arm can grasp is a property of the rig. The map is recomputed from the
-committed URDF (``iim_lerobot.kinematics.reachability`` computes it), so a moved base shows up here first.
+The policy may pick any pixel of the top-down image over the workspace as a grasp point, so which of them the
+right arm (p1), both arms (p2) or at least one arm can grasp is a property of the rig. The map is recomputed
+from the committed URDF (``iim_lerobot.kinematics.reachability`` computes it), so a moved base shows up here
+first.
 
 Run: ``iim-benchmark reachability --out docs/reachability.png``.
 """
@@ -114,8 +115,8 @@ def main(argv: list[str] | None = None) -> int:
     )
     print(
         f"top-down grasps at z = {GRASP_Z} m over the {len(m.xs)} x {len(m.ys)} grid ({args.step} m) of the "
-        f"{WORKSPACE_HIGH[0] - WORKSPACE_LOW[0]:.3f} x {WORKSPACE_HIGH[1] - WORKSPACE_LOW[1]:.3f} m image "
-        f"({dt:.1f} s):"
+        f"{WORKSPACE_HIGH[0] - WORKSPACE_LOW[0]:.3f} x {WORKSPACE_HIGH[1] - WORKSPACE_LOW[1]:.3f} m "
+        f"workspace ({dt:.1f} s):"
     )
     print(f"  {'yaw (deg)':>12} {'right':>7} {'left':>7} {'both':>7} {'either':>7}")
     for per in [*m.yaws_deg, "all"]:

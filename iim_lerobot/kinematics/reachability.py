@@ -1,8 +1,9 @@
-"""Reachability of the top-down image area by the two arms, and of the primitives' fixed poses.
+"""Reachability of the workspace (the top-down image's grasp candidates) by the two arms, and of the
+primitives' fixed poses.
 
-Why: the policy may pick any pixel of the top-down image as a grasp point, so we must know which of them the
-right arm (p1), both arms (p2) or at least one arm can grasp, given the base poses of ``frames.py``. The map
-is recomputed from the committed URDF, so a moved base shows up here first.
+Why: the policy may pick any pixel of the top-down image over the workspace as a grasp point, so we must know
+which of them the right arm (p1), both arms (p2) or at least one arm can grasp, given the base poses of
+``frames.py``. The map is recomputed from the committed URDF, so a moved base shows up here first.
 
 Also checks the other poses the primitives need: the lift and place points of pick-and-place, the
 insert-and-lift end pose, and the 15 side-view poses the left arm visits (wrist camera = flange frame).
@@ -56,7 +57,7 @@ class ReachMap:
 
 
 def grid(step: float = STEP) -> tuple[np.ndarray, np.ndarray]:
-    """Cell centres covering the image area (x, y of ``WORKSPACE_LOW/HIGH``), edges included."""
+    """Cell centres covering the workspace (x, y of ``WORKSPACE_LOW/HIGH``), edges included."""
     nx = int(round((WORKSPACE_HIGH[0] - WORKSPACE_LOW[0]) / step)) + 1
     ny = int(round((WORKSPACE_HIGH[1] - WORKSPACE_LOW[1]) / step)) + 1
     return np.linspace(WORKSPACE_LOW[0], WORKSPACE_HIGH[0], nx), np.linspace(

@@ -64,6 +64,7 @@ __all__ = [
     "rotate_to_copies",
     "copies_to_maps",
     "heatmap_values",
+    "reachable_bag",
     "select_grasps",
     "assign_arms",
     "pixel_to_table_point",
@@ -229,6 +230,17 @@ class GraspChoice:
     L: GraspPixel | None = None
     p2_refused: bool = False
     L_candidate: GraspPixel | None = None
+
+
+def reachable_bag(bag_mask: Any, reach: Any) -> np.ndarray:
+    """The pixels a grasp may be chosen at: the bag's (``bag_mask``) inside the arms' reach (``reach``,
+    ``task.cameras.top_reach_mask``); when no part of the bag is in reach, every pixel in reach (the grasp
+    then closes on the table at the workspace edge, the nearest the arms come to the bag)."""
+    m, r = np.asarray(bag_mask, dtype=bool), np.asarray(reach, dtype=bool)
+    if m.shape != r.shape:
+        raise ValueError(f"reachable_bag: bag mask shape {m.shape} differs from the reach mask's {r.shape}")
+    both = m & r
+    return both if both.any() else r
 
 
 def heatmap_values(logits: Any, mask: Any = None, yaw_symmetric: bool = True) -> np.ndarray:

@@ -70,7 +70,9 @@ ACTION_NAMES: tuple[str, ...] = (
     "nL_x", "nL_y", "nL_z",
 )  # fmt: skip
 
-# Where the arms may act (table frame, metres): the C_right field of view and the reachable heights.
+# Where the arms may act (table frame, metres): the paper's C_right field (75.4 cm x 56.6 cm round the table's
+# centre, which either arm reaches at every yaw: docs/reachability.png) and the reachable heights. Our C_right
+# sees further (``task.cameras.TOP_FIELD``); only pixels over this area are grasp candidates.
 WORKSPACE_LOW = np.array([-0.377, -0.283, 0.0])
 WORKSPACE_HIGH = np.array([0.377, 0.283, 0.70])
 

@@ -8,8 +8,14 @@ import numpy as np
 from iim_lerobot.geometry.camera import CameraCalibration, from_mujoco_camera
 from iim_lerobot.task.primitives import INSERT_LIFT_HEIGHT, KNOT_OUTWARDS, knot_tcp
 
-# C_right looks straight down over 75.4 cm x 56.6 cm with the bag centred (paper, section 3.1).
-TOP_FIELD = (0.754, 0.566)
+# C_right looks straight down over the table round the arms' workspace. The paper's field, 75.4 cm x 56.6 cm
+# "with the plastic bag at the center" (section 3.1), is the workspace (``actions.WORKSPACE_LOW/HIGH``); a
+# fixed camera with that field cuts off a handle on most of the expert's frames (our bag lies near flat, not
+# a crumpled heap, and a pick sets it down up to a bag length from its place point), and a handle φ cannot
+# see is one it cannot tell from the bottom seal. So the view is wider than the workspace, at the same 4:3
+# and 160 x 120 pixels (6.9 mm per pixel against 4.7): the whole film is in view on about 85 % of the
+# expert's grasp frames against 30 % (docs/results/grasps.md).
+TOP_FIELD = (1.10, 0.825)
 TOP_HEIGHT = 0.80
 TOP_FOVY_DEG = float(np.degrees(2 * np.arctan(TOP_FIELD[1] / 2 / TOP_HEIGHT)))
 TOP_SIZE = (120, 160)  # (height, width) the policy sees
@@ -41,6 +47,22 @@ def in_top_view(points: np.ndarray, size: tuple[int, int] = TOP_SIZE) -> np.ndar
     calib = top_calibration(size)
     uv, _ = calib.project(np.asarray(points, dtype=np.float64).reshape(-1, 3))
     return calib.in_image(uv)  # a point behind the camera projects to NaN, outside
+
+
+def top_reach_mask(size: tuple[int, int] = TOP_SIZE) -> np.ndarray:
+    """(H, W) bool: the pixels whose ray meets the table inside the arms' workspace (x, y of
+    ``actions.WORKSPACE_LOW/HIGH``), the ones a grasp may be chosen at. The view reaches past the workspace
+    (``TOP_FIELD``), and a grasp clipped to its edge closes on the table."""
+    from iim_lerobot.task.actions import WORKSPACE_HIGH, WORKSPACE_LOW  # actions imports nothing from here
+
+    h, w = size
+    calib = top_calibration(size)
+    u, v = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
+    centre = calib.camera_center
+    rays = calib.backproject(np.stack([u.ravel(), v.ravel()], axis=1), np.ones(h * w)) - centre
+    xy = centre[:2] + (-centre[2] / rays[:, 2])[:, None] * rays[:, :2]  # where each ray meets z = 0
+    inside = np.all((xy >= WORKSPACE_LOW[:2]) & (xy <= WORKSPACE_HIGH[:2]), axis=1)
+    return inside.reshape(h, w)
 
 
 def top_view_coverage(vertices: np.ndarray, handle_vertices: dict[str, np.ndarray]) -> dict:

@@ -170,23 +170,22 @@ class SamPick(PickStrategy):
 
 
 class RandomPick(PickStrategy):
-    """RP: R (and L for p2) uniformly among the bag-mask pixels (``segment_bag``), a random yaw bin each,
+    """RP: R (and L for p2) uniformly among the bag-mask pixels in reach (``segment_bag``,
+    ``grasp_selection.reachable_bag``), a random yaw bin each,
     from the episode's generator (``IIMConfig.seed``); L at least ``BLANK_RADIUS_PX`` from R, and p1 on R
     where the two table points are closer than the jaws can close (``MIN_GRASP_SEPARATION``)."""
 
     def pick(
         self, top: Tensor, want_p2: bool, mem: EpisodeMemory, depth_fn: gs.DepthFn, notes: list[str]
     ) -> tuple[np.ndarray, dict[str, Any]]:
-        from iim_lerobot.task.cameras import top_calibration
+        from iim_lerobot.task.cameras import top_calibration, top_reach_mask
 
         rng = mem.rng
         from iim_lerobot.perception.segmentation import segment_bag  # OpenCV: not at plugin import
 
         mask = segment_bag(top[0].cpu().numpy())
         calib = top_calibration(tuple(mask.shape))
-        rows, cols = np.nonzero(mask)
-        if len(rows) == 0:
-            rows, cols = np.array([mask.shape[0] // 2]), np.array([mask.shape[1] // 2])
+        rows, cols = np.nonzero(gs.reachable_bag(mask, top_reach_mask(tuple(mask.shape))))
         n = gs.NUM_ROTATIONS
 
         def pixel(j: int) -> gs.GraspPixel:

@@ -59,7 +59,7 @@ from iim_lerobot.task.actions import (
     R,
     encode,
 )
-from iim_lerobot.task.cameras import top_calibration
+from iim_lerobot.task.cameras import top_calibration, top_reach_mask
 from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.utils.constants import ACTION
 from torch import Tensor, nn
@@ -186,6 +186,7 @@ class IIMSamPolicy(IIMCardMixin, PreTrainedPolicy):
         self.config = config
         self.model = SamFCN(config.channels, config.num_blocks)
         self.calibration = top_calibration(tuple(config.image_size))
+        self.reach = top_reach_mask(tuple(config.image_size))  # the view is wider than the arms' reach
         self.depth_fn: DepthFn | Sequence[DepthFn] | None = None  # set by the IIM loop (SfM depth)
         self.last_plans: list[dict] = []
 
@@ -263,7 +264,8 @@ class IIMSamPolicy(IIMCardMixin, PreTrainedPolicy):
         finally:
             self.train(was)
         vals = [
-            gs.heatmap_values(lg, m) for lg, m in zip(logits.cpu().numpy(), masks.cpu().numpy(), strict=True)
+            gs.heatmap_values(lg, gs.reachable_bag(m, self.reach))
+            for lg, m in zip(logits.cpu().numpy(), masks.cpu().numpy(), strict=True)
         ]
         return torch.from_numpy(np.stack(vals)).float(), masks.cpu()
 
