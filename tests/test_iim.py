@@ -98,25 +98,31 @@ def test_learned_knot_goals_come_from_the_wrist_images() -> None:
     assert pol.last_decisions[0]["goal_source"] == "iim_primitive"
 
 
-def test_rp_picks_random_pixels_inside_the_bag_mask() -> None:
+def test_rp_picks_random_pixels_of_the_bag_mask_in_reach() -> None:
+    from iim_lerobot.task.cameras import top_reach_mask
+
     pol = make_policy("rp")
-    calls = iter([0, 1] * 3)  # G says p1, p2, p1, ...: RP replaces φ only
+    calls = iter([0, 1] * 4)  # G says p1, p2, p1, ...: RP replaces φ only
 
     def progress(keypoints: torch.Tensor) -> torch.Tensor:
         return torch.nn.functional.one_hot(torch.tensor([next(calls)]), 3).float()
 
     pol.parts["gcn"].predict_proba = progress
-    obs = observation(held=False)
+    top = np.full((*TOP_SIZE, 3), 90, np.uint8)
+    top[40:80, 105:155] = (230, 60, 60)  # a red bag across the workspace's right edge (column 135)
+    obs = observation(held=False, top=top)
     mask = segment_bag(obs["observation.images.top"][0].numpy())
+    reach = top_reach_mask(TOP_SIZE)
+    assert mask[:, 136:].any() and (mask & reach).any()  # the bag reaches past the arms' reach
     calib = top_calibration(TOP_SIZE)
-    for _ in range(6):
+    for _ in range(8):
         a = pol.select_action(obs)[0].numpy()
         assert pol.last_decisions[0]["category"] in ("P1", "P2")
         assert int(a[KIND]) == (Primitive.P2 if pol.last_decisions[0]["category"] == "P2" else Primitive.P1)
         pts = [a[R]] + ([a[L]] if int(a[KIND]) == Primitive.P2 else [])
         for p in pts:
             u, v = table_point_to_pixel(p[None], calib)[0]
-            assert mask[int(v), int(u)], (u, v)
+            assert mask[int(v), int(u)] and reach[int(v), int(u)], (u, v)
         assert pol.last_decisions[0]["grasps_before"] == pol._memory[0].grasps - 1
 
 

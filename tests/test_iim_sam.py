@@ -158,7 +158,7 @@ def test_plan_turns_the_rule_into_the_shared_action_vector() -> None:
     mask[20:100, 90:150] = True  # the bag lies right of the centre column: place it on the left point
     values = np.full((16, h, w), 0.01)
     values[5, 50, 100] = 1.0  # R by value ...
-    values[2, 70, 140] = 0.9  # ... and L, further right: the right arm takes it
+    values[2, 70, 130] = 0.9  # ... and L, further right: the right arm takes it
     calls = []
 
     def depth(xy: np.ndarray) -> float:
@@ -168,21 +168,41 @@ def test_plan_turns_the_rule_into_the_shared_action_vector() -> None:
     vec, info = policy.plan_from_values(values, mask, want_p2=True, depth_fn=depth)
     act = decode(vec)
     assert act.kind is Primitive.P2 and act.place is PlaceSide.LEFT and info["depth_ok"]
-    np.testing.assert_allclose(gs.table_point_to_pixel(act.R[None], cal)[0], [140.5, 70.5], atol=1e-6)
+    np.testing.assert_allclose(gs.table_point_to_pixel(act.R[None], cal)[0], [130.5, 70.5], atol=1e-6)
     np.testing.assert_allclose(gs.table_point_to_pixel(act.L[None], cal)[0], [100.5, 50.5], atol=1e-6)
     assert act.R[2] == pytest.approx(0.07) and act.L[2] == pytest.approx(0.07) and len(calls) == 4
     assert act.theta_R == pytest.approx(gs.bin_to_theta(2)) and act.theta_L == pytest.approx(
         gs.bin_to_theta(5)
     )
-    values[2, 70, 140] = 0.5  # below the threshold: p1 at R
+    values[2, 70, 130] = 0.5  # below the threshold: p1 at R
     act = decode(policy.plan_from_values(values, mask, want_p2=True, depth_fn=depth)[0])
     assert act.kind is Primitive.P1
     np.testing.assert_allclose(gs.table_point_to_pixel(act.R[None], cal)[0], [100.5, 50.5], atol=1e-6)
     # the caller's threshold (IIMConfig.p2_min_value) instead of the config's 0.8: the same L passes
     act = decode(policy.plan_from_values(values, mask, want_p2=True, depth_fn=depth, p2_min_value=0.4)[0])
     assert act.kind is Primitive.P2
-    np.testing.assert_allclose(gs.table_point_to_pixel(act.R[None], cal)[0], [140.5, 70.5], atol=1e-6)
+    np.testing.assert_allclose(gs.table_point_to_pixel(act.R[None], cal)[0], [130.5, 70.5], atol=1e-6)
     assert policy.config.p2_min_value == 0.8  # the part's own threshold is left as it was
+
+
+def test_heatmaps_offer_only_the_bag_in_the_arms_reach() -> None:
+    """C_right sees past the workspace: φ's most likely pixel beyond it gets value 0, and the best pixel of
+    the bag in reach gets 1 (``top_reach_mask``: columns 25-134 of 160 at 1.10 m over 0.754 m)."""
+    policy = IIMSamPolicy(sam_config(size=TOP_SIZE))
+    h, w = TOP_SIZE
+    cols = np.flatnonzero(policy.reach.any(axis=0))
+    assert (cols.min(), cols.max(), policy.reach[60, 25:135].all()) == (25, 134, True)
+    logits = torch.zeros(1, 16, h, w)
+    logits[0, 3, 60, 150] = 8.0  # a handle beyond the right edge of the workspace
+    logits[0, 7, 60, 120] = 4.0
+    masks = torch.zeros(1, h, w, dtype=torch.bool)
+    masks[0, 40:80, 100:160] = True
+    policy.logits_and_masks = lambda images: (logits, masks)
+    values, _ = policy.predict_heatmaps(torch.zeros(1, 3, h, w))
+    assert float(values[0, :, :, 135:].max()) == 0.0 and float(values[0, :, :, :100].max()) == 0.0
+    assert float(values[0, 7, 60, 120]) == pytest.approx(1.0)
+    choice = gs.select_grasps(values[0].numpy(), False)
+    assert (choice.R.row, choice.R.col) == (60, 120) and choice.R.k in (7, 15)
 
 
 def test_iim_p2_min_value_is_checked() -> None:

@@ -164,7 +164,7 @@ def test_grasp_candidates_are_the_pixels_over_the_workspace():
     expect = (np.abs(x)[None, :] <= 0.377) & (np.abs(y)[:, None] <= 0.283)
     np.testing.assert_array_equal(reach, expect)
     assert 0.4 < reach.mean() < 0.5  # (0.754 * 0.566) / (1.10 * 0.825) = 0.47
-    assert np.allclose(WORKSPACE_HIGH[:2], [0.377, 0.283]) and np.allclose(WORKSPACE_LOW[:2], [-0.377, -0.283])
+    np.testing.assert_allclose([WORKSPACE_LOW[:2], WORKSPACE_HIGH[:2]], [[-0.377, -0.283], [0.377, 0.283]])
 
 
 def test_world_free_top_calibration_matches_the_scene_camera(white_world):

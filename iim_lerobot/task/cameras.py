@@ -12,9 +12,8 @@ from iim_lerobot.task.primitives import INSERT_LIFT_HEIGHT, KNOT_OUTWARDS, knot_
 # "with the plastic bag at the center" (section 3.1), is the workspace (``actions.WORKSPACE_LOW/HIGH``); a
 # fixed camera with that field cuts off a handle on most of the expert's frames (our bag lies near flat, not
 # a crumpled heap, and a pick sets it down up to a bag length from its place point), and a handle φ cannot
-# see is one it cannot tell from the bottom seal. So the view is wider than the workspace, at the same 4:3
-# and 160 x 120 pixels (6.9 mm per pixel against 4.7): the whole film is in view on about 85 % of the
-# expert's grasp frames against 30 % (docs/results/grasps.md).
+# see is one it cannot tell from the bottom seal (docs/results/grasps.md, "C_right's view"). So the view is
+# wider than the workspace, at the same 4:3 and 160 x 120 pixels (6.9 mm per pixel against 4.7).
 TOP_FIELD = (1.10, 0.825)
 TOP_HEIGHT = 0.80
 TOP_FOVY_DEG = float(np.degrees(2 * np.arctan(TOP_FIELD[1] / 2 / TOP_HEIGHT)))

@@ -25,7 +25,9 @@ class IIMSamConfig(SingleFrameAdamWPresets, PreTrainedConfig):
     demonstrations (``datasets/iim_demos.md``). The network reads ``image_key`` (C_right's top-down view);
     the targets come from ``action``: the demonstrated grasp points R (p1, p2) and L (p2), projected into
     the image with ``task.cameras.top_calibration(image_size)``, and the angle bins of theta_R / theta_L.
-    Frames of other kinds (end, knot) carry no top-down grasp and do not count in the loss.
+    Frames of other kinds (end, knot) carry no top-down grasp and do not count in the loss. At run time a
+    grasp is chosen among the bag's pixels over the arms' workspace (``grasp_selection.reachable_bag``):
+    the view reaches past it.
 
     Args:
         image_key: the top-down image feature.
