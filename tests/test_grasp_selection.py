@@ -188,7 +188,7 @@ def test_pixel_to_table_point_inverts_projection_at_the_given_height() -> None:
 
 def test_grasp_point_reads_depth_on_the_ray() -> None:
     cal = top_calibration()
-    uv = np.array([150.5, 10.5])
+    uv = np.array([130.5, 25.5])  # near a corner of the workspace, where the ray leans most
     seen = []
 
     def depth(xy: np.ndarray) -> float:

@@ -356,12 +356,13 @@ def test_end_step_from_exact_detections_is_the_experts_insertion(white_world) ->
 
 @pytest.mark.parametrize(("gap_px", "kind"), [(6, Primitive.P1), (20, Primitive.P2)])
 def test_p2_grasps_closer_than_two_jaws_fall_back_to_p1(gap_px: int, kind: Primitive) -> None:
-    """Two peaks beyond the rule's 5 px blanking but 6 px (2.8 cm on the table) apart cannot both be
-    grasped (the env refuses p2 points under 3 cm): the rule's p1 fallback on the best one; 20 px is p2."""
+    """Two peaks beyond the rule's 5 px blanking but 6 px apart on the handle tops of a standing bag (0.35 m
+    up, where a pixel spans 6.875 mm x 0.45 / 0.8: 2.3 cm apart) cannot both be grasped (the env refuses
+    p2 points under 3 cm): the rule's p1 fallback on the best one; 20 px (7.7 cm) is p2."""
     sam = make_policy("iim").parts["sam"]
     values = np.zeros((16, *TOP_SIZE))
     values[0, 60, 80], values[3, 60, 80 + gap_px] = 1.0, 0.95
-    vec, info = sam.plan_from_values(values, np.ones(TOP_SIZE, bool), True, lambda xy: 0.03)
+    vec, info = sam.plan_from_values(values, np.ones(TOP_SIZE, bool), True, lambda xy: 0.35)
     assert int(vec[KIND]) == kind
     u, v = table_point_to_pixel(vec[R][None], top_calibration(TOP_SIZE))[0]
     if kind is Primitive.P1:

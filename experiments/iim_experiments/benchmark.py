@@ -9,7 +9,7 @@
                                         beside the exact keypoints' (``end_step``)
     iim-benchmark perception ...        keypoint triangulation, ring planes and SfM grasp depth on the sim
                                         bag (``measure_perception``)
-    iim-benchmark reachability ...      the arms' reach over the top-down image, as numbers and a PNG map
+    iim-benchmark reachability ...      the arms' reach over the workspace, as numbers and a PNG map
                                         (``reachability``)
     iim-benchmark view-search           the reachable side-view positions nearest to the rig's 15
                                         (``view_search``)
