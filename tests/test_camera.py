@@ -103,6 +103,24 @@ def test_points_behind_camera():
     assert not cam.in_image(uv).any()
 
 
+def test_ray_plane_points_lie_on_the_plane_and_project_back_to_their_pixels():
+    """Each pixel's ray meets z = h at a point on that plane which projects to the same pixel; a plane
+    behind the camera gives NaN, not a point on the ray's backward extension."""
+    rng = np.random.default_rng(3)
+    cam = _example_camera(dist=np.array([-0.12, 0.03, 0.001, -0.0015, -0.004]))
+    X = _points_in_front(cam, 200, rng)
+    uv, _ = cam.project(X)
+    for h in (0.0, -0.35):
+        P = cam.ray_plane_points(uv, h)
+        ok = np.isfinite(P).all(axis=1)
+        # the camera's optical axis points down (its centre is 0.9 m up): rays going down meet the planes
+        going_down = (cam.backproject(uv, np.ones(len(uv))) - cam.camera_center)[:, 2] < 0
+        assert ok.tolist() == going_down.tolist() and ok.sum() > 20 and (~ok).sum() > 20
+        np.testing.assert_allclose(P[ok, 2], h, atol=1e-12)
+        np.testing.assert_allclose(cam.project(P[ok])[0], uv[ok], atol=1e-7)
+        assert np.isnan(P[~ok]).all()
+
+
 def test_in_image_edges():
     cam = _example_camera()
     uv = np.array(

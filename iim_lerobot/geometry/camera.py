@@ -294,6 +294,20 @@ class CameraCalibration:
         pc = np.column_stack([xy * depth[:, None], depth])
         return self.camera_to_world(pc)
 
+    def ray_plane_points(self, uv: Any, z: float) -> np.ndarray:
+        """(N, 2) pixels -> (N, 3) world points where each pixel's viewing ray crosses the plane z = ``z``.
+
+        NaN rows for rays parallel to the plane or meeting it behind the camera: a pixel of a perspective
+        view lies further from the image centre the lower its point is, so the plane's height matters.
+        """
+        uv = _as_points(uv, 2, "uv")
+        centre = self.camera_center
+        rays = self.backproject(uv, np.ones(uv.shape[0])) - centre
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = (float(z) - centre[2]) / rays[:, 2]
+        t = np.where(np.isfinite(t) & (t > 0) & (np.abs(rays[:, 2]) > 1e-9), t, np.nan)
+        return centre + t[:, None] * rays
+
     def in_image(self, uv: Any, margin: float = 0.0) -> np.ndarray:
         """Boolean (N,) mask of pixels inside the image, ``margin <= u < width - margin`` (same for v).
 

@@ -341,15 +341,13 @@ def pixel_to_table_point(uv: Any, height: float, calib: CameraCalibration) -> np
     The ray, not a vertical line: C_right is a perspective camera, so a grasp seen at a pixel lies further
     from the image centre the lower it is (about 4 cm at the edge of the view for 10 cm of height)."""
     uv = np.asarray(uv, dtype=np.float64).reshape(1, 2)
-    centre = calib.camera_center
-    far = calib.backproject(uv, np.ones(1))[0]
-    d = far - centre
-    if abs(d[2]) < 1e-9:
-        raise ValueError(f"pixel_to_table_point: the ray of pixel {uv[0].tolist()} never reaches z={height}")
-    t = (float(height) - centre[2]) / d[2]
-    if t <= 0:
-        raise ValueError(f"pixel_to_table_point: z={height} lies behind camera {calib.name!r}")
-    return centre + t * d
+    point = calib.ray_plane_points(uv, height)[0]
+    if not np.isfinite(point).all():
+        raise ValueError(
+            f"pixel_to_table_point: the ray of pixel {uv[0].tolist()} of camera {calib.name!r} never "
+            f"reaches z={height} in front of the camera"
+        )
+    return point
 
 
 def table_point_to_pixel(points: Any, calib: CameraCalibration) -> np.ndarray:

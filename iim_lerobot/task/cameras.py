@@ -3,6 +3,8 @@ two wrist views of the knot stage. Poses are in the table frame (see ``iim_lerob
 
 from __future__ import annotations
 
+from functools import lru_cache
+
 import numpy as np
 
 from iim_lerobot.geometry.camera import CameraCalibration, from_mujoco_camera
@@ -48,6 +50,7 @@ def in_top_view(points: np.ndarray, size: tuple[int, int] = TOP_SIZE) -> np.ndar
     return calib.in_image(uv)  # a point behind the camera projects to NaN, outside
 
 
+@lru_cache(maxsize=8)
 def top_reach_mask(size: tuple[int, int] = TOP_SIZE) -> np.ndarray:
     """(H, W) bool: the pixels whose ray meets the table inside the arms' workspace (x, y of
     ``actions.WORKSPACE_LOW/HIGH``), the ones a grasp may be chosen at. The view reaches past the workspace
@@ -55,13 +58,12 @@ def top_reach_mask(size: tuple[int, int] = TOP_SIZE) -> np.ndarray:
     from iim_lerobot.task.actions import WORKSPACE_HIGH, WORKSPACE_LOW  # actions imports nothing from here
 
     h, w = size
-    calib = top_calibration(size)
     u, v = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
-    centre = calib.camera_center
-    rays = calib.backproject(np.stack([u.ravel(), v.ravel()], axis=1), np.ones(h * w)) - centre
-    xy = centre[:2] + (-centre[2] / rays[:, 2])[:, None] * rays[:, :2]  # where each ray meets z = 0
+    xy = top_calibration(size).ray_plane_points(np.stack([u.ravel(), v.ravel()], axis=1), 0.0)[:, :2]
     inside = np.all((xy >= WORKSPACE_LOW[:2]) & (xy <= WORKSPACE_HIGH[:2]), axis=1)
-    return inside.reshape(h, w)
+    mask = inside.reshape(h, w)
+    mask.flags.writeable = False  # cached and shared: callers intersect it, never edit it
+    return mask
 
 
 def top_view_coverage(vertices: np.ndarray, handle_vertices: dict[str, np.ndarray]) -> dict:

@@ -178,11 +178,10 @@ class RandomPick(PickStrategy):
     def pick(
         self, top: Tensor, want_p2: bool, mem: EpisodeMemory, depth_fn: gs.DepthFn, notes: list[str]
     ) -> tuple[np.ndarray, dict[str, Any]]:
+        from iim_lerobot.perception.segmentation import segment_bag  # OpenCV: not at plugin import
         from iim_lerobot.task.cameras import top_calibration, top_reach_mask
 
         rng = mem.rng
-        from iim_lerobot.perception.segmentation import segment_bag  # OpenCV: not at plugin import
-
         mask = segment_bag(top[0].cpu().numpy())
         calib = top_calibration(tuple(mask.shape))
         rows, cols = np.nonzero(gs.reachable_bag(mask, top_reach_mask(tuple(mask.shape))))
