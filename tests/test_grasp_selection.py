@@ -91,9 +91,9 @@ def test_heatmap_values_softmax_over_max_with_yaw_pairs_and_mask() -> None:
 def test_a_grasp_is_chosen_on_the_bag_in_reach_not_at_its_best_pixel_beyond_it() -> None:
     """φ's best pixel lies on a handle beyond the workspace: the rule takes the best one in reach; with no
     film in reach it takes the best pixel in reach, never one the arms would clip to the edge."""
-    from iim_lerobot.task.cameras import top_reach_mask
+    from iim_lerobot.task.cameras import top_calibration
 
-    reach = top_reach_mask((H, W))
+    reach = gs.reach_mask(top_calibration((H, W)))
     cols = np.flatnonzero(reach.any(axis=0))
     bag = np.zeros((H, W), bool)
     bag[50:70, cols[-1] - 5 : cols[-1] + 10] = True  # a bag across the workspace's right edge

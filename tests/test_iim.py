@@ -99,8 +99,6 @@ def test_learned_knot_goals_come_from_the_wrist_images() -> None:
 
 
 def test_rp_picks_random_pixels_of_the_bag_mask_in_reach() -> None:
-    from iim_lerobot.task.cameras import top_reach_mask
-
     pol = make_policy("rp")
     calls = iter([0, 1] * 4)  # G says p1, p2, p1, ...: RP replaces φ only
 
@@ -112,7 +110,7 @@ def test_rp_picks_random_pixels_of_the_bag_mask_in_reach() -> None:
     top[40:80, 105:155] = (230, 60, 60)  # a red bag across the workspace's right edge (column 135)
     obs = observation(held=False, top=top)
     mask = segment_bag(obs["observation.images.top"][0].numpy())
-    reach = top_reach_mask(TOP_SIZE)
+    reach = gs.reach_mask(top_calibration(TOP_SIZE))
     assert mask[:, 136:].any() and (mask & reach).any()  # the bag reaches past the arms' reach
     calib = top_calibration(TOP_SIZE)
     for _ in range(8):
@@ -124,6 +122,34 @@ def test_rp_picks_random_pixels_of_the_bag_mask_in_reach() -> None:
             u, v = table_point_to_pixel(p[None], calib)[0]
             assert mask[int(v), int(u)] and reach[int(v), int(u)], (u, v)
         assert pol.last_decisions[0]["grasps_before"] == pol._memory[0].grasps - 1
+
+
+@pytest.mark.parametrize("baseline", ["iim", "rp"])
+def test_the_loop_picks_through_the_robots_top_camera(tmp_path, baseline: str) -> None:
+    """With ``calibration_file`` (a robot's cameras), φ and RP put every grasp on the viewing ray of a bag
+    pixel of the file's top camera (here a wrist camera at 0.60 m, whose pixels are 1.8 times smaller on
+    the table than C_right's); a file without a top camera is an error naming it."""
+    from test_iim_sam import wrist_top_camera
+
+    from iim_lerobot.geometry.camera import save_calibrations
+
+    cam = wrist_top_camera()
+    path = tmp_path / "robot_cameras.json"
+    save_calibrations(path, {**side_calibrations(), "top": cam})
+    pol = make_policy(baseline, calibration_file=str(path))
+    pol.parts["gcn"].predict_proba = lambda keypoints: torch.tensor([[1.0, 0.0, 0.0]])  # p1
+    obs = observation(held=False)
+    mask = segment_bag(obs["observation.images.top"][0].numpy())
+    for _ in range(6):
+        a = pol.select_action(obs)[0].numpy()
+        assert int(a[KIND]) == Primitive.P1
+        u, v = cam.project(a[R][None])[0][0]
+        assert mask[int(v), int(u)], (u, v)
+    save_calibrations(path, side_calibrations())
+    pol = make_policy(baseline, calibration_file=str(path))
+    pol.parts["gcn"].predict_proba = lambda keypoints: torch.tensor([[1.0, 0.0, 0.0]])
+    with pytest.raises(ValueError, match=r"robot_cameras.json: no 'top' camera"):
+        pol.select_action(obs)
 
 
 def test_di_ends_at_once_and_the_grasp_budget_forces_the_end() -> None:

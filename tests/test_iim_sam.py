@@ -187,7 +187,7 @@ def test_plan_turns_the_rule_into_the_shared_action_vector() -> None:
 
 def test_heatmaps_offer_only_the_bag_in_the_arms_reach() -> None:
     """C_right sees past the workspace: φ's most likely pixel beyond it gets value 0, and the best pixel of
-    the bag in reach gets 1 (``top_reach_mask``: columns 25-134 of 160 at 1.10 m over 0.754 m)."""
+    the bag in reach gets 1 (``grasp_selection.reach_mask``: columns 25-134 of 160 at 1.10 m over 0.754 m)."""
     policy = IIMSamPolicy(sam_config(size=TOP_SIZE))
     h, w = TOP_SIZE
     cols = np.flatnonzero(policy.reach.any(axis=0))
@@ -203,6 +203,57 @@ def test_heatmaps_offer_only_the_bag_in_the_arms_reach() -> None:
     assert float(values[0, 7, 60, 120]) == pytest.approx(1.0)
     choice = gs.select_grasps(values[0].numpy(), False)
     assert (choice.R.row, choice.R.col) == (60, 120) and choice.R.k in (7, 15)
+
+
+def wrist_top_camera(size=TOP_SIZE, height: float = 0.60, vfov_deg: float = 42.0):
+    """A top camera like the real robot's: a wrist camera straight down at ``height`` over the table centre,
+    image x along table +x and image down along table -y (a look-at pose), built by hand."""
+    from iim_lerobot.geometry.camera import CameraCalibration
+
+    h, w = size
+    f = (h / 2) / math.tan(math.radians(vfov_deg) / 2)
+    K = np.array([[f, 0.0, w / 2], [0.0, f, h / 2], [0.0, 0.0, 1.0]])
+    T = np.eye(4)
+    T[:3, :3] = np.column_stack([[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0]])
+    T[:3, 3] = [0.0, 0.0, height]
+    return CameraCalibration("top", w, h, K, T, np.zeros(5))
+
+
+def test_a_robot_top_camera_replaces_the_simulated_one(tmp_path) -> None:
+    """With ``calibration_file``, φ's pixels and table points go through the file's top camera: a grasp at a
+    pixel is on that camera's ray, not C_right's, and the reach mask is that camera's (a D435i at 0.60 m
+    sees 0.61 x 0.46 m, all of it inside the 0.754 x 0.566 m workspace)."""
+    from iim_lerobot.geometry.camera import save_calibrations
+
+    cam = wrist_top_camera()
+    path = tmp_path / "robot_cameras.json"
+    save_calibrations(path, {"top": cam})
+    policy = IIMSamPolicy(sam_config(size=TOP_SIZE, calibration_file=str(path)))
+    assert policy.calibration == cam and policy.reach.all()
+    assert not IIMSamPolicy(sam_config(size=TOP_SIZE)).reach.all()  # C_right sees past the workspace
+    h, w = TOP_SIZE
+    values = np.zeros((16, h, w))
+    values[2, 30, 120] = 1.0
+    vec, info = policy.plan_from_values(values, np.ones((h, w), bool), False, lambda xy: 0.03)
+    r = decode(vec).R
+    assert r[2] == pytest.approx(0.03)
+    np.testing.assert_allclose(cam.project(r[None])[0][0], (120.5, 30.5), atol=1e-6)
+    # by similar triangles: 40.5 px right of centre, f = 60 / tan(21°) px, 0.57 m from the camera
+    f = 60 / math.tan(math.radians(21))
+    np.testing.assert_allclose(r[:2], [40.5 / f * 0.57, 29.5 / f * 0.57], atol=1e-9)
+    sim_uv = gs.table_point_to_pixel(r[None], top_calibration(TOP_SIZE))[0]
+    assert np.hypot(*(sim_uv - (120.5, 30.5))) > 15  # C_right would have put this grasp elsewhere
+    # training targets are that camera's pixels too
+    idx, valid = grasp_targets(torch.from_numpy(vec[None]).float(), policy.calibration, 16)
+    assert valid[0, 0] and (idx[0, 0, 0] // w) % h == 30 and idx[0, 0, 0] % w == 120
+
+    side = cam.__class__("side_00", w, h, cam.K, cam.T_world_camera, np.zeros(5))
+    save_calibrations(path, {"side_00": side})
+    with pytest.raises(ValueError, match=r"no 'top' camera .*side_00"):
+        IIMSamPolicy(sam_config(size=TOP_SIZE, calibration_file=str(path)))
+    save_calibrations(path, {"top": wrist_top_camera(size=(60, 80))})
+    with pytest.raises(ValueError, match=r"'top' is calibrated for \(60, 80\).*\(120, 160\)"):
+        IIMSamPolicy(sam_config(size=TOP_SIZE, calibration_file=str(path)))
 
 
 def test_iim_p2_min_value_is_checked() -> None:

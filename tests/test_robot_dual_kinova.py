@@ -315,10 +315,30 @@ def test_the_exported_side_calibrations_are_what_the_sim_cameras_see(sim_robot: 
     # written without connecting a robot, for --policy.calibration_file
     out = tmp_path / "side_cameras.json"
     argv = ["--out", str(out), "--side-views", "3", "--side-height", "48", "--side-width", "64"]
-    assert main(argv) == 0
-    loaded = load_calibrations(out, required=list(cams))
+    assert main([*argv, "--top-height", "48", "--top-width", "64"]) == 0
+    loaded = load_calibrations(out, required=[*cams, "top"])
     assert all(loaded[n] == cams[n] for n in cams)
     assert all(robot_side_calibrations(sim_robot.config)[n] == cams[n] for n in cams)
+    # the top camera φ and RP map pixels through: the scene's fixed C_right in the sim
+    top = sim_robot.top_view()[1]
+    np.testing.assert_allclose(loaded["top"].K, top.K, atol=1e-6)
+    np.testing.assert_allclose(loaded["top"].T_world_camera, top.T_world_camera, atol=1e-6)
+
+
+def test_the_real_top_camera_looks_straight_down_from_the_top_view_height() -> None:
+    """The kortex top camera: the right wrist camera at the top-view pose, 0.60 m over the table centre,
+    looking straight down with a D435i's 42° vertical field: 2 * 0.60 * tan(21°) = 0.46 m of table over the
+    image's height, all of it inside the arms' workspace."""
+    from lerobot_robot_dual_kinova.side_cameras import robot_top_calibration
+
+    from iim_lerobot.planning.grasp_selection import reach_mask
+
+    cam = robot_top_calibration(DualKinovaConfig(**SMALL), "kortex")
+    np.testing.assert_allclose(cam.camera_center, [0.0, 0.0, 0.60], atol=2e-3)
+    np.testing.assert_allclose(cam.project(np.zeros((1, 3)))[0][0], [32.0, 24.0], atol=0.3)
+    edge = cam.ray_plane_points(np.array([[32.0, 0.0], [32.0, 48.0]]), 0.0)
+    np.testing.assert_allclose(np.abs(edge[:, 1]), 0.60 * np.tan(np.radians(21.0)), atol=3e-3)
+    assert (cam.height, cam.width) == (48, 64) and reach_mask(cam).all()
 
 
 def test_expert_p1_in_sim_moves_the_bag_and_returns_the_plan(sim_robot: DualKinova) -> None:

@@ -155,10 +155,11 @@ def test_top_camera_field_of_view_at_table_height(white_world):
 def test_grasp_candidates_are_the_pixels_over_the_workspace():
     """The view is wider than the arms' reach: the reach mask is the pixels whose centre lies over the
     paper's 75.4 x 56.6 cm workspace, by the pinhole's similar triangles alone (1.10 m over 160 pixels)."""
+    from iim_lerobot.planning.grasp_selection import reach_mask
     from iim_lerobot.task.actions import WORKSPACE_HIGH, WORKSPACE_LOW
-    from iim_lerobot.task.cameras import top_reach_mask
+    from iim_lerobot.task.cameras import top_calibration
 
-    reach = top_reach_mask((120, 160))
+    reach = reach_mask(top_calibration((120, 160)))
     x = (np.arange(160) + 0.5 - 80) * 1.10 / 160
     y = (60 - np.arange(120) - 0.5) * 0.825 / 120  # image up = table +y
     expect = (np.abs(x)[None, :] <= 0.377) & (np.abs(y)[:, None] <= 0.283)

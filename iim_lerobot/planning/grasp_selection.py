@@ -64,6 +64,7 @@ __all__ = [
     "rotate_to_copies",
     "copies_to_maps",
     "heatmap_values",
+    "reach_mask",
     "reachable_bag",
     "select_grasps",
     "assign_arms",
@@ -232,9 +233,24 @@ class GraspChoice:
     L_candidate: GraspPixel | None = None
 
 
+@lru_cache(maxsize=8)
+def reach_mask(calib: CameraCalibration) -> np.ndarray:
+    """(H, W) bool: the pixels of top view ``calib`` whose ray meets the table (z = 0) inside the arms'
+    workspace (x, y of ``actions.WORKSPACE_LOW/HIGH``), the ones a grasp may be chosen at. C_right's view
+    reaches past the workspace (``task.cameras.TOP_FIELD``), and a grasp clipped to its edge closes on the
+    table. Cached per calibration and read-only: callers intersect it, never edit it."""
+    u, v = np.meshgrid(np.arange(calib.width) + 0.5, np.arange(calib.height) + 0.5)
+    xy = calib.ray_plane_points(np.stack([u.ravel(), v.ravel()], axis=1), 0.0)[:, :2]
+    with np.errstate(invalid="ignore"):  # a ray that never meets the table is NaN: outside
+        inside = np.all((xy >= WORKSPACE_LOW[:2]) & (xy <= WORKSPACE_HIGH[:2]), axis=1)
+    mask = inside.reshape(calib.height, calib.width)
+    mask.flags.writeable = False
+    return mask
+
+
 def reachable_bag(bag_mask: Any, reach: Any) -> np.ndarray:
     """The pixels a grasp may be chosen at: the bag's (``bag_mask``) inside the arms' reach (``reach``,
-    ``task.cameras.top_reach_mask``); when no part of the bag is in reach, every pixel in reach (the grasp
+    ``reach_mask``); when no part of the bag is in reach, every pixel in reach (the grasp
     then closes on the table at the workspace edge, the nearest the arms come to the bag)."""
     m, r = np.asarray(bag_mask, dtype=bool), np.asarray(reach, dtype=bool)
     if m.shape != r.shape:

@@ -3,11 +3,11 @@ two wrist views of the knot stage. Poses are in the table frame (see ``iim_lerob
 
 from __future__ import annotations
 
-from functools import lru_cache
+import os
 
 import numpy as np
 
-from iim_lerobot.geometry.camera import CameraCalibration, from_mujoco_camera
+from iim_lerobot.geometry.camera import CameraCalibration, from_mujoco_camera, load_calibrations
 from iim_lerobot.task.primitives import INSERT_LIFT_HEIGHT, KNOT_OUTWARDS, knot_tcp
 
 # C_right looks straight down over the table round the arms' workspace. The paper's field, 75.4 cm x 56.6 cm
@@ -41,6 +41,30 @@ def top_calibration(size: tuple[int, int] = TOP_SIZE) -> CameraCalibration:
     return from_mujoco_camera("top", w, h, TOP_FOVY_DEG, np.array([0.0, 0.0, TOP_HEIGHT]), xmat)
 
 
+def top_view_calibration(
+    calibration_file: str | os.PathLike[str] | None, size: tuple[int, int]
+) -> CameraCalibration:
+    """The top view's camera at ``size`` (height, width): the ``top`` entry of ``calibration_file`` (a
+    robot's cameras, ``geometry.camera.save_calibrations``), or C_right of the simulated scene when None.
+    What φ's pixel targets, its reach mask and RP's grasp points go through."""
+    if not calibration_file:
+        return top_calibration(size)
+    cams = load_calibrations(calibration_file)
+    if "top" not in cams:
+        raise ValueError(
+            f"{calibration_file}: no 'top' camera (it has {sorted(cams)}): the grasp planner maps top-view "
+            "pixels to table points through it; write the robot's file again with "
+            "python -m lerobot_robot_dual_kinova.side_cameras"
+        )
+    top = cams["top"]
+    if (top.height, top.width) != tuple(size):
+        raise ValueError(
+            f"{calibration_file}: camera 'top' is calibrated for {(top.height, top.width)} (height, width), "
+            f"the top images are {tuple(size)}"
+        )
+    return top
+
+
 def in_top_view(points: np.ndarray, size: tuple[int, int] = TOP_SIZE) -> np.ndarray:
     """(N,) bool: which points (N, 3), table frame, C_right's image shows (their pixel inside the image, in
     front of the camera). A grasp φ cannot see is one it cannot choose: a handle outside this view is out of
@@ -48,22 +72,6 @@ def in_top_view(points: np.ndarray, size: tuple[int, int] = TOP_SIZE) -> np.ndar
     calib = top_calibration(size)
     uv, _ = calib.project(np.asarray(points, dtype=np.float64).reshape(-1, 3))
     return calib.in_image(uv)  # a point behind the camera projects to NaN, outside
-
-
-@lru_cache(maxsize=8)
-def top_reach_mask(size: tuple[int, int] = TOP_SIZE) -> np.ndarray:
-    """(H, W) bool: the pixels whose ray meets the table inside the arms' workspace (x, y of
-    ``actions.WORKSPACE_LOW/HIGH``), the ones a grasp may be chosen at. The view reaches past the workspace
-    (``TOP_FIELD``), and a grasp clipped to its edge closes on the table."""
-    from iim_lerobot.task.actions import WORKSPACE_HIGH, WORKSPACE_LOW  # actions imports nothing from here
-
-    h, w = size
-    u, v = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
-    xy = top_calibration(size).ray_plane_points(np.stack([u.ravel(), v.ravel()], axis=1), 0.0)[:, :2]
-    inside = np.all((xy >= WORKSPACE_LOW[:2]) & (xy <= WORKSPACE_HIGH[:2]), axis=1)
-    mask = inside.reshape(h, w)
-    mask.flags.writeable = False  # cached and shared: callers intersect it, never edit it
-    return mask
 
 
 def top_view_coverage(vertices: np.ndarray, handle_vertices: dict[str, np.ndarray]) -> dict:

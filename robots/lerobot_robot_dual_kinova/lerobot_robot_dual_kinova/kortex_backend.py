@@ -39,7 +39,7 @@ from iim_lerobot.task.primitives import ARMS
 from scipy.spatial.transform import Rotation
 
 from .plans import ArmMove, Capture, GripperMove, Plan
-from .side_cameras import D435I_COLOR_VFOV_DEG
+from .side_cameras import top_view_camera
 
 if TYPE_CHECKING:
     from iim_lerobot.geometry.camera import CameraCalibration
@@ -449,13 +449,10 @@ class KortexBackend:
     def top_view(self) -> tuple[np.ndarray, CameraCalibration]:
         """The last top image and its nominal calibration: FK of the top-view joints (the flange frame is the
         OpenCV camera frame of a look-at pose) and a D435i's nominal field of view."""
-        from iim_lerobot.geometry.camera import CameraCalibration, intrinsics_from_fovy
-
         if self._top_q is None or self._kin is None:
             raise RuntimeError("no top view yet: connect the robot first")
         h, w = self._size("top")
-        T = self._kin.fk("right", self._top_q, frame="flange")
-        cal = CameraCalibration("top", w, h, intrinsics_from_fovy(w, h, D435I_COLOR_VFOV_DEG), T, np.zeros(5))
+        cal = top_view_camera(self._kin, self._top_q, (h, w))
         return self._captures.get("top", np.zeros((h, w, 3), np.uint8)), cal
 
     def surface_point(self, uv: tuple[float, float]) -> np.ndarray | None:

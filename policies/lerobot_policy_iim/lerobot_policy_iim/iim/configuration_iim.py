@@ -132,8 +132,10 @@ class IIMConfig(UntrainedPresets, PreTrainedConfig):
             when the SfM cloud has no estimate at a grasp point.
         grasp_below_surface: how far below the reconstructed film top the fingertips close (m); the same
             depth the expert grasps at (``task.primitives.GRASP_BELOW``).
-        calibration_file: JSON of the side cameras (``geometry.camera.save_calibrations``); None uses the
-            simulated rig (``task.cameras.side_calibrations``) at the side image size.
+        calibration_file: JSON of the robot's cameras (``geometry.camera.save_calibrations``; ``python -m
+            lerobot_robot_dual_kinova.side_cameras`` writes the robot's): the side views, and ``top``, the top
+            view φ and RP map pixels to table points through (a row that picks needs it). None uses the
+            simulated rig (``task.cameras.side_calibrations``, ``top_calibration``) at the images' sizes.
         hkt_goal_offsets: HKT's fixed goals: knot action 1 at the left gripper + the first three, knot
             action 2 at the right gripper + the last three (m). Default: the knot's standard grasp points
             (``task.primitives.KNOT_GRASP_OFFSETS``), where the wanted layers hang on average; the expert

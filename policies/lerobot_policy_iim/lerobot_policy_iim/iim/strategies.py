@@ -19,9 +19,11 @@ from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
 import torch
+from iim_lerobot.geometry.camera import CameraCalibration
 from iim_lerobot.planning import grasp_selection as gs
 from iim_lerobot.planning.placement import placement_side
 from iim_lerobot.task.actions import MIN_GRASP_SEPARATION, MacroAction, Primitive, encode
+from iim_lerobot.task.cameras import top_view_calibration
 from lerobot.utils.constants import OBS_IMAGES
 from torch import Tensor, nn
 
@@ -140,6 +142,15 @@ class PickStrategy(Strategy):
     def top_key(self) -> str:
         return DEFAULT_TOP_KEY
 
+    def top_camera(self, size: tuple[int, int]) -> CameraCalibration:
+        """The top view's camera: ``IIMConfig.calibration_file``'s ``top`` (a robot's), else the simulated
+        C_right; read again only when the file or the image size changes."""
+        key = (self.config.calibration_file, tuple(size))
+        if getattr(self, "_top_camera_key", None) != key:
+            self._top_camera = top_view_calibration(*key)
+            self._top_camera_key = key
+        return self._top_camera
+
     def pick(
         self, top: Tensor, want_p2: bool, mem: EpisodeMemory, depth_fn: gs.DepthFn, notes: list[str]
     ) -> tuple[np.ndarray, dict[str, Any]]:
@@ -161,6 +172,10 @@ class SamPick(PickStrategy):
         self, top: Tensor, want_p2: bool, mem: EpisodeMemory, depth_fn: gs.DepthFn, notes: list[str]
     ) -> tuple[np.ndarray, dict[str, Any]]:
         sam = self.part("sam")
+        if self.config.calibration_file:  # the robot's top camera; else the one φ was trained with
+            cam = self.top_camera(tuple(top.shape[-2:]))
+            if sam.calibration != cam:
+                sam.use_top_calibration(cam)
         values, masks = sam.predict_heatmaps(top)
         v = values[0].numpy()
         if mem.refused_px:
@@ -179,12 +194,11 @@ class RandomPick(PickStrategy):
         self, top: Tensor, want_p2: bool, mem: EpisodeMemory, depth_fn: gs.DepthFn, notes: list[str]
     ) -> tuple[np.ndarray, dict[str, Any]]:
         from iim_lerobot.perception.segmentation import segment_bag  # OpenCV: not at plugin import
-        from iim_lerobot.task.cameras import top_calibration, top_reach_mask
 
         rng = mem.rng
         mask = segment_bag(top[0].cpu().numpy())
-        calib = top_calibration(tuple(mask.shape))
-        rows, cols = np.nonzero(gs.reachable_bag(mask, top_reach_mask(tuple(mask.shape))))
+        calib = self.top_camera(tuple(mask.shape))
+        rows, cols = np.nonzero(gs.reachable_bag(mask, gs.reach_mask(calib)))
         n = gs.NUM_ROTATIONS
 
         def pixel(j: int) -> gs.GraspPixel:

@@ -24,7 +24,8 @@ class IIMSamConfig(SingleFrameAdamWPresets, PreTrainedConfig):
     Train with ``lerobot-train --policy.type=iim_sam --dataset.repo_id=... --dataset.root=...`` on the IIM
     demonstrations (``datasets/iim_demos.md``). The network reads ``image_key`` (C_right's top-down view);
     the targets come from ``action``: the demonstrated grasp points R (p1, p2) and L (p2), projected into
-    the image with ``task.cameras.top_calibration(image_size)``, and the angle bins of theta_R / theta_L.
+    the image with the top view's calibration (``calibration_file``, else the simulated C_right's), and
+    the angle bins of theta_R / theta_L.
     Frames of other kinds (end, knot) carry no top-down grasp and do not count in the loss. At run time a
     grasp is chosen among the bag's pixels over the arms' workspace (``grasp_selection.reachable_bag``):
     the view reaches past it.
@@ -41,6 +42,10 @@ class IIMSamConfig(SingleFrameAdamWPresets, PreTrainedConfig):
         want_p2: ask the rule for p2 in ``select_action`` when the caller does not say (the task progress
             module G decides this in the IIM loop).
         right_arm_takes_right: for p2, give the right arm the grasp further right (arms never cross).
+        calibration_file: JSON of the cameras (``geometry.camera.save_calibrations``) whose ``top`` entry is
+            the top view's calibration at ``image_size``: a robot's (``python -m
+            lerobot_robot_dual_kinova.side_cameras`` writes it), for training on its demonstrations and
+            picking from its images. None: the simulated C_right (``task.cameras.top_calibration``).
         placeholder_height: height (m) of the plane a grasp pixel is first put on before its depth is known.
         fixed_grasp_height: grasp height (m) used when ``select_action`` gets no ``depth_fn``: 3 cm, the
             height ``iim``'s ``depth_source=fixed`` uses, so ``lerobot-eval --policy.path=<an iim_sam
@@ -60,6 +65,7 @@ class IIMSamConfig(SingleFrameAdamWPresets, PreTrainedConfig):
     p2_min_value: float = 0.8
     want_p2: bool = False
     right_arm_takes_right: bool = True
+    calibration_file: str | None = None
     placeholder_height: float = 0.03
     fixed_grasp_height: float | None = 0.03
     segment_threshold: float = 12.0

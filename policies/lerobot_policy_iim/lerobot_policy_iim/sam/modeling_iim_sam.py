@@ -59,7 +59,7 @@ from iim_lerobot.task.actions import (
     R,
     encode,
 )
-from iim_lerobot.task.cameras import top_calibration, top_reach_mask
+from iim_lerobot.task.cameras import top_view_calibration
 from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.utils.constants import ACTION
 from torch import Tensor, nn
@@ -185,10 +185,22 @@ class IIMSamPolicy(IIMCardMixin, PreTrainedPolicy):
         config.validate_features()
         self.config = config
         self.model = SamFCN(config.channels, config.num_blocks)
-        self.calibration = top_calibration(tuple(config.image_size))
-        self.reach = top_reach_mask(tuple(config.image_size))  # the view is wider than the arms' reach
+        self.use_top_calibration(top_view_calibration(config.calibration_file, tuple(config.image_size)))
         self.depth_fn: DepthFn | Sequence[DepthFn] | None = None  # set by the IIM loop (SfM depth)
         self.last_plans: list[dict] = []
+
+    def use_top_calibration(self, calib: CameraCalibration) -> None:
+        """Take ``calib`` as the top view's camera: the demonstrated grasps' pixel targets, the pixels in
+        the arms' reach (``grasp_selection.reach_mask``: the view is wider than the reach) and every pixel
+        -> table point go through it."""
+        size = tuple(self.config.image_size)
+        if (calib.height, calib.width) != size:
+            raise ValueError(
+                f"iim_sam: top camera {calib.name!r} is calibrated for {(calib.height, calib.width)} "
+                f"(height, width); the model reads {size} (policy.image_size)"
+            )
+        self.calibration = calib
+        self.reach = gs.reach_mask(calib)
 
     def get_optim_params(self) -> Any:
         return self.parameters()
