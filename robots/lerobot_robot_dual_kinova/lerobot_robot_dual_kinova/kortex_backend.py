@@ -39,7 +39,7 @@ from iim_lerobot.task.primitives import ARMS
 from scipy.spatial.transform import Rotation
 
 from .plans import ArmMove, Capture, GripperMove, Plan
-from .side_cameras import top_view_camera
+from .side_cameras import top_view_camera, top_view_pose
 
 if TYPE_CHECKING:
     from iim_lerobot.geometry.camera import CameraCalibration
@@ -341,7 +341,7 @@ class KortexBackend:
         """Joints of the right arm for the top view: the wrist camera (flange) looking straight down at the
         table centre from ``config.backend.top_view_height``."""
         self._kin = planner.kin
-        T = planner.kin.look_at((0.0, 0.0, self.kortex.top_view_height), (0.0, 0.0, 0.0))
+        T = top_view_pose(planner.kin, self.kortex.top_view_height)
         self._top_q = planner.kin.solve("right", T, q_init=planner.ready_q["right"], frame="flange")
         return self._top_q
 

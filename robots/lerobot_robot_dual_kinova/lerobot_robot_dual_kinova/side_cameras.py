@@ -77,6 +77,12 @@ def robot_side_calibrations(
     return view_calibrations(kin, view_q, size, side_fovy_deg(backend or config.backend.type))
 
 
+def top_view_pose(kinematics: Any, height: float) -> np.ndarray:
+    """The right wrist camera's top-view pose (flange frame): straight down at the table centre from
+    ``height``."""
+    return kinematics.look_at((0.0, 0.0, float(height)), (0.0, 0.0, 0.0))
+
+
 def top_view_camera(kinematics: Any, top_q: np.ndarray, size: tuple[int, int]) -> CameraCalibration:
     """The real right wrist camera (a D435i, nominal intrinsics) at the top-view joints ``top_q``: FK of
     the flange, the OpenCV camera frame of a look-at pose."""
@@ -96,7 +102,7 @@ def robot_top_calibration(config: DualKinovaConfig, backend: str | None = None) 
 
     kin = DualArmKinematics()
     height = float(getattr(config.backend, "top_view_height", KortexBackendConfig.top_view_height))
-    q = kin.solve("right", kin.look_at((0.0, 0.0, height), (0.0, 0.0, 0.0)), frame="flange")
+    q = kin.solve("right", top_view_pose(kin, height), frame="flange")
     return top_view_camera(kin, q, size)
 
 

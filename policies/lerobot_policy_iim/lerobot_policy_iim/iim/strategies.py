@@ -137,6 +137,8 @@ class PickStrategy(Strategy):
     (the one φ was trained on where the row has φ; it is also the view compared for refused picks)."""
 
     reads_top_view: ClassVar[bool] = True
+    _top_camera: CameraCalibration | None = None
+    _top_camera_key: tuple | None = None
 
     @property
     def top_key(self) -> str:
@@ -146,7 +148,7 @@ class PickStrategy(Strategy):
         """The top view's camera: ``IIMConfig.calibration_file``'s ``top`` (a robot's), else the simulated
         C_right; read again only when the file or the image size changes."""
         key = (self.config.calibration_file, tuple(size))
-        if getattr(self, "_top_camera_key", None) != key:
+        if self._top_camera is None or self._top_camera_key != key:
             self._top_camera = top_view_calibration(*key)
             self._top_camera_key = key
         return self._top_camera
