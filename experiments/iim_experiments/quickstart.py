@@ -138,7 +138,7 @@ def main(argv: list[str] | None = None) -> int:
     print(
         f"iim-quickstart: the released parts of IIM ({SHIPPED_ROOT}) on {n} whole-task episodes per bag "
         f"({', '.join(args.eval_bags)}) next to the oracle, after a smoke stage that trains G from scratch "
-        f"on one demonstration; in {args.output_dir}/, about 9 minutes on 2 cores, and a rerun skips what "
+        f"on one demonstration; in {args.output_dir}/, about 10 minutes on 2 cores, and a rerun skips what "
         "is done",
         flush=True,
     )
